@@ -1,0 +1,3 @@
+from nfvo.cli import main
+
+main()

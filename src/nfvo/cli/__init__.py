@@ -1,0 +1,52 @@
+"""The command line: a click group whose subcommands each live in a module of this package.
+
+This package is the only place that prints or chooses exit codes: 0 success, 1 a CI gate failed
+(e.g. ``--max-ate``), 2 bad input or usage (one line on stderr, no traceback, nothing half-written).
+Command modules import torch/OpenCV inside the command functions, so ``nfvo eval`` and ``nfvo info``
+start fast.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from nfvo import __version__
+from nfvo.errors import NfvoError
+
+
+class _Group(click.Group):
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except NfvoError as exc:
+            click.echo(f"nfvo: error: {exc}", err=True)
+            ctx.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="nfvo")
+def cli() -> None:
+    """Monocular visual odometry from normal flow (DiffPoseNet), and trajectory evaluation that matches evo."""
+
+
+def _register() -> None:
+    import importlib
+    import pkgutil
+
+    for mod in sorted(m.name for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_")):
+        module = importlib.import_module(f"{__name__}.{mod}")
+        for command in getattr(module, "COMMANDS", ()):
+            cli.add_command(command)
+
+
+_register()
+
+
+def main() -> None:
+    try:
+        cli(prog_name="nfvo")
+    except KeyboardInterrupt:
+        click.echo("nfvo: interrupted", err=True)
+        sys.exit(130)

@@ -1,0 +1,1 @@
+"""Normal flow: NFlowNet, the classical baseline, ground truth from depth + pose, training."""

@@ -1,0 +1,77 @@
+"""The instantaneous motion field of the paper and its discrete counterpart.
+
+A camera moving with translation V (metres/frame) and rotation Omega (rad/frame), both in the camera frame
+at time t, sees a static point move as dX/dt = -V - Omega x X. In calibrated coordinates the image motion is
+u = (1/Z) A(x) V + B(x) Omega with
+
+    A = [[-1, 0, x], [0, -1, y]],    B = [[x y, -(x^2 + 1), y], [y^2 + 1, -x y, -x]].
+
+The discrete relative pose of a pair is ``T_rel = T_wc(t)^{-1} T_wc(t+1)`` (camera t+1 in camera t's frame);
+to first order V = t(T_rel) and Omega = log R(T_rel). Functions here accept numpy arrays or torch tensors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nfvo.geometry.lie import so3_exp, so3_log
+
+
+def _stack(arrays, axis):
+    if type(arrays[0]).__module__.startswith("torch"):
+        import torch
+
+        return torch.stack(arrays, dim=axis)
+    return np.stack(arrays, axis=axis)
+
+
+def A_matrix(xy):
+    """A(x) (..., 2, 3) for calibrated coordinates xy (..., 2)."""
+    x, y = xy[..., 0], xy[..., 1]
+    one, zero = x * 0 + 1, x * 0
+    return _stack([_stack([-one, zero, x], -1), _stack([zero, -one, y], -1)], -2)
+
+
+def B_matrix(xy):
+    """B(x) (..., 2, 3) for calibrated coordinates xy (..., 2)."""
+    x, y = xy[..., 0], xy[..., 1]
+    return _stack([_stack([x * y, -(x * x + 1), y], -1), _stack([y * y + 1, -x * y, -x], -1)], -2)
+
+
+def motion_field(xy, inv_depth, V, Omega):
+    """Instantaneous image motion (..., 2), calibrated units per frame.
+
+    Args:
+        xy: (..., 2) calibrated coordinates.
+        inv_depth: (...) 1/Z, 1/metres.
+        V: (3,) translation, metres/frame, camera frame at t.
+        Omega: (3,) rotation, rad/frame, camera frame at t.
+    """
+    A, B = A_matrix(xy), B_matrix(xy)
+    return inv_depth[..., None] * (A @ V) + B @ Omega
+
+
+def normal_flow_magnitude(g, xy, inv_depth, V, Omega):
+    """Signed normal-flow magnitude n = (1/Z)(g.A)V + (g.B)Omega (...), calibrated units.
+
+    Args:
+        g: (..., 2) unit gradient directions.
+        xy, inv_depth, V, Omega: as in :func:`motion_field`.
+    """
+    u = motion_field(xy, inv_depth, V, Omega)
+    return (g * u).sum(-1)
+
+
+def velocity_from_discrete(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(V, Omega) of discrete relative poses T_rel (N, 4, 4): V = t (metres), Omega = log R (radians)."""
+    T_rel = np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4)
+    return T_rel[:, :3, 3].copy(), so3_log(T_rel[:, :3, :3])
+
+
+def discrete_from_velocity(V: np.ndarray, Omega: np.ndarray) -> np.ndarray:
+    """Relative poses (N, 4, 4) with R = exp(Omega) and t = V; inverse of :func:`velocity_from_discrete`."""
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    T = np.tile(np.eye(4), (len(V), 1, 1))
+    T[:, :3, :3] = so3_exp(Omega)
+    T[:, :3, 3] = V
+    return T

@@ -1,0 +1,99 @@
+"""Dense optical flow from depth and relative pose, image gradients, and normal flow from flow.
+
+The protocol of shared/design/EVALUATION.md: flow in pixels of frame i, validity with an occlusion test
+against frame i+1's depth, the gradient of the Gaussian-blurred first frame, and n = (u.g) g.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nfvo.geometry.camera import Camera
+
+MIN_PROJECTED_DEPTH = 0.01  # metres
+OCCLUSION_TOLERANCE = 0.05  # relative depth difference against frame i+1
+
+
+def flow_from_depth(
+    depth: np.ndarray,
+    T_rel: np.ndarray,
+    camera: Camera,
+    depth_next: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Optical flow of frame i to frame i+1 from frame i's depth and the relative pose.
+
+    Args:
+        depth: (H, W) z-depth of frame i, metres (non-finite or <= 0 marks no depth).
+        T_rel: (4, 4) pose of camera i+1 in camera i's frame, ``T_wc(i)^{-1} T_wc(i+1)``.
+        camera: intrinsics of both frames.
+        depth_next: optional (H, W) z-depth of frame i+1 for the occlusion test.
+    Returns:
+        flow (H, W, 2) float32 pixels (u' - u, v' - v), zero where invalid, and valid (H, W) bool.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    grid = camera.pixel_grid()
+    xy = camera.to_calibrated(grid)
+    valid = np.isfinite(depth) & (depth > 0)
+    Z = np.where(valid, depth, 1.0)
+    X = np.stack([xy[..., 0] * Z, xy[..., 1] * Z, Z], axis=-1)
+    R, t = T_rel[:3, :3], T_rel[:3, 3]
+    X1 = (X - t) @ R  # R^T (X - t), row-vector form
+    z1 = X1[..., 2]
+    valid &= z1 > MIN_PROJECTED_DEPTH
+    z1s = np.where(valid, z1, 1.0)
+    uv1 = camera.to_pixels(np.stack([X1[..., 0] / z1s, X1[..., 1] / z1s], axis=-1))
+    H, W = depth.shape
+    valid &= (uv1[..., 0] > -0.5) & (uv1[..., 0] < W - 0.5) & (uv1[..., 1] > -0.5) & (uv1[..., 1] < H - 0.5)
+    if depth_next is not None:
+        ui = np.clip(np.rint(uv1[..., 0]).astype(int), 0, W - 1)
+        vi = np.clip(np.rint(uv1[..., 1]).astype(int), 0, H - 1)
+        d1 = np.asarray(depth_next, dtype=np.float64)[vi, ui]
+        with np.errstate(invalid="ignore"):
+            valid &= np.isfinite(d1) & (np.abs(z1 - d1) <= OCCLUSION_TOLERANCE * d1)
+    flow = np.where(valid[..., None], uv1 - grid, 0.0).astype(np.float32)
+    return flow, valid
+
+
+def to_gray255(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey levels 0-255 of a uint8/float image, grey or BGR (H, W, 3)."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img.astype(np.float32) if img.dtype != np.uint8 else img, cv2.COLOR_BGR2GRAY)
+    return img.astype(np.float32)
+
+
+def image_gradient(gray255: np.ndarray) -> np.ndarray:
+    """(H, W, 2) float32 gradient (d/du, d/dv), grey levels per pixel: Gaussian 5x5 sigma 1, Sobel 3x3 / 8."""
+    import cv2
+
+    blurred = cv2.GaussianBlur(np.asarray(gray255, dtype=np.float32), (5, 5), 1.0)
+    gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return np.stack([gx, gy], axis=-1)
+
+
+def gradient_direction(grad: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions g (H, W, 2) and magnitudes |grad I| (H, W) of a gradient field (H, W, 2)."""
+    mag = np.linalg.norm(grad, axis=-1)
+    g = grad / np.maximum(mag, eps)[..., None]
+    return g.astype(np.float32), mag.astype(np.float32)
+
+
+def normal_flow_from_flow(flow: np.ndarray, grad: np.ndarray, min_gradient: float = 1e-3) -> np.ndarray:
+    """Normal flow vectors n = (u.g) g (H, W, 2), pixels, of a flow (H, W, 2) on gradient (H, W, 2).
+
+    Zero where |grad I| < ``min_gradient`` grey levels/px (the direction is undefined there).
+    """
+    g, mag = gradient_direction(grad)
+    n = (flow * g).sum(-1, keepdims=True) * g
+    return np.where((mag >= min_gradient)[..., None], n, 0.0).astype(np.float32)
+
+
+def evaluation_mask(valid: np.ndarray, grad_mag: np.ndarray, top_fraction: float = 0.3) -> np.ndarray:
+    """Valid pixels whose |grad I| is in the top ``top_fraction`` of the pair's valid pixels (PEE mask)."""
+    if not valid.any():
+        return valid.copy()
+    threshold = np.quantile(grad_mag[valid], 1.0 - top_fraction)
+    return valid & (grad_mag >= threshold)

@@ -1,0 +1,1 @@
+"""Reading and writing: trajectories (``io.trajectory``) and image sequences (``io.sequences``)."""

@@ -1,0 +1,1 @@
+"""Trajectory metrics: alignment (Umeyama), ATE/RPE, the KITTI odometry protocol, plots. No file I/O."""
