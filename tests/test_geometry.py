@@ -1,0 +1,149 @@
+"""Geometry ground floor: conventions against closed forms and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from nfvo.geometry import (
+    A_matrix,
+    B_matrix,
+    Camera,
+    camera_to_ned,
+    discrete_from_velocity,
+    inverse,
+    matrix_to_tq,
+    motion_field,
+    ned_to_camera,
+    relative_poses,
+    rotation_angle,
+    tq_to_matrix,
+    velocity_from_discrete,
+)
+from nfvo.geometry.warp import flow_from_depth, normal_flow_from_flow
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+def random_poses(rng, n=5, scale=3.0):
+    t = rng.normal(scale=scale, size=(n, 3))
+    q = Rotation.random(n, random_state=rng).as_quat()
+    return tq_to_matrix(t, q)
+
+
+@given(seeds)
+@settings(max_examples=30, deadline=None)
+def test_tq_round_trip(seed):
+    T = random_poses(np.random.default_rng(seed))
+    t, q = matrix_to_tq(T)
+    np.testing.assert_allclose(tq_to_matrix(t, q), T, atol=1e-12)
+    assert (q[:, 3] >= 0).all()
+
+
+@given(seeds)
+@settings(max_examples=30, deadline=None)
+def test_inverse_and_ned_round_trip(seed):
+    T = random_poses(np.random.default_rng(seed))
+    np.testing.assert_allclose(inverse(T) @ T, np.broadcast_to(np.eye(4), T.shape), atol=1e-12)
+    np.testing.assert_allclose(camera_to_ned(ned_to_camera(T)), T, atol=1e-12)
+    # Relative motion is a property of the trajectory, independent of the world frame's axes.
+    rel_cam = relative_poses(ned_to_camera(T))
+    rel_ned = relative_poses(T)
+    np.testing.assert_allclose(rotation_angle(rel_cam[:, :3, :3]), rotation_angle(rel_ned[:, :3, :3]), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(rel_cam[:, :3, 3], axis=1), np.linalg.norm(rel_ned[:, :3, 3], axis=1))
+
+
+def test_ned_axes():
+    # A NED camera that moved 1 m forward (x), and one that yawed right by 90 deg about NED z (down).
+    fwd = np.eye(4)
+    fwd[0, 3] = 1.0
+    np.testing.assert_allclose(ned_to_camera(fwd)[:3, 3], [0, 0, 1])
+    yaw = np.eye(4)
+    yaw[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    # In camera axes that is a rotation about +y (down): the forward axis z turns towards +x (right).
+    R = ned_to_camera(yaw)[:3, :3]
+    np.testing.assert_allclose(R @ [0, 0, 1], [1, 0, 0], atol=1e-12)
+
+
+def test_camera_resize_maps_pixel_centres():
+    cam = Camera(320.0, 320.0, 320.0, 240.0, 640, 480)
+    half = cam.resized(320, 240)
+    # The point at calibrated (0, 0) is the same scene direction at both resolutions.
+    np.testing.assert_allclose(half.to_calibrated(np.array([half.cx, half.cy])), [0, 0])
+    # The top-left corner of the image (-0.5, -0.5) stays the corner.
+    corner = cam.to_calibrated(np.array([-0.5, -0.5]))
+    np.testing.assert_allclose(half.to_calibrated(np.array([-0.5, -0.5])), corner)
+    assert half.fx == 160.0 and half.cx == 159.75
+    uv = np.random.default_rng(0).uniform(0, 600, size=(10, 2))
+    np.testing.assert_allclose(cam.to_pixels(cam.to_calibrated(uv)), uv)
+
+
+def test_camera_from_fov_and_validation():
+    cam = Camera.from_fov(90.0, 640, 480)
+    assert cam.fx == pytest.approx(320.0)
+    with pytest.raises(ValueError):
+        Camera(0.0, 1.0, 0, 0, 10, 10)
+
+
+@given(seeds)
+@settings(max_examples=20, deadline=None)
+def test_velocity_discrete_round_trip(seed):
+    rng = np.random.default_rng(seed)
+    V, W = rng.normal(size=(4, 3)), rng.normal(scale=0.3, size=(4, 3))
+    V2, W2 = velocity_from_discrete(discrete_from_velocity(V, W))
+    np.testing.assert_allclose(V2, V, atol=1e-12)
+    np.testing.assert_allclose(W2, W, atol=1e-12)
+
+
+def test_motion_field_is_the_limit_of_discrete_projection():
+    """u = (1/Z) A V + B Omega equals d/dt of the projection of a static point seen by the moving camera."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-0.8, 0.8, size=(200, 2))
+    Z = rng.uniform(1.0, 20.0, size=200)
+    V, W = np.array([0.3, -0.2, 1.0]), np.array([0.02, -0.05, 0.01])
+    X = np.column_stack([xy * Z[:, None], Z])
+    eps = 1e-6
+    T_rel = discrete_from_velocity(eps * V, eps * W)[0]
+    X1 = (X - T_rel[:3, 3]) @ T_rel[:3, :3]
+    fd = (X1[:, :2] / X1[:, 2:] - xy) / eps
+    np.testing.assert_allclose(motion_field(xy, 1.0 / Z, V, W), fd, rtol=1e-4, atol=1e-6)
+
+
+def test_motion_matrices_torch_matches_numpy():
+    torch = pytest.importorskip("torch")
+    xy = np.random.default_rng(1).normal(size=(7, 2))
+    np.testing.assert_allclose(A_matrix(torch.from_numpy(xy)).numpy(), A_matrix(xy))
+    np.testing.assert_allclose(B_matrix(torch.from_numpy(xy)).numpy(), B_matrix(xy))
+
+
+def test_flow_from_depth_closed_form_translation():
+    cam = Camera(100.0, 100.0, 31.5, 23.5, 64, 48)
+    depth = np.full((48, 64), 5.0)
+    T_rel = np.eye(4)
+    T_rel[0, 3] = 0.1  # camera moves 0.1 m right: the scene moves left by fx * 0.1 / 5 = 2 px
+    flow, valid = flow_from_depth(depth, T_rel, cam, depth_next=depth)
+    np.testing.assert_allclose(flow[valid][:, 0], -2.0, atol=1e-5)
+    np.testing.assert_allclose(flow[valid][:, 1], 0.0, atol=1e-5)
+    assert not valid[:, :2].any() and valid[:, 2:].all()  # the first two columns leave the image
+
+
+def test_flow_from_depth_occlusion():
+    cam = Camera(100.0, 100.0, 31.5, 23.5, 64, 48)
+    depth = np.full((48, 64), 5.0)
+    nearer = depth.copy()
+    nearer[:, 20:30] = 2.0  # something appeared in front in frame i+1
+    _, valid = flow_from_depth(depth, np.eye(4), cam, depth_next=nearer)
+    assert not valid[:, 20:30].any() and valid[:, :20].all()
+
+
+def test_normal_flow_is_the_projection_on_the_gradient():
+    rng = np.random.default_rng(5)
+    flow = rng.normal(size=(8, 9, 2)).astype(np.float32)
+    grad = rng.normal(size=(8, 9, 2)).astype(np.float32)
+    n = normal_flow_from_flow(flow, grad)
+    g = grad / np.linalg.norm(grad, axis=-1, keepdims=True)
+    np.testing.assert_allclose((n * g).sum(-1), (flow * g).sum(-1), atol=1e-5)
+    np.testing.assert_allclose(n[..., 0] * g[..., 1] - n[..., 1] * g[..., 0], 0.0, atol=1e-5)
