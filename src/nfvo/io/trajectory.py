@@ -1,0 +1,517 @@
+"""Trajectory files: TUM, KITTI, TartanAir and EuRoC readers/writers, format detection, association.
+
+Every reader returns a :class:`Trajectory` of camera-to-world poses ``T_wc`` (N, 4, 4) in metres with
+timestamps in seconds. TartanAir's NED axes are converted to the camera convention (x right, y down,
+z forward) here, once. EuRoC ground truth is body-to-world ``T_WB`` as the file gives it.
+
+Formats carrying no timestamps (KITTI without a times file, TartanAir) keep their frame indices in
+``Trajectory.frames`` and get ``timestamps = frames / fps``; two trajectories of which either one has no
+real timestamps are associated by frame index (as evo does for KITTI files), otherwise by time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nfvo._so3 import matrix_to_quat, quat_to_matrix
+from nfvo.errors import TrajectoryError
+
+FORMATS = ("tum", "kitti", "tartanair", "euroc")
+
+# |q| within this of 1 is print rounding, normalised silently; up to _QUAT_WARN it is normalised with a
+# warning; beyond that (or zero) the line is rejected: it is most likely a wrong column order.
+_QUAT_SILENT = 1e-3
+_QUAT_WARN = 0.1
+# Rotation blocks of KITTI lines must be orthonormal to this (files print 6-9 digits).
+_ROT_TOL = 1e-3
+
+_EUROC_HEADER = (
+    "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
+)
+
+
+@dataclass
+class Trajectory:
+    """Timestamped camera-to-world poses.
+
+    Attributes:
+        timestamps: (N,) float64 seconds, strictly increasing.
+        poses: (N, 4, 4) float64 camera-to-world ``T_wc``, metres; camera x right, y down, z forward.
+        format: the format it was read from (one of :data:`FORMATS`).
+        path: the file it was read from, if any.
+        frames: (N,) int frame indices when the file carries no timestamps (then ``timestamps`` are
+            ``frames / fps``); None when the timestamps are real.
+    """
+
+    timestamps: np.ndarray
+    poses: np.ndarray
+    format: str = "tum"
+    path: str | None = None
+    frames: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) camera centres in the world frame, metres."""
+        return self.poses[:, :3, 3]
+
+    @property
+    def length_m(self) -> float:
+        """Path length in metres: the sum of the distances between consecutive positions."""
+        if len(self) < 2:
+            return 0.0
+        return float(np.sum(np.linalg.norm(np.diff(self.positions, axis=0), axis=1)))
+
+    @property
+    def timed(self) -> bool:
+        """True when the timestamps come from the file (not from frame indices)."""
+        return self.frames is None
+
+    def subset(self, idx: np.ndarray) -> Trajectory:
+        """The trajectory restricted to the rows ``idx`` (int array, increasing)."""
+        return Trajectory(
+            self.timestamps[idx],
+            self.poses[idx],
+            self.format,
+            self.path,
+            None if self.frames is None else self.frames[idx],
+        )
+
+
+# ----------------------------------------------------------------------------------------------- reading
+
+
+def _read_rows(path: Path, sep: str | None) -> tuple[list[list[str]], list[int]]:
+    """Non-comment, non-blank lines split on ``sep`` (None: any whitespace), with their 1-based line numbers."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise TrajectoryError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise TrajectoryError(f"{path}: is a directory, expected a trajectory file") from None
+    except OSError as exc:
+        raise TrajectoryError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise TrajectoryError(f"{path}: not a text file") from None
+    rows, lines = [], []
+    for n, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#") or s.startswith("//"):
+            continue
+        rows.append([c.strip() for c in s.split(sep)] if sep else s.split())
+        lines.append(n)
+    if not rows:
+        raise TrajectoryError(f"{path}: empty (no pose lines)")
+    return rows, lines
+
+
+def _to_matrix(path: Path, rows, lines, ncols: tuple[int, ...], what: str) -> np.ndarray:
+    """Float64 matrix of the rows, checking the column count, numbers and finiteness line by line."""
+    width = len(rows[0])
+    if width not in ncols:
+        raise TrajectoryError(
+            f"{path}:{lines[0]}: {width} columns, a {what} line has {' or '.join(map(str, ncols))}"
+        )
+    for row, n in zip(rows, lines, strict=True):
+        if len(row) != width:
+            raise TrajectoryError(f"{path}:{n}: {len(row)} columns where the file's first line has {width}")
+    try:
+        mat = np.fromiter(map(float, itertools.chain.from_iterable(rows)), np.float64).reshape(
+            len(rows), width
+        )
+    except ValueError:
+        for row, n in zip(rows, lines, strict=True):
+            for tok in row:
+                try:
+                    float(tok)
+                except ValueError:
+                    raise TrajectoryError(f"{path}:{n}: not a number: {tok!r}") from None
+        raise
+    bad = ~np.isfinite(mat).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise TrajectoryError(f"{path}:{lines[i]}: NaN or infinite value")
+    return mat
+
+
+def _check_increasing(path: Path, t: np.ndarray, lines, what: str = "timestamp", strict: bool = True) -> None:
+    d = np.diff(t)
+    bad = d <= 0 if strict else d < 0
+    if bad.any():
+        i = int(np.argmax(bad)) + 1
+        raise TrajectoryError(
+            f"{path}:{lines[i]}: {what} {t[i]:.6f} is {'not after' if strict else 'before'} the previous one "
+            f"({t[i - 1]:.6f}); sort the file by time"
+        )
+
+
+def _drop_repeats(path: Path, t: np.ndarray, lines, warn) -> np.ndarray:
+    """Rows to keep: of poses sharing a timestamp only the last (evo's matching also picks the last);
+    a decreasing timestamp is an error."""
+    _check_increasing(path, t, lines, strict=True)
+    d = np.diff(t)
+    keep = np.ones(len(t), dtype=bool)
+    keep[:-1] = d != 0
+    if not keep.all() and warn is not None:
+        i = int(np.argmin(keep))
+        warn(
+            f"{path}: {int((~keep).sum())} pose(s) repeat the timestamp of the next line (first at line "
+            f"{lines[i]}); kept the later one"
+        )
+    return keep
+
+
+def _quaternions(path: Path, q_xyzw: np.ndarray, lines, warn) -> np.ndarray:
+    """Unit quaternions (N, 4) scalar-last: zero or far-from-unit ones are errors, near-unit ones normalised."""
+    norm = np.linalg.norm(q_xyzw, axis=1)
+    dev = np.abs(norm - 1.0)
+    far = dev > _QUAT_WARN
+    if far.any():
+        i = int(np.argmax(far))
+        kind = "zero" if norm[i] < 1e-12 else f"non-unit (norm {norm[i]:.6g})"
+        raise TrajectoryError(
+            f"{path}:{lines[i]}: {kind} quaternion; expected qx qy qz qw of norm 1 (check the column order)"
+        )
+    loud = dev > _QUAT_SILENT
+    if loud.any() and warn is not None:
+        i = int(np.argmax(dev))
+        warn(
+            f"{path}: {int(loud.sum())} quaternion(s) not of unit norm (worst {norm[i]:.6g} at line "
+            f"{lines[i]}); normalised"
+        )
+    return q_xyzw / norm[:, None]
+
+
+def _poses_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    T = np.zeros((len(t), 4, 4))
+    T[:, :3, :3] = quat_to_matrix(q_xyzw)
+    T[:, :3, 3] = t
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def _read_times(times_path, n_needed: int) -> np.ndarray:
+    path = Path(times_path)
+    rows, lines = _read_rows(path, None)
+    t = _to_matrix(path, rows, lines, (1,), "times")[:, 0]
+    _check_increasing(path, t, lines)
+    if len(t) < n_needed:
+        raise TrajectoryError(f"{path}: {len(t)} timestamps for {n_needed} poses")
+    return t
+
+
+def _read_tum(path: Path, warn) -> Trajectory:
+    rows, lines = _read_rows(path, None)
+    m = _to_matrix(path, rows, lines, (8,), "TUM (t tx ty tz qx qy qz qw)")
+    keep = _drop_repeats(path, m[:, 0], lines, warn)
+    m, lines = m[keep], [n for n, k in zip(lines, keep, strict=True) if k]
+    q = _quaternions(path, m[:, 4:8], lines, warn)
+    return Trajectory(m[:, 0].copy(), _poses_tq(m[:, 1:4], q), "tum", str(path))
+
+
+def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
+    rows, lines = _read_rows(path, None)
+    m = _to_matrix(
+        path, rows, lines, (12, 13), "KITTI (12 numbers of a 3x4 pose, optionally after a frame index)"
+    )
+    if m.shape[1] == 13:
+        frames = m[:, 0]
+        if np.any(frames != np.round(frames)) or np.any(frames < 0):
+            raise TrajectoryError(f"{path}: the first of 13 columns must be a frame index (integer >= 0)")
+        frames = frames.astype(np.int64)
+        _check_increasing(path, frames, lines, "frame index")
+        m = m[:, 1:]
+    else:
+        frames = np.arange(len(m), dtype=np.int64)
+    T = np.zeros((len(m), 4, 4))
+    T[:, :3, :] = m.reshape(-1, 3, 4)
+    T[:, 3, 3] = 1.0
+    R = T[:, :3, :3]
+    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = (err > _ROT_TOL) | (det <= 0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise TrajectoryError(
+            f"{path}:{lines[i]}: the 3x3 block is not a rotation (expected r11 r12 r13 tx r21 ...)"
+        )
+    if times_path is not None:
+        t = _read_times(times_path, int(frames[-1]) + 1)[frames]
+        return Trajectory(t, T, "kitti", str(path))
+    return Trajectory(frames / float(fps), T, "kitti", str(path), frames)
+
+
+def _read_tartanair(path: Path, fps: float, warn) -> Trajectory:
+    from nfvo.geometry.ned import ned_to_camera
+
+    rows, lines = _read_rows(path, None)
+    m = _to_matrix(path, rows, lines, (7,), "TartanAir (tx ty tz qx qy qz qw, NED)")
+    q = _quaternions(path, m[:, 3:7], lines, warn)
+    frames = np.arange(len(m), dtype=np.int64)
+    return Trajectory(
+        frames / float(fps), ned_to_camera(_poses_tq(m[:, 0:3], q)), "tartanair", str(path), frames
+    )
+
+
+def _read_euroc(path: Path, warn) -> Trajectory:
+    rows, lines = _read_rows(path, ",")
+    width = len(rows[0])
+    if width < 8:
+        raise TrajectoryError(
+            f"{path}:{lines[0]}: {width} columns, a EuRoC ground-truth line has at least 8 "
+            f"(t_ns, p_RS_R xyz, q_RS wxyz, ...)"
+        )
+    m = _to_matrix(path, [r[:8] for r in rows], lines, (8,), "EuRoC")
+    keep = _drop_repeats(path, m[:, 0], lines, warn)
+    m, lines = m[keep], [n for n, k in zip(lines, keep, strict=True) if k]
+    t = m[:, 0] / 1e9
+    q = _quaternions(path, m[:, [5, 6, 7, 4]], lines, warn)
+    return Trajectory(t, _poses_tq(m[:, 1:4], q), "euroc", str(path))
+
+
+def detect_format(path) -> str:
+    """The format of a trajectory file, from its name and its first pose line.
+
+    ``.csv`` or commas: euroc; ``pose_left.txt`` or 7 columns: tartanair; 8 columns: tum; 12 or 13: kitti.
+    Raises TrajectoryError when the file is missing, empty or of no known shape.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".csv":
+        return "euroc"
+    rows, lines = _read_rows(path, None)
+    first = " ".join(rows[0])
+    if "," in first:
+        return "euroc"
+    if path.name.startswith("pose_") or len(rows[0]) == 7:
+        return "tartanair"
+    width = len(rows[0])
+    if width == 8:
+        return "tum"
+    if width in (12, 13):
+        return "kitti"
+    raise TrajectoryError(
+        f"{path}:{lines[0]}: cannot tell the format from {width} columns "
+        f"(tum has 8, kitti 12, tartanair 7, euroc is csv); pass --format"
+    )
+
+
+def read_trajectory(
+    path,
+    fmt: str | None = None,
+    *,
+    fps: float = 10.0,
+    times_path=None,
+    warn: Callable[[str], None] | None = None,
+) -> Trajectory:
+    """Read a trajectory file into camera-to-world poses.
+
+    Args:
+        path: the file.
+        fmt: one of :data:`FORMATS`, or None to detect it (:func:`detect_format`).
+        fps: frame rate for formats without timestamps (KITTI without ``times_path``, TartanAir).
+        times_path: KITTI only: a times file (one timestamp in seconds per frame).
+        warn: optional callable(str) for non-fatal problems (near-unit quaternions normalised).
+    Returns:
+        A :class:`Trajectory`; poses (N, 4, 4) T_wc in metres, timestamps (N,) seconds.
+    Raises:
+        TrajectoryError: one line naming the file (and line) on bad input.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.txt"
+        >>> _ = p.write_text("0.0 1 2 3 0 0 0 1\\n0.1 1 2 4 0 0 0 1\\n")
+        >>> tr = read_trajectory(p)
+        >>> tr.format, len(tr), tr.length_m
+        ('tum', 2, 1.0)
+    """
+    path = Path(path)
+    fmt = detect_format(path) if fmt is None else fmt.lower()
+    if fmt not in FORMATS:
+        raise TrajectoryError(f"unknown trajectory format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if fps <= 0:
+        raise TrajectoryError(f"frame rate must be positive, got {fps}")
+    if times_path is not None and fmt != "kitti":
+        raise TrajectoryError(f"{path}: a times file only applies to KITTI poses, this is {fmt}")
+    if fmt == "tum":
+        return _read_tum(path, warn)
+    if fmt == "kitti":
+        return _read_kitti(path, fps, times_path)
+    if fmt == "tartanair":
+        return _read_tartanair(path, fps, warn)
+    return _read_euroc(path, warn)
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+
+def _tq(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return poses[:, :3, 3], matrix_to_quat(poses[:, :3, :3])
+
+
+def _fmt_rows(*cols: np.ndarray) -> str:
+    mat = np.column_stack(cols)
+    return "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in mat)
+
+
+def write_trajectory(path, traj: Trajectory, fmt: str = "tum") -> None:
+    """Write ``traj`` atomically (temporary file, then rename).
+
+    Args:
+        path: output file.
+        traj: poses (N, 4, 4) camera-to-world, metres; timestamps (N,) seconds.
+        fmt: ``tum`` (``t tx ty tz qx qy qz qw``), ``kitti`` (12 numbers; a leading frame index column
+            when ``traj.frames`` is not 0..N-1), ``tartanair`` (NED ``tx ty tz qx qy qz qw``) or ``euroc``
+            (csv, ns timestamps, p xyz, q wxyz).
+    """
+    from nfvo.io.files import atomic_write
+
+    fmt = fmt.lower()
+    if fmt not in FORMATS:
+        raise TrajectoryError(f"unknown trajectory format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    poses = np.asarray(traj.poses, dtype=np.float64)
+    if fmt == "tum":
+        t, q = _tq(poses)
+        stamps = [f"{s:.9f}" for s in traj.timestamps]
+        body = _fmt_rows(t, q).splitlines()
+        text = "# timestamp tx ty tz qx qy qz qw\n" + "".join(
+            f"{s} {b}\n" for s, b in zip(stamps, body, strict=True)
+        )
+    elif fmt == "kitti":
+        flat = poses[:, :3, :].reshape(-1, 12)
+        frames = traj.frames
+        if frames is not None and not np.array_equal(frames, np.arange(len(poses))):
+            text = "".join(
+                f"{int(f)} " + line + "\n"
+                for f, line in zip(frames, _fmt_rows(flat).splitlines(), strict=True)
+            )
+        else:
+            text = _fmt_rows(flat)
+    elif fmt == "tartanair":
+        from nfvo.geometry.ned import camera_to_ned
+
+        t, q = _tq(camera_to_ned(poses))
+        text = _fmt_rows(t, q)
+    else:
+        t, q = _tq(poses)
+        ns = np.round(np.asarray(traj.timestamps) * 1e9).astype(np.int64)
+        body = _fmt_rows(t, q[:, [3, 0, 1, 2]]).splitlines()
+        text = (
+            _EUROC_HEADER
+            + "\n"
+            + "".join(f"{n}," + b.replace(" ", ",") + "\n" for n, b in zip(ns, body, strict=True))
+        )
+    with atomic_write(os.fspath(path)) as fh:
+        fh.write(text)
+
+
+def from_poses(timestamps, poses, format: str = "tum") -> Trajectory:
+    """A validated :class:`Trajectory` from arrays.
+
+    Args:
+        timestamps: (N,) seconds, strictly increasing.
+        poses: (N, 4, 4) camera-to-world ``T_wc``, metres; rotation blocks orthonormal.
+        format: the format name to record.
+    Raises:
+        TrajectoryError: on shape mismatch, non-finite values, non-increasing times or non-rotations.
+    """
+    t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    T = np.asarray(poses, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) != len(t):
+        raise TrajectoryError(f"expected (N,) timestamps and (N, 4, 4) poses, got {t.shape} and {T.shape}")
+    if not (np.isfinite(t).all() and np.isfinite(T).all()):
+        raise TrajectoryError("trajectory has NaN or infinite values")
+    if np.any(np.diff(t) <= 0):
+        raise TrajectoryError("trajectory timestamps are not strictly increasing")
+    R = T[:, :3, :3]
+    if len(T) and np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max() > _ROT_TOL:
+        raise TrajectoryError("trajectory poses have rotation blocks that are not orthonormal")
+    return Trajectory(t.copy(), T.copy(), format)
+
+
+# ----------------------------------------------------------------------------------------------- association
+
+
+@dataclass
+class Association:
+    """Matched rows of two trajectories: ``est_idx[k]`` of the estimate pairs with ``gt_idx[k]`` of the GT.
+
+    ``by`` is ``"time"`` or ``"index"`` (frame indices, when either side has no timestamps).
+    """
+
+    est_idx: np.ndarray
+    gt_idx: np.ndarray
+    by: str
+
+    def __len__(self) -> int:
+        return len(self.est_idx)
+
+
+def _nearest(short: np.ndarray, long: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each stamp of ``short`` the nearest of sorted ``long`` within max_diff (evo's matching_time_indices)."""
+    j = np.searchsorted(long, short, side="right")
+    j = np.minimum(j, len(long) - 1)
+    diff_ub = long[j] - short
+    diff_lb = np.where(j > 0, short - long[np.maximum(j - 1, 0)], np.inf)
+    take_ub = (diff_ub <= max_diff) & (diff_ub < diff_lb)
+    take_lb = ~take_ub & (diff_lb <= max_diff) & (diff_lb <= diff_ub)
+    inside = (short >= long[0] - max_diff) & (short <= long[-1] + max_diff)
+    ok = (take_ub | take_lb) & inside
+    best = np.where(take_ub, j, j - 1)
+    i_short = np.nonzero(ok)[0]
+    i_long = best[ok]
+    # One-to-one: where several stamps chose the same partner keep the closest (first on ties).
+    if len(i_long) and np.any(np.diff(i_long) == 0):
+        d = np.abs(long[i_long] - short[i_short])
+        order = np.lexsort((i_short, d, i_long))
+        _, first = np.unique(i_long[order], return_index=True)
+        keep = np.sort(order[first])
+        i_short, i_long = i_short[keep], i_long[keep]
+    return i_short, i_long
+
+
+def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.01, offset: float = 0.0) -> Association:
+    """Pair the poses of an estimate with those of the ground truth.
+
+    By time when both carry timestamps: for each stamp of the shorter trajectory the nearest stamp of the
+    longer within ``max_diff`` seconds, after adding ``offset`` to the estimate's stamps (evo's
+    ``associate_trajectories`` with ``--t_max_diff``/``--t_offset``, made one-to-one by keeping the closest
+    where two stamps pick the same partner). By frame index when either has none (KITTI, TartanAir).
+
+    Raises:
+        TrajectoryError: when nothing matches; the message gives both time ranges and what to try.
+    """
+    if not est.timed or not gt.timed:
+        fe = est.frames if est.frames is not None else np.arange(len(est))
+        fg = gt.frames if gt.frames is not None else np.arange(len(gt))
+        _, ie, ig = np.intersect1d(fe, fg, assume_unique=True, return_indices=True)
+        if len(ie) == 0:
+            raise TrajectoryError(
+                f"no frame indices in common: estimate has frames {fe[0]}..{fe[-1]}, "
+                f"ground truth {fg[0]}..{fg[-1]}"
+            )
+        return Association(ie, ig, "index")
+    te = est.timestamps + offset
+    tg = gt.timestamps
+    if len(te) <= len(tg):
+        ie, ig = _nearest(te, tg, max_diff)
+    else:
+        ig, ie = _nearest(tg, te, max_diff)
+    if len(ie) == 0:
+        shift = f" (after --offset {offset:g})" if offset else ""
+        raise TrajectoryError(
+            f"no matching timestamps within --max-diff {max_diff:g} s: estimate spans "
+            f"{te[0]:.6f}..{te[-1]:.6f}{shift}, ground truth {tg[0]:.6f}..{tg[-1]:.6f}; "
+            f"if the clocks differ pass --offset (about {tg[0] - est.timestamps[0]:.6f} aligns the starts), "
+            f"if the rates differ raise --max-diff"
+        )
+    return Association(ie, ig, "time")
