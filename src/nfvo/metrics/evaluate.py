@@ -1,0 +1,163 @@
+"""The whole evaluation of an estimated trajectory against ground truth, as one library call.
+
+``nfvo eval`` and ``nfvo track --gt`` both call :func:`evaluate`. It touches no files: it takes two
+:class:`~nfvo.io.trajectory.Trajectory` objects and returns an :class:`EvalResult`.
+
+Each figure is what evo reports with the equivalent flags (``-a`` se3, ``-as`` sim3, ``-s`` scale):
+
+- ATE: ``evo_ape <fmt> GT EST -r trans_part [-a|-as|-s] [--n_to_align N] [--align_origin]
+  --t_max_diff D --t_offset O``.
+- RPE: the same alignment applied first, then ``evo_rpe <fmt> GT EST -r trans_part|angle_deg
+  [-a|-as|-s] --delta d --delta_unit f|m [--all_pairs]`` (pairs chosen on the aligned estimate, evo's
+  default). Only the alignment's scale changes relative errors, so with ``sim3``/``scale`` RPE is that
+  of the scale-corrected estimate (what a monocular estimate needs), with ``none``/``se3`` the raw one.
+- KITTI: the devkit protocol (:mod:`nfvo.metrics.kitti`) after kitti-odom-eval's version of the same
+  alignment mode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nfvo.errors import TrajectoryError
+from nfvo.io.trajectory import Association, Trajectory, associate
+from nfvo.metrics.align import Alignment, align
+from nfvo.metrics.ate_rpe import RPE, Stats, ate_errors, rpe
+from nfvo.metrics.kitti import KittiResult, kitti_metric
+
+MIN_MATCHED = 3
+
+
+@dataclass
+class EvalOptions:
+    """Settings of :func:`evaluate` (defaults: Sim(3) on all poses, 1-frame RPE, as EVALUATION.md says)."""
+
+    align: str = "sim3"
+    align_first: int | None = None
+    align_origin: bool = False
+    delta: float = 1.0
+    delta_unit: str = "frames"
+    all_pairs: bool = False
+    kitti: bool = False
+    max_diff: float = 0.01
+    offset: float = 0.0
+
+
+@dataclass
+class EvalResult:
+    """Everything ``nfvo eval`` reports; errors in metres and degrees.
+
+    ``est_aligned`` and ``gt_matched`` are the matched poses (estimate after alignment), with the
+    estimate's timestamps; ``ate_errors`` (N,) the per-pose translation errors in metres.
+    """
+
+    options: EvalOptions
+    association: Association
+    alignment: Alignment
+    ate: Stats
+    ate_errors: np.ndarray
+    rpe: RPE
+    kitti: KittiResult | None
+    est_aligned: Trajectory
+    gt_matched: Trajectory
+    est_poses_total: int
+    gt_poses_total: int
+
+    @property
+    def matched(self) -> int:
+        return len(self.association)
+
+    def to_dict(self) -> dict:
+        """The ``--json`` object: matched, align, ate, rpe_trans, rpe_rot, kitti (and a few extras)."""
+        o = self.options
+        return {
+            "matched": self.matched,
+            "associated_by": self.association.by,
+            "est_poses": self.est_poses_total,
+            "gt_poses": self.gt_poses_total,
+            "align": {
+                "mode": self.alignment.mode,
+                "scale": self.alignment.scale,
+                "n_aligned": self.alignment.n_aligned,
+                "origin": self.alignment.origin,
+                "sim3": self.alignment.matrix.tolist(),
+            },
+            "ate": self.ate.as_dict(),
+            "rpe": {
+                "delta": o.delta,
+                "delta_unit": o.delta_unit,
+                "all_pairs": o.all_pairs,
+                "pairs": len(self.rpe.pairs),
+            },
+            "rpe_trans": self.rpe.trans.as_dict(),
+            "rpe_rot": self.rpe.rot.as_dict(),
+            "kitti": None
+            if self.kitti is None
+            else {
+                "t_rel": self.kitti.t_rel,
+                "r_rel": self.kitti.r_rel,
+                "segments": self.kitti.n_segments,
+                "align": self.kitti.align,
+                "scale": self.kitti.scale,
+                "per_length": {
+                    str(k): {"t_rel": v[0], "r_rel": v[1]} for k, v in self.kitti.per_length.items()
+                },
+            },
+            "gt_length_m": self.gt_matched.length_m,
+        }
+
+
+def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None) -> EvalResult:
+    """Associate, align and score an estimate against ground truth.
+
+    Args:
+        est: estimated trajectory, camera-to-world poses in metres (any scale when aligning with sim3).
+        gt: ground-truth trajectory, camera-to-world poses in metres.
+        options: :class:`EvalOptions`.
+    Returns:
+        :class:`EvalResult`.
+    Raises:
+        TrajectoryError: no common timestamps/frames, fewer than 3 matches, degenerate alignment, a delta
+            selecting no pair, or ``kitti`` on a path shorter than 100 m.
+
+    Examples:
+        >>> from nfvo.io.trajectory import from_poses
+        >>> T = np.tile(np.eye(4), (5, 1, 1)); T[:, 0, 3] = np.arange(5.0); T[:, 1, 3] = np.arange(5.0) ** 2
+        >>> E = T.copy(); E[:, :3, 3] *= 0.5   # half scale: Sim(3) alignment recovers it exactly
+        >>> r = evaluate(from_poses(np.arange(5.0), E), from_poses(np.arange(5.0), T))
+        >>> r.matched, round(r.alignment.scale, 9), round(r.ate.rmse, 9)
+        (5, 2.0, 0.0)
+    """
+    o = options or EvalOptions()
+    a = associate(est, gt, max_diff=o.max_diff, offset=o.offset)
+    if len(a) < MIN_MATCHED:
+        raise TrajectoryError(
+            f"only {len(a)} matched pose(s) (need {MIN_MATCHED}); check --max-diff/--offset and that both "
+            f"files cover the same run"
+        )
+    P, Q = est.poses[a.est_idx], gt.poses[a.gt_idx]
+    alignment = align(P, Q, o.align, n=o.align_first, origin=o.align_origin)
+    P_aligned = alignment.apply(P)
+    errors = ate_errors(P_aligned, Q)
+    rel = rpe(P_aligned, Q, o.delta, o.delta_unit, o.all_pairs)
+    kitti = None
+    if o.kitti:
+        frames = None
+        if a.by == "index":
+            frames = a.gt_idx if gt.frames is None else gt.frames[a.gt_idx]
+        kitti = kitti_metric(P, Q, frames=frames, align=o.align)
+    return EvalResult(
+        options=o,
+        association=a,
+        alignment=alignment,
+        ate=Stats.of(errors),
+        ate_errors=errors,
+        rpe=rel,
+        kitti=kitti,
+        est_aligned=Trajectory(est.timestamps[a.est_idx], P_aligned, est.format, est.path),
+        gt_matched=gt.subset(a.gt_idx),
+        est_poses_total=len(est),
+        gt_poses_total=len(gt),
+    )
