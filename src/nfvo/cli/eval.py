@@ -1,0 +1,170 @@
+"""``nfvo eval EST GT``: ATE, RPE and the KITTI metric of an estimated trajectory, equal to evo's figures."""
+
+from __future__ import annotations
+
+import click
+
+from nfvo.cli._common import console, print_json, warn
+
+_FORMATS = ("tum", "kitti", "tartanair", "euroc")
+
+_HELP = """Score the estimated trajectory EST against the ground truth GT.
+
+\b
+Formats (detected from name and content; --format/--gt-format override): tum (t tx ty tz qx qy qz qw),
+kitti (12 numbers, 3x4 camera-to-world; optional times file, else associated by frame index),
+tartanair (pose_left.txt, NED, converted to camera axes), euroc (ground-truth csv).
+
+\b
+Figures and the evo flags they equal (fmt = tum|kitti|euroc):
+  ATE        evo_ape fmt GT EST -r trans_part  [-a | -as | -s] [--n_to_align N] [--align_origin]
+             --t_max_diff D --t_offset O        (--align se3 | sim3 | scale; none: no flag)
+  RPE        evo_rpe fmt GT EST -r trans_part | angle_deg  with the SAME alignment flags,
+             --delta d --delta_unit f|m [--all_pairs]   (pairs chosen on the aligned estimate)
+  --kitti    the KITTI devkit (segments 100..800 m, a start every 10 frames, all segments pooled),
+             t_rel in %, r_rel in deg/100 m, after kitti-odom-eval's variant of --align
+             (both relative to the first pose; scale: s = sum(p.q)/sum(p.p)).
+
+The default alignment is sim3 (monocular scale is free); pass --align none for evo's default.
+Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or usage.
+"""
+
+
+@click.command("eval", help=_HELP)
+@click.argument("est", metavar="EST")
+@click.argument("gt", metavar="GT")
+@click.option("--format", "est_format", type=click.Choice(_FORMATS), help="Format of EST (default: detect).")
+@click.option("--gt-format", type=click.Choice(_FORMATS), help="Format of GT (default: detect).")
+@click.option("--est-times", type=click.Path(), help="KITTI times file of EST (one timestamp per line, s).")
+@click.option("--gt-times", type=click.Path(), help="KITTI times file of GT.")
+@click.option(
+    "--fps", type=float, default=10.0, show_default=True, help="Frame rate of files without timestamps."
+)
+@click.option("--max-diff", type=float, default=0.01, show_default=True, help="Association window (s).")
+@click.option("--offset", type=float, default=0.0, show_default=True, help="Added to EST's timestamps (s).")
+@click.option(
+    "--align",
+    type=click.Choice(["none", "se3", "sim3", "scale"]),
+    default="sim3",
+    show_default=True,
+    help="Umeyama alignment of EST onto GT before ATE and RPE.",
+)
+@click.option("--align-first", type=int, metavar="N", help="Fit the alignment on the first N matched poses.")
+@click.option(
+    "--align-origin", is_flag=True, help="Move EST's first pose onto GT's (with --align none|scale)."
+)
+@click.option("--delta", type=float, default=1.0, show_default=True, help="RPE pair distance.")
+@click.option("--delta-unit", type=click.Choice(["frames", "meters"]), default="frames", show_default=True)
+@click.option("--all-pairs", is_flag=True, help="RPE over all pairs at distance delta, not consecutive ones.")
+@click.option(
+    "--kitti", "kitti", is_flag=True, help="Also the KITTI odometry metric (t_rel %, r_rel deg/100 m)."
+)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+@click.option("--max-ate", type=float, metavar="M", help="Exit 1 if ATE RMSE (m) exceeds M.")
+@click.option(
+    "--max-rpe-trans", type=float, metavar="M", help="Exit 1 if RPE translation RMSE (m) exceeds M."
+)
+@click.option(
+    "--max-rpe-rot", type=float, metavar="DEG", help="Exit 1 if RPE rotation RMSE (deg) exceeds DEG."
+)
+@click.option(
+    "--max-t-rel", type=float, metavar="PCT", help="Exit 1 if KITTI t_rel (%) exceeds PCT (implies --kitti)."
+)
+@click.option(
+    "--plot", type=click.Path(dir_okay=False), help="Write a picture: top view and ATE over time (PNG)."
+)
+@click.option("--save-aligned", type=click.Path(dir_okay=False), help="Write the aligned, matched EST (TUM).")
+@click.pass_context
+def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
+    from nfvo.io.trajectory import read_trajectory, write_trajectory
+    from nfvo.metrics.evaluate import EvalOptions, evaluate
+
+    kitti = o["kitti"] or o["max_t_rel"] is not None
+    est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
+    gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
+    options = EvalOptions(
+        align=o["align"],
+        align_first=o["align_first"],
+        align_origin=o["align_origin"],
+        delta=o["delta"],
+        delta_unit=o["delta_unit"],
+        all_pairs=o["all_pairs"],
+        kitti=kitti,
+        max_diff=o["max_diff"],
+        offset=o["offset"],
+    )
+    result = evaluate(est_traj, gt_traj, options)
+    if result.association.by == "index" and (est_traj.timed or gt_traj.timed):
+        warn(
+            "one trajectory has no timestamps: associated by frame index (pass --est-times/--gt-times to use time)"
+        )
+
+    if o["save_aligned"]:
+        write_trajectory(o["save_aligned"], result.est_aligned, "tum")
+    if o["plot"]:
+        from nfvo.io.files import atomic_path
+        from nfvo.metrics.plots import plot_eval
+
+        with atomic_path(o["plot"]) as tmp:
+            plot_eval(result, tmp, title=f"{est}  vs  {gt}")
+
+    if o["as_json"]:
+        print_json(result.to_dict())
+    else:
+        _print_table(result, est, gt)
+
+    failures = _gate_failures(result, o)
+    if failures:
+        click.echo(f"nfvo: gate failed: {'; '.join(failures)}", err=True)
+        ctx.exit(1)
+
+
+def _gate_failures(result, o) -> list[str]:
+    checks = [
+        ("ATE RMSE", result.ate.rmse, o["max_ate"], "m"),
+        ("RPE translation RMSE", result.rpe.trans.rmse, o["max_rpe_trans"], "m"),
+        ("RPE rotation RMSE", result.rpe.rot.rmse, o["max_rpe_rot"], "deg"),
+        ("KITTI t_rel", result.kitti.t_rel if result.kitti else None, o["max_t_rel"], "%"),
+    ]
+    return [
+        f"{name} {value:.6g} {unit} > {limit:g} {unit}"
+        for name, value, limit, unit in checks
+        if limit is not None and value > limit
+    ]
+
+
+def _print_table(result, est: str, gt: str) -> None:
+    from rich.table import Table
+
+    a = result.alignment
+    o = result.options
+    unit = "frame" if o.delta_unit == "frames" else "m"
+    delta = f"{o.delta:g} {unit}{'s' if o.delta != 1 else ''}" + (", all pairs" if o.all_pairs else "")
+    title = (
+        f"{est} vs {gt}: {result.matched} matched of {result.est_poses_total} / {result.gt_poses_total} "
+        f"(by {result.association.by}); align {a.mode}"
+        + (f" on first {a.n_aligned}" if o.align_first else "")
+        + (" + origin" if a.origin else "")
+        + (f", scale {a.scale:.6g}" if a.mode in ("sim3", "scale") else "")
+    )
+    table = Table(title=title, title_justify="left")
+    table.add_column("metric")
+    for col in ("rmse", "mean", "median", "std", "min", "max"):
+        table.add_column(col, justify="right")
+    title += f"; RPE Δ {delta}"
+    table.title = title
+    rows = [("ATE (m)", result.ate), ("RPE trans (m)", result.rpe.trans), ("RPE rot (deg)", result.rpe.rot)]
+    for name, s in rows:
+        d = s.as_dict()
+        table.add_row(name, *(f"{d[k]:.6f}" for k in ("rmse", "mean", "median", "std", "min", "max")))
+    console().print(table)
+    if result.kitti is not None:
+        k = result.kitti
+        per = "  ".join(f"{L} m: {t:.2f}%" for L, (t, _) in k.per_length.items())
+        console().print(
+            f"KITTI ({k.n_segments} segments, align {k.align}): t_rel {k.t_rel:.4f} %   r_rel {k.r_rel:.4f} deg/100 m"
+        )
+        console().print(f"  t_rel by length: {per}", style="dim")
+
+
+COMMANDS = [eval_cmd]

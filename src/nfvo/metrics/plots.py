@@ -1,0 +1,71 @@
+"""The evaluation picture: top view of ground truth and aligned estimate, and the error over time.
+
+matplotlib is imported here, lazily, with the non-interactive Agg backend (works without a display).
+:func:`plot_eval` renders into a path the caller gives (the CLI passes a temporary path from
+``nfvo.io.files.atomic_path`` and renames it on success); nothing else here touches the file system.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def _plane(points: np.ndarray) -> tuple[int, int]:
+    """The two axes of largest spread (the top view whatever the world's up axis: z for TUM, -y for KITTI)."""
+    spread = points.max(axis=0) - points.min(axis=0)
+    a, b = sorted(np.argsort(spread)[1:])
+    return int(a), int(b)
+
+
+def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None:
+    """Render an :class:`~nfvo.metrics.evaluate.EvalResult` as a PNG (or any format matplotlib knows).
+
+    Args:
+        result: the evaluation (matched ground truth, aligned estimate, per-pose ATE in metres).
+        path: where matplotlib writes the figure; its suffix picks the format.
+        title: optional figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    gt = result.gt_matched.positions
+    est = result.est_aligned.positions
+    err = result.ate_errors
+    t = result.gt_matched.timestamps - result.gt_matched.timestamps[0]
+    a, b = _plane(gt)
+    names = "xyz"
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
+    ax0.plot(gt[:, a], gt[:, b], color="0.3", lw=1.5, ls="--", label="ground truth")
+    sc = ax0.scatter(est[:, a], est[:, b], c=err, s=4, cmap="viridis", label="estimate (aligned)", zorder=3)
+    ax0.plot(gt[0, a], gt[0, b], "o", color="tab:green", ms=7, label="start")
+    ax0.set_aspect("equal", adjustable="datalim")
+    ax0.set_xlabel(f"{names[a]} (m)")
+    ax0.set_ylabel(f"{names[b]} (m)")
+    ax0.set_title(f"top view, {result.alignment.mode} alignment (scale {result.alignment.scale:.4g})")
+    ax0.legend(loc="best", fontsize=8)
+    fig.colorbar(sc, ax=ax0, label="ATE (m)", shrink=0.85)
+
+    ax1.plot(t, err, color="tab:blue", lw=1, label="ATE per pose")
+    ax1.axhline(result.ate.rmse, color="tab:red", lw=1, ls="--", label=f"RMSE {result.ate.rmse:.4g} m")
+    ax1.axhline(
+        result.ate.median, color="tab:orange", lw=1, ls=":", label=f"median {result.ate.median:.4g} m"
+    )
+    ax1.set_xlabel(
+        "time since first matched pose (s)"
+        if result.association.by == "time"
+        else "time (s, from frame index)"
+    )
+    ax1.set_ylabel("translation error (m)")
+    ax1.set_title(f"ATE over time ({result.matched} matched poses)")
+    ax1.grid(alpha=0.3)
+    ax1.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(os.fspath(path), dpi=110)
+    plt.close(fig)
