@@ -130,6 +130,13 @@ def test_tartanair_p000_ground_truth_agrees_with_images(resize):
 # ----------------------------------------------------------------------------------------------- EuRoC
 
 
+# cam0 of EuRoC V1_01 (sensor.yaml), written out here as the independent reference
+T_BS = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+                 [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+                 [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+                 [0.0, 0.0, 0.0, 1.0]])
+
+
 def test_euroc_micro_real_and_T_BS():
     root = shared_path("euroc", "micro")
     seq = open_sequence(root)
@@ -138,10 +145,6 @@ def test_euroc_micro_real_and_T_BS():
     np.testing.assert_allclose(seq.timestamps, rows * 1e-9, rtol=0, atol=1e-6)
     assert seq.fps == pytest.approx(20.0, rel=1e-4)
     assert (seq.camera.fx, seq.camera.fy, seq.camera.cx, seq.camera.cy) == (458.654, 457.296, 367.215, 248.375)
-    T_BS = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-                     [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-                     [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
-                     [0.0, 0.0, 0.0, 1.0]])
     gt = np.loadtxt(root / "mav0" / "state_groundtruth_estimate0" / "data.csv", delimiter=",")
     frames = list(seq)
     assert [f.index for f in frames] == list(range(30)) and seq.gt_frames == 30
@@ -153,6 +156,22 @@ def test_euroc_micro_real_and_T_BS():
         assert f.gray.shape == (480, 752) and f.color is None
     # the camera is T_BS away from the body: about 6.8 cm
     assert np.linalg.norm(frames[0].gt_pose[:3, 3] - gt[1, 1:4]) == pytest.approx(0.0683, abs=2e-3)
+
+
+def test_euroc_gt_override_is_body_poses_moved_by_T_BS():
+    """--gt with the original EuRoC ground truth as TUM (body poses): nearest row within 20 ms, then T_BS."""
+    root = shared_path("euroc", "micro")
+    tum = root / "mav0" / "state_groundtruth_estimate0" / "groundtruth_euroc_original_tum.txt"
+    seq = open_sequence(root, gt=tum)
+    ref = np.loadtxt(tum)
+    assert seq.gt_frames == 30 and seq.gt_path == str(tum)
+    for k in (0, 29):
+        j = np.argmin(np.abs(ref[:, 0] - seq.timestamps[k]))
+        R = Rotation.from_quat(ref[j, 4:8]).as_matrix()
+        np.testing.assert_allclose(seq.ground_truth.positions[k], ref[j, 1:4] + R @ T_BS[:3, 3], atol=1e-6)
+    # the OpenVINS re-estimate (the layout's own csv) and the original agree on the camera to a few cm
+    openvins = open_sequence(root).ground_truth
+    assert np.abs(seq.ground_truth.positions - openvins.positions).max() < 0.05
 
 
 def test_euroc_undistortion_straightens_lines(tmp_path):

@@ -497,7 +497,7 @@ class Sequence:
 
     # decoding ------------------------------------------------------------------------------------
 
-    def _decode(self, i: int):
+    def _decode(self, i: int, depth: bool = True):
         """Frame i of the selection, or a _Bad. Runs in worker threads (OpenCV releases the GIL)."""
         import cv2
 
@@ -505,9 +505,9 @@ class Sequence:
         img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
         if img is None or img.size == 0:
             return _Bad(i, path, "cannot decode image")
-        return self._finish(i, path, img)
+        return self._finish(i, path, img, depth)
 
-    def _finish(self, i: int, path: str, img: np.ndarray):
+    def _finish(self, i: int, path: str, img: np.ndarray, depth: bool = True):
         import cv2
 
         from nfvo.geometry.warp import to_gray255
@@ -528,7 +528,7 @@ class Sequence:
             shrink = size[0] < self.source_size[0]
             img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         color = img if img.ndim == 3 and img.dtype == np.uint8 else None
-        depth = self._read_depth(i) if self._depths is not None else None
+        depth = self._read_depth(i) if depth and self._depths is not None else None
         gt = None
         if self._gt_poses is not None and np.isfinite(self._gt_poses[i, 0, 0]):
             gt = self._gt_poses[i].copy()
@@ -558,7 +558,7 @@ class Sequence:
             depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
         return depth
 
-    def _video_frames(self) -> Iterator:
+    def _video_frames(self, depth: bool) -> Iterator:
         import cv2
 
         cap = cv2.VideoCapture(str(self.path))
@@ -575,7 +575,7 @@ class Sequence:
                 if not ok:
                     self._note(f"{self.path}: video ended after {pos - 1} frames, before frame {src_index}")
                     return
-                yield self._finish(i, self._images[i], img)
+                yield self._finish(i, self._images[i], img, depth)
         finally:
             cap.release()
 
@@ -588,27 +588,29 @@ class Sequence:
         self._note(f"skipped {item.path}: {item.reason} (frame {item.index}, t={self.timestamps[item.index]:.6f})")
         return None
 
-    def frames(self, workers: int = 2, prefetch: int = 8) -> Iterator[Frame]:
+    def frames(self, workers: int = 2, prefetch: int = 8, depth: bool = True) -> Iterator[Frame]:
         """Decoded frames in order, ``workers`` threads decoding up to ``prefetch`` frames ahead.
+
+        ``depth=False`` skips reading depth maps (``Frame.depth`` is then None) when only images are needed.
 
         Raises SequenceError at an unreadable or wrongly sized frame unless ``skip_bad`` was set, in which case
         the frame is skipped with a warning (the following frames keep their own index and timestamp).
         """
         if self.layout == "video":
-            for item in self._video_frames():
+            for item in self._video_frames(depth):
                 frame = self._checked(item)
                 if frame is not None:
                     yield frame
             return
         if workers <= 1:
             for i in range(len(self)):
-                frame = self._checked(self._decode(i))
+                frame = self._checked(self._decode(i, depth))
                 if frame is not None:
                     yield frame
             return
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nfvo-decode")
         try:
-            pending = [pool.submit(self._decode, i) for i in range(min(prefetch, len(self)))]
+            pending = [pool.submit(self._decode, i, depth) for i in range(min(prefetch, len(self)))]
             next_i = len(pending)
             head = 0
             while head < len(pending):
@@ -616,7 +618,7 @@ class Sequence:
                 pending[head] = None
                 head += 1
                 if next_i < len(self):
-                    pending.append(pool.submit(self._decode, next_i))
+                    pending.append(pool.submit(self._decode, next_i, depth))
                     next_i += 1
                 frame = self._checked(item)
                 if frame is not None:
