@@ -1,0 +1,149 @@
+"""``nfvo eval`` end to end: JSON schema, gates and exit codes, bad input, plot and aligned output."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import shared_path
+from nfvo.cli import cli
+
+STATS = {"rmse", "mean", "median", "std", "min", "max"}
+
+
+def _run(*args):
+    return CliRunner().invoke(cli, ["eval", *map(str, args)])
+
+
+def _fr1():
+    return shared_path("trajectories", "freiburg1_xyz-rgbdslam.txt"), shared_path(
+        "trajectories", "freiburg1_xyz-groundtruth.txt"
+    )
+
+
+def test_json_schema_and_values():
+    est, gt = _fr1()
+    r = _run(est, gt, "--json", "--align", "se3")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["matched"] == 785 and d["align"]["mode"] == "se3" and d["align"]["scale"] == 1.0
+    for key in ("ate", "rpe_trans", "rpe_rot"):
+        assert set(d[key]) >= STATS and all(isinstance(v, float) for v in d[key].values())
+    assert d["kitti"] is None
+    # `evo_ape tum gt est -a` prints rmse 0.013470 (all figures are checked to 1e-6 in test_metrics)
+    assert d["ate"]["rmse"] == pytest.approx(0.013470, abs=5e-7)
+
+
+def test_kitti_json_and_table():
+    est = shared_path("trajectories", "kitti_odom", "example_1", "10.txt")
+    gt = shared_path("trajectories", "kitti_odom", "gt_poses", "10.txt")
+    d = json.loads(_run(est, gt, "--json", "--kitti", "--align", "none").output)
+    assert d["kitti"]["t_rel"] == pytest.approx(2.293174110927859, rel=1e-9)
+    assert d["kitti"]["r_rel"] == pytest.approx(0.3693346740063347, rel=1e-9)
+    r = _run(est, gt, "--kitti")
+    assert r.exit_code == 0 and "t_rel" in r.output and "ATE (m)" in r.output
+
+
+def test_gates_exit_codes():
+    est, gt = _fr1()
+    ok = _run(est, gt, "--max-ate", "1", "--max-rpe-trans", "1", "--max-rpe-rot", "10")
+    assert ok.exit_code == 0
+    bad = _run(est, gt, "--max-ate", "0.001", "--json")
+    assert bad.exit_code == 1
+    assert "gate failed: ATE RMSE" in bad.stderr and "> 0.001 m" in bad.stderr
+    assert json.loads(bad.stdout)["ate"]["rmse"] > 0.001
+    k = _run(
+        shared_path("trajectories", "KITTI_00_ORB.txt"),
+        shared_path("trajectories", "KITTI_00_gt.txt"),
+        "--max-t-rel",
+        "0.1",
+    )
+    assert k.exit_code == 1 and "KITTI t_rel" in k.stderr
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def _tum(n, dt=0.1, t0=0.0, static=False):
+    rows = []
+    for i in range(n):
+        x = 0.0 if static else float(i)
+        y = 0.0 if static else float(i * i) / 10
+        rows.append(f"{t0 + i * dt:.6f} {x} {y} 0 0 0 0 1")
+    return "\n".join(rows) + "\n"
+
+
+@pytest.mark.parametrize(
+    "est_text, gt_text, extra, match",
+    [
+        (None, _tum(10), (), "no such file"),
+        ("", _tum(10), (), "empty"),
+        ("0 1 2 3 0 0 0 1\n0.1 a 2 3 0 0 0 1\n", _tum(10), (), "not a number"),
+        ("0 1 2 3 0 0 0\n", _tum(10), ("--format", "tum"), "7 columns"),
+        ("0 1 2 nan 0 0 0 1\n", _tum(10), (), "NaN"),
+        ("0 1 2 3 0 0 0 0\n", _tum(10), (), "zero quaternion"),
+        (_tum(10) + "0.05 1 1 1 0 0 0 1\n", _tum(10), (), ":11: timestamp 0.050000 is before the previous"),
+        (_tum(10, t0=50.0), _tum(10), (), r"no matching timestamps.*--offset"),
+        (_tum(2), _tum(10), (), "only 2 matched"),
+        (_tum(10, static=True), _tum(10), ("--align", "sim3"), "does not move"),
+        (_tum(10), _tum(10), ("--align", "se3", "--align-origin"), "cannot be combined"),
+        (_tum(10), _tum(10), ("--kitti",), "shorter than the shortest KITTI segment"),
+    ],
+)
+def test_bad_input_exit_2_one_line_nothing_written(tmp_path, est_text, gt_text, extra, match):
+    est = tmp_path / "est.txt"
+    if est_text is not None:
+        _write(est, est_text)
+    gt = _write(tmp_path / "gt.txt", gt_text)
+    out_png, out_txt = tmp_path / "out" / "p.png", tmp_path / "out" / "a.txt"
+    r = _run(est, gt, *extra, "--plot", out_png, "--save-aligned", out_txt)
+    assert r.exit_code == 2, r.output
+    err = r.stderr.strip()
+    assert err.startswith("nfvo: error:") and "\n" not in err and "Traceback" not in r.output
+
+    assert re.search(match, err), err
+    assert not out_png.exists() and not out_txt.exists()
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_usage_error_is_exit_2():
+    est, gt = _fr1()
+    assert _run(est, gt, "--align", "bogus").exit_code == 2
+
+
+def test_plot_and_save_aligned(tmp_path):
+    pytest.importorskip("matplotlib")
+    est, gt = _fr1()
+    png, aligned = tmp_path / "eval.png", tmp_path / "aligned.txt"
+    r = _run(est, gt, "--plot", png, "--save-aligned", aligned, "--json")
+    assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
+    # the saved estimate is already aligned: scoring it with no alignment gives the same ATE
+    d = json.loads(r.stdout)
+    d2 = json.loads(_run(aligned, gt, "--align", "none", "--json").stdout)
+    assert d2["matched"] == d["matched"]
+    assert d2["ate"]["rmse"] == pytest.approx(d["ate"]["rmse"], rel=1e-7)
+    assert not list(tmp_path.glob(".*"))  # no temporary files left behind
+
+
+def test_eval_does_not_import_heavy_modules():
+    est, gt = shared_path("trajectories", "KITTI_00_ORB.txt"), shared_path("trajectories", "KITTI_00_gt.txt")
+    code = (
+        "import sys\nfrom nfvo.cli import cli\n"
+        f"try:\n    cli(['eval', {str(est)!r}, {str(gt)!r}, '--kitti', '--json'], prog_name='nfvo')\n"
+        "except SystemExit:\n    pass\n"
+        "heavy = [m for m in ('torch', 'cv2', 'matplotlib', 'scipy') if m in sys.modules]\n"
+        "print('HEAVY', heavy, file=sys.stderr)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "HEAVY []" in p.stderr, p.stderr
+    assert json.loads(p.stdout)["matched"] == 4541
+    assert np.isfinite(json.loads(p.stdout)["kitti"]["t_rel"])
