@@ -729,7 +729,12 @@ def _associate_gt(src: _Source, traj, selection: np.ndarray, by_index: bool, nam
         poses[match >= 0] = traj.poses[match[match >= 0]]
     covered = int(np.isfinite(poses[:, 0, 0]).sum())
     if covered < len(selection):
-        how = "by row" if by_index else f"within {GT_MAX_DIFF * 1000:g} ms"
+        if by_index:
+            how = "by row"
+        else:
+            t, tg = src.timestamps[selection], np.asarray(traj.timestamps)
+            how = (f"within {GT_MAX_DIFF * 1000:g} ms; frames span {t[0]:.3f}..{t[-1]:.3f} s, "
+                   f"ground truth {tg[0]:.3f}..{tg[-1]:.3f} s")
         note(f"ground truth {name} covers {covered} of {len(selection)} frames ({how}); the others have none")
     return poses
 
