@@ -90,6 +90,7 @@ class _Source:
     gt: object | None = None  # Trajectory, camera-to-world
     gt_by_index: bool = False
     calib_from: str = ""
+    calib_missing: str = ""  # why K is None, for the error message
     T_BS: np.ndarray | None = None  # EuRoC: camera-to-body; ground truth (body poses) is moved by it
     notes: list[str] = field(default_factory=list)
 
@@ -160,8 +161,9 @@ def _kitti(root: Path, camera: int | None, fps: float | None, warn) -> _Source:
                 cand, "kitti", fps=fps or DEFAULT_FPS, warn=warn, times_path=times if times.is_file() else None
             )
             break
+    missing = f"{calib} has no P{camera}: row" if calib.is_file() else "no calib.txt"
     return _Source("kitti", root, [str(p) for p in images], timestamps, from_, K=K, gt=gt, gt_by_index=True,
-                   calib_from=f"{calib.name} P{camera}" if K else "", notes=notes)
+                   calib_from=f"{calib.name} P{camera}" if K else "", calib_missing=missing, notes=notes)
 
 
 def _read_assoc_list(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -209,7 +211,8 @@ def _tum(root: Path, fps: float | None, warn) -> _Source:
     if (root / "groundtruth.txt").is_file():
         gt = _read_trajectory(root / "groundtruth.txt", "tum", fps=fps or DEFAULT_FPS, warn=warn)
     return _Source("tum", root, [str(root / n) for n in names], stamps, "rgb.txt", K=K, distortion=distortion,
-                   depths=depths, gt=gt, calib_from=calib_from)
+                   depths=depths, gt=gt, calib_from=calib_from,
+                   calib_missing=f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r}")
 
 
 def _tartanair(root: Path, fps: float | None, warn) -> _Source:
@@ -302,7 +305,8 @@ def _euroc(root: Path, camera: int | None, fps: float | None, gt_override: bool,
     if not gt_override and gt_csv.is_file():
         gt = _read_trajectory(gt_csv, "euroc", fps=fps or DEFAULT_FPS, warn=warn)
     return _Source("euroc", root, images, timestamps, "data.csv", K=K, distortion=distortion, gt=gt,
-                   calib_from=f"{cam_dir.name}/sensor.yaml" if K else "", T_BS=T_BS)
+                   calib_from=f"{cam_dir.name}/sensor.yaml" if K else "", T_BS=T_BS,
+                   calib_missing=f"no {cam_dir / 'sensor.yaml'}")
 
 
 def _folder(root: Path, fps: float | None) -> _Source:
@@ -504,7 +508,7 @@ class Sequence:
         path = self._images[i]
         img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
         if img is None or img.size == 0:
-            return _Bad(i, path, "cannot decode image")
+            return _Bad(i, path, "cannot decode image" if os.path.exists(path) else "file is missing")
         return self._finish(i, path, img, depth)
 
     def _finish(self, i: int, path: str, img: np.ndarray, depth: bool = True):
@@ -861,11 +865,8 @@ def open_sequence(
         )
         calib_from = "command line" + (f" over {calib_from}" if calib_from else "")
     if cam is None:
-        what = {"kitti": f"{root / 'calib.txt'} has no P{camera or 0}: row",
-                "tum": f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r}",
-                "euroc": "no sensor.yaml with pinhole intrinsics"}.get(layout, "no calibration for a plain "
-                                                                        f"{layout}")
-        raise CalibrationError(f"{root}: {what}; pass {_CALIB_FLAGS}")
+        raise CalibrationError(f"{root}: {src.calib_missing or 'no calibration for a plain ' + layout}; "
+                               f"pass {_CALIB_FLAGS}")
     new_width = resize if resize is not None else (max_width if max_width is not None and width > max_width
                                                    else None)
     if new_width is not None and new_width != width:
