@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from nfvo.cli._common import console, print_json, warn
@@ -106,7 +108,7 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         from nfvo.metrics.plots import plot_eval
 
         with atomic_path(o["plot"]) as tmp:
-            plot_eval(result, tmp, title=f"{est}  vs  {gt}")
+            plot_eval(result, tmp, title=f"{Path(est).name}  vs  {Path(gt).name}")
 
     if o["as_json"]:
         print_json(result.to_dict())

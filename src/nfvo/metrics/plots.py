@@ -40,8 +40,8 @@ def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None
     names = "xyz"
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
-    ax0.plot(gt[:, a], gt[:, b], color="0.3", lw=1.5, ls="--", label="ground truth")
-    sc = ax0.scatter(est[:, a], est[:, b], c=err, s=4, cmap="viridis", label="estimate (aligned)", zorder=3)
+    sc = ax0.scatter(est[:, a], est[:, b], c=err, s=5, cmap="viridis", label="estimate (aligned, ATE colour)")
+    ax0.plot(gt[:, a], gt[:, b], color="black", lw=0.8, ls="--", label="ground truth", zorder=3)
     ax0.plot(gt[0, a], gt[0, b], "o", color="tab:green", ms=7, label="start")
     ax0.set_aspect("equal", adjustable="datalim")
     ax0.set_xlabel(f"{names[a]} (m)")
