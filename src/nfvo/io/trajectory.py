@@ -158,7 +158,7 @@ def _check_increasing(path: Path, t: np.ndarray, lines, what: str = "timestamp",
 def _drop_repeats(path: Path, t: np.ndarray, lines, warn) -> np.ndarray:
     """Rows to keep: of poses sharing a timestamp only the last (evo's matching also picks the last);
     a decreasing timestamp is an error."""
-    _check_increasing(path, t, lines, strict=True)
+    _check_increasing(path, t, lines, strict=False)
     d = np.diff(t)
     keep = np.ones(len(t), dtype=bool)
     keep[:-1] = d != 0
