@@ -1,0 +1,115 @@
+"""``nfvo synth OUT``: render a synthetic sequence with exact depth and poses in a real dataset's layout."""
+
+from __future__ import annotations
+
+import re
+
+import click
+
+from nfvo.cli._common import console, err_console, print_json
+from nfvo.errors import InputError
+
+# Same as nfvo.synth.{layouts.LAYOUTS, camera_paths.PROFILES, scenes.SCENE_KINDS}: not imported, so --help
+# stays fast.
+_LAYOUTS = ("tartanair", "tum", "kitti")
+_PROFILES = ("driving", "handheld", "drone")
+_SCENES = ("room", "corridor", "canyon", "clutter", "desk")
+
+
+def _size(value: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", value)
+    if not m:
+        raise InputError(f"--size must look like 640x480, got {value!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+@click.command()
+@click.argument("out", type=click.Path())
+@click.option("--layout", type=click.Choice(_LAYOUTS), default="tartanair", show_default=True,
+              help="On-disk layout to write.")
+@click.option("--profile", type=click.Choice(_PROFILES), default="drone", show_default=True,
+              help="Camera motion: driving (KITTI-like), handheld (TUM-like), drone (TartanAir-like).")
+@click.option("--scene", type=click.Choice(_SCENES), default=None,
+              help="Scene kind [default: canyon for driving, desk for handheld, clutter for drone].")
+@click.option("--frames", type=click.IntRange(min=2), default=200, show_default=True)
+@click.option("--size", "size_text", default="640x480", show_default=True, help="WIDTHxHEIGHT in pixels.")
+@click.option("--seed", type=int, default=7, show_default=True, help="Same seed, same bytes.")
+@click.option("--speed", type=click.FloatRange(min=0), default=None,
+              help="Translation while moving, metres/frame [profile default].")
+@click.option("--rot-rate", type=click.FloatRange(min=0), default=None,
+              help="Rotation rate, degrees/frame [profile default].")
+@click.option("--noise", type=click.FloatRange(min=0), default=0.0, help="Gaussian image noise, grey levels.")
+@click.option("--blur", type=click.FloatRange(min=0), default=0.0, help="Extra Gaussian blur sigma, pixels.")
+@click.option("--exposure", type=click.FloatRange(min=1), default=1.0,
+              help="Per-frame exposure gain varies in [1/E, E].")
+@click.option("--vignette", type=click.FloatRange(0, 1), default=0.0, help="Darkening at the corners (0-1).")
+@click.option("--textures", default="auto", show_default=True,
+              help="'auto' (crops of ../shared/data images when present), 'procedural', or a data folder.")
+@click.option("--kitti-sequence", default="00", show_default=True, help="KITTI sequence number XX.")
+@click.option("--force", is_flag=True, help="Replace OUT if it exists and is not empty.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (the metadata) instead of a table.")
+def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, size_text: str, seed: int,
+          speed: float | None, rot_rate: float | None, noise: float, blur: float, exposure: float,
+          vignette: float, textures: str, kitti_sequence: str, force: bool, as_json: bool) -> None:
+    """Render a synthetic sequence into OUT with exact depth and camera poses.
+
+    OUT gets the real dataset's layout (TartanAir, TUM RGB-D or KITTI odometry) plus nfvo_synth.json
+    (seed, camera, whether real-image textures were used), so `nfvo info` and every reader can read it back.
+    The folder appears only when complete.
+    """
+    from pathlib import Path
+
+    from nfvo.synth.layouts import METADATA, synthesize
+    from nfvo.synth.render import Nuisance
+    from nfvo.synth.textures import default_data_dir
+
+    if not re.fullmatch(r"\d{2}", kitti_sequence):
+        raise InputError(f"--kitti-sequence must be two digits like 00, got {kitti_sequence!r}")
+    if textures == "auto":
+        data_dir = default_data_dir()
+    elif textures == "procedural":
+        data_dir = None
+    else:
+        data_dir = Path(textures)
+        if not data_dir.is_dir():
+            raise InputError(f"--textures {textures}: no such folder; pass auto, procedural or a data folder")
+    nuisance = None
+    if noise or blur or exposure != 1.0 or vignette:
+        nuisance = Nuisance(noise=noise, blur=blur, gain=exposure, bias=0.0, vignette=vignette)
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("rendering"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeRemainingColumn(), console=err_console(), transient=True) as bar:
+        task = bar.add_task("render", total=frames)
+        result = synthesize(out, layout, profile=profile, frames=frames, size=_size(size_text), seed=seed,
+                            scene=scene, speed=speed, rot_rate=rot_rate, nuisance=nuisance, data_dir=data_dir,
+                            force=force, kitti_sequence=kitti_sequence,
+                            progress=lambda done, total: bar.update(task, completed=done))
+    seq_path = result.path / "sequences" / kitti_sequence if layout == "kitti" else result.path
+    read_cmd = f"nfvo info {seq_path}"
+    if layout == "tum" and "freiburg3" not in result.path.name:  # the TUM reader knows cameras by folder name
+        c = result.camera
+        read_cmd += f" --fx {c.fx:.6g} --fy {c.fy:.6g} --cx {c.cx:.6g} --cy {c.cy:.6g}"
+    meta = dict(result.metadata, path=str(result.path), sequence_path=str(seq_path), read_with=read_cmd)
+    if as_json:
+        print_json(meta)
+        return
+    from rich.table import Table
+
+    cam = meta["camera"]
+    table = Table(title=str(result.path), show_header=False, title_justify="left")
+    table.add_column(style="bold")
+    table.add_column()
+    for key, value in [
+        ("layout", layout), ("profile / scene", f"{profile} / {meta['scene']}"),
+        ("frames", f"{frames} at {meta['fps']:g} Hz"), ("size", f"{meta['width']} x {meta['height']}"),
+        ("intrinsics", f"fx {cam['fx']:.3f}  fy {cam['fy']:.3f}  cx {cam['cx']:.3f}  cy {cam['cy']:.3f}"),
+        ("textures", "procedural + real-image crops" if meta["textures"]["real_images"] else "procedural"),
+        ("seed", str(seed)), ("metadata", str(result.path / METADATA)), ("read it with", read_cmd),
+    ]:
+        table.add_row(key, value)
+    console().print(table)
+
+
+COMMANDS = [synth]
