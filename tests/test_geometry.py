@@ -147,3 +147,19 @@ def test_normal_flow_is_the_projection_on_the_gradient():
     g = grad / np.linalg.norm(grad, axis=-1, keepdims=True)
     np.testing.assert_allclose((n * g).sum(-1), (flow * g).sum(-1), atol=1e-5)
     np.testing.assert_allclose(n[..., 0] * g[..., 1] - n[..., 1] * g[..., 0], 0.0, atol=1e-5)
+
+
+@given(seeds)
+@settings(max_examples=30, deadline=None)
+def test_quaternions_and_angles_match_scipy(seed):
+    rng = np.random.default_rng(seed)
+    rot = Rotation.random(20, random_state=rng)
+    R = rot.as_matrix()
+    np.testing.assert_allclose(tq_to_matrix(np.zeros((20, 3)), rot.as_quat())[:, :3, :3], R, atol=1e-12)
+    q = matrix_to_tq(tq_to_matrix(np.zeros((20, 3)), rot.as_quat()))[1]
+    ref = rot.as_quat()
+    ref[ref[:, 3] < 0] *= -1
+    np.testing.assert_allclose(q, ref, atol=1e-12)
+    np.testing.assert_allclose(rotation_angle(R), rot.magnitude(), atol=1e-12)
+    tiny = Rotation.from_rotvec(rng.normal(size=(5, 3)) * 1e-7)
+    np.testing.assert_allclose(rotation_angle(tiny.as_matrix()), tiny.magnitude(), rtol=1e-8)

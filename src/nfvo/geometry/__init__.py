@@ -8,7 +8,9 @@ from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import (
     compose,
     inverse,
+    matrix_to_quat,
     matrix_to_tq,
+    quat_to_matrix,
     relative_poses,
     rotation_angle,
     so3_exp,
@@ -28,6 +30,8 @@ from nfvo.geometry.ned import camera_to_ned, ned_to_camera
 __all__ = [
     "Camera",
     "compose",
+    "matrix_to_quat",
+    "quat_to_matrix",
     "inverse",
     "matrix_to_tq",
     "relative_poses",

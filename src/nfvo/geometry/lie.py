@@ -1,13 +1,14 @@
 """SE(3)/SO(3) on numpy arrays of 4x4 homogeneous poses.
 
 Poses are camera-to-world ``T_wc`` (N, 4, 4) in metres unless a docstring says otherwise. Quaternions are
-Hamilton, scalar-last ``(qx, qy, qz, qw)`` as in TUM files; scipy does the conversions.
+Hamilton, scalar-last ``(qx, qy, qz, qw)`` as in TUM files, scipy's convention. Quaternion <-> matrix and the
+rotation angle are plain numpy (tested against scipy): importing ``scipy.spatial.transform`` costs ~0.2 s, which
+``nfvo eval`` must not pay at start-up; the exponential and logarithm import scipy when called.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def tq_to_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
@@ -27,7 +28,7 @@ def tq_to_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     """
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     T = np.tile(np.eye(4), (len(t), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)).as_matrix()
+    T[:, :3, :3] = quat_to_matrix(q_xyzw)
     T[:, :3, 3] = t
     return T
 
@@ -35,9 +36,7 @@ def tq_to_matrix(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 def matrix_to_tq(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translations (N, 3) and scalar-last unit quaternions (N, 4, qw >= 0) of poses (N, 4, 4)."""
     T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
-    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
-    q[q[:, 3] < 0] *= -1.0
-    return T[:, :3, 3].copy(), q
+    return T[:, :3, 3].copy(), matrix_to_quat(T[:, :3, :3])
 
 
 def inverse(T: np.ndarray) -> np.ndarray:
@@ -61,17 +60,72 @@ def relative_poses(T_wc: np.ndarray, delta: int = 1) -> np.ndarray:
     return np.matmul(inverse(T_wc[:-delta]), T_wc[delta:])
 
 
-def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle in radians of rotation matrices (..., 3, 3), clipped acos((tr R - 1)/2) like evo."""
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of rotation vectors (N, 3), radians."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_rotvec(np.asarray(w, dtype=np.float64).reshape(-1, 3)).as_matrix()
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3), radians, of rotation matrices (N, 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)).as_rotvec()
+
+
+def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of quaternions (N, 4) ``qx qy qz qw`` (normalised here, as scipy does)."""
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = x * x - y * y - z * z + w * w
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = -x * x + y * y - z * z + w * w
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = -x * x - y * y + z * z + w * w
+    return R
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4) ``qx qy qz qw`` with qw >= 0 of rotation matrices (N, 3, 3).
+
+    The branch on the largest of (R00, R11, R22, trace) keeps every case well conditioned (Markley's method).
+    """
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    choice = np.argmax(np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], tr], axis=1), axis=1)
+    q = np.empty((len(R), 4))
+    cases = [
+        (1 - tr + 2 * R[:, 0, 0], R[:, 1, 0] + R[:, 0, 1], R[:, 2, 0] + R[:, 0, 2], R[:, 2, 1] - R[:, 1, 2]),
+        (R[:, 1, 0] + R[:, 0, 1], 1 - tr + 2 * R[:, 1, 1], R[:, 2, 1] + R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0]),
+        (R[:, 2, 0] + R[:, 0, 2], R[:, 2, 1] + R[:, 1, 2], 1 - tr + 2 * R[:, 2, 2], R[:, 1, 0] - R[:, 0, 1]),
+        (R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1], 1 + tr),
+    ]
+    for k, comps in enumerate(cases):
+        sel = choice == k
+        q[sel] = np.stack(comps, axis=1)[sel]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """Rotation angles in radians, [0, pi], of rotation matrices (..., 3, 3).
+
+    atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2): accurate for small angles, where acos of the trace loses
+    half the digits; equal to the norm of scipy's ``as_rotvec`` (what evo reports) to ~1e-15.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    s = 0.5 * np.sqrt(
+        (R[..., 2, 1] - R[..., 1, 2]) ** 2
+        + (R[..., 0, 2] - R[..., 2, 0]) ** 2
+        + (R[..., 1, 0] - R[..., 0, 1]) ** 2
+    )
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    return np.arctan2(s, c)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nfvo._so3 import matrix_to_quat, quat_to_matrix
 from nfvo.errors import TrajectoryError
+from nfvo.geometry.lie import matrix_to_quat, quat_to_matrix
 
 FORMATS = ("tum", "kitti", "tartanair", "euroc")
 

@@ -10,8 +10,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from nfvo._so3 import rotation_angle
 from nfvo.errors import TrajectoryError
+from nfvo.geometry.lie import rotation_angle
 
 DELTA_UNITS = ("frames", "meters")
 
