@@ -1,0 +1,583 @@
+"""The differentiable cheirality layer: relative pose from normal flow by depth positivity.
+
+For a pixel with calibrated coordinates x = (x, y), unit image-gradient direction g and signed normal-flow
+magnitude n (calibrated units per frame), the instantaneous motion model gives
+
+    n = (1/Z) (g.A) V + (g.B) Omega,        rho(V, Omega) = ((g.A) V) (n - (g.B) Omega) = ((g.A) V)^2 / Z >= 0
+
+at the true motion (A, B as in :mod:`nfvo.geometry.motion`). The layer finds the unit translation direction V
+and the rotation Omega (rad/frame, camera frame at t) that minimise the weighted mean of a penalty R(-rho / s)
+that is zero (or nearly) where rho >= 0, with s = median |n|.
+
+Default solver (``method="lm"``): batched Levenberg-Marquardt over five parameters per pair (two tangent
+coordinates of V on the unit sphere, three of Omega), with closed-form 5x5 solves, started at both (V0, Omega0)
+and (-V0, Omega0) (rho is odd in V, so a local solver never crosses to the other sign). ``method="paper"``
+reproduces the paper: L-BFGS with strong-Wolfe line search alternating V and Omega steps.
+
+Backward: implicit differentiation of the stationarity condition grad_P f(P*, data) = 0 of the final objective,
+dP*/d(data) = -(H + lambda I)^-1 d^2 f / dP d(data), P = (tangent V, Omega), H the exact Hessian; gradients
+reach n, the per-pixel weights, g and xy. The start (V0, Omega0) only picks the basin: it gets no gradient.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+PENALTIES = ("smooth_hinge2", "hinge2", "l1_hinge", "cauchy_hinge", "gelu")
+METHODS = ("lm", "paper")
+MIN_PIXELS = 30
+
+
+@dataclass
+class PoseResult:
+    """Output of :func:`cheirality_pose` / :func:`nfvo.pose.epipolar.epipolar_pose`, batched over B pairs.
+
+    Attributes:
+        V: (B, 3) unit translation direction, camera frame at t (x right, y down, z forward). For pairs
+            flagged ``pure_rotation``, ``no_motion`` or ``too_few_pixels`` it is the normalised start: the data
+            do not determine it.
+        Omega: (B, 3) rotation, rad/frame, camera frame at t.
+        loss: (B,) objective at the solution (weighted mean penalty).
+        loss_start: (B,) objective at the start (better of the two signs).
+        violation_rate: (B,) weighted fraction of valid pixels with rho < 0 at the solution.
+        iterations: (B,) solver iterations.
+        converged: (B,) bool, the stopping test was met before the iteration limit.
+        sign: (B,) +1 if V lies in the basin of V0, -1 if in that of -V0.
+        valid_pixels: (B,) number of pixels used (mask, finite, weight > 0).
+        too_few_pixels, no_motion, pure_rotation, bad_start: (B,) bool degeneracy flags.
+        reliable: (B,) bool: not degenerate, violation rate <= max_violation and the loss fell.
+    """
+
+    V: torch.Tensor
+    Omega: torch.Tensor
+    loss: torch.Tensor
+    loss_start: torch.Tensor
+    violation_rate: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    sign: torch.Tensor
+    valid_pixels: torch.Tensor
+    too_few_pixels: torch.Tensor
+    no_motion: torch.Tensor
+    pure_rotation: torch.Tensor
+    bad_start: torch.Tensor
+    reliable: torch.Tensor
+
+    @property
+    def degenerate(self) -> torch.Tensor:
+        """(B,) bool: any degeneracy flag."""
+        return self.too_few_pixels | self.no_motion | self.pure_rotation | self.bad_start
+
+    def __getitem__(self, i) -> dict:
+        """Pair i as a dict of Python scalars/lists (for printing / JSON)."""
+        return {f.name: getattr(self, f.name)[i].tolist() for f in fields(self)}
+
+
+# ----------------------------------------------------------------------------------------------- penalties
+def penalty_terms(z: torch.Tensor, penalty: str, tau: float):
+    """Penalty phi(z), phi'(z) and a non-negative curvature c(z) ~ phi''(z) for the LM normal equations.
+
+    z = -rho / s (positive = violated). ``smooth_hinge2``: (tau softplus(z/tau))^2; ``hinge2``: max(0, z)^2;
+    ``l1_hinge``: tau softplus(z/tau) (a smooth L1 hinge); ``cauchy_hinge``: log(1 + h^2) with h the smooth
+    hinge; ``gelu``: GELU(z), the paper's "negative GELU" of rho taken literally.
+    """
+    if penalty == "hinge2":
+        zp = z.clamp(min=0)
+        return zp * zp, 2 * zp, 2.0 * (z > 0).to(z.dtype)
+    if penalty == "gelu":
+        cdf = 0.5 * (1 + torch.erf(z / math.sqrt(2)))
+        pdf = torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+        return z * cdf, cdf + z * pdf, (pdf * (2 - z * z)).abs() + 1e-6
+    sig = torch.sigmoid(z / tau)
+    h = tau * torch.nn.functional.softplus(z / tau)
+    dsig = sig * (1 - sig) / tau
+    if penalty == "smooth_hinge2":
+        return h * h, 2 * h * sig, 2 * (sig * sig + h * dsig)
+    if penalty == "l1_hinge":
+        return h, sig, torch.maximum(dsig, sig / z.abs().clamp(min=tau))
+    if penalty == "cauchy_hinge":
+        u = 1 + h * h
+        return torch.log(u), 2 * h * sig / u, 2 * sig * sig / u
+    raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+
+
+def penalty_value(z: torch.Tensor, penalty: str, tau: float) -> torch.Tensor:
+    """phi(z) alone, built from differentiable torch ops (used for the implicit backward and L-BFGS)."""
+    if penalty == "hinge2":
+        return z.clamp(min=0) ** 2
+    if penalty == "gelu":
+        return torch.nn.functional.gelu(z)
+    h = tau * torch.nn.functional.softplus(z / tau)
+    if penalty == "smooth_hinge2":
+        return h * h
+    if penalty == "l1_hinge":
+        return h
+    if penalty == "cauchy_hinge":
+        return torch.log1p(h * h)
+    raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+
+
+# ----------------------------------------------------------------------------------------------- geometry
+def gA_gB(g: torch.Tensor, xy: torch.Tensor):
+    """Rows a = g.A(x) and b = g.B(x), each planar (B, 3, N), for unit gradients g (B, N, 2) at calibrated xy.
+
+    Planar (component-first) layout because batched 3-vector products over N pixels are far faster as three
+    fused multiply-adds than as (N, 3) x (3,) matrix products on a CPU.
+    """
+    gx, gy = g[..., 0], g[..., 1]
+    x, y = xy[..., 0], xy[..., 1]
+    a = torch.stack([-gx, -gy, gx * x + gy * y], 1)
+    b = torch.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
+    return a, b
+
+
+def dot3(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per-pixel dot product of planar rows p (B, 3, N) with vectors v (B, 3): (B, N)."""
+    return p[:, 0] * v[:, 0:1] + p[:, 1] * v[:, 1:2] + p[:, 2] * v[:, 2:3]
+
+
+def tangent_basis(V: torch.Tensor) -> torch.Tensor:
+    """Orthonormal tangent basis E (B, 3, 2) of the unit sphere at unit vectors V (B, 3)."""
+    helper = torch.zeros_like(V)
+    helper.scatter_(1, V.abs().argmin(1, keepdim=True), 1.0)
+    e1 = torch.nn.functional.normalize(torch.linalg.cross(V, helper), dim=1)
+    e2 = torch.linalg.cross(V, e1)
+    return torch.stack([e1, e2], -1)
+
+
+def retract(V: torch.Tensor, E: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """V moved by tangent coordinates theta (B, 2) in basis E and normalised back onto the sphere."""
+    return torch.nn.functional.normalize(V + (E @ theta.unsqueeze(-1)).squeeze(-1), dim=1)
+
+
+# ----------------------------------------------------------------------------------------------- data
+@dataclass
+class _Data:
+    """Per-pixel data of a batch, invalid pixels zeroed (their weight is 0)."""
+
+    a: torch.Tensor  # (B, 3, N) planar
+    b: torch.Tensor  # (B, 3, N) planar
+    n: torch.Tensor  # (B, N)
+    w: torch.Tensor  # (B, N) weights normalised to sum 1 over valid pixels (0 elsewhere)
+    s: torch.Tensor  # (B, 1) scale: median |n| over valid pixels
+    valid: torch.Tensor  # (B, N) bool
+    count: torch.Tensor  # (B,) valid pixels
+
+
+def valid_mask(n, g, xy, mask, weights) -> torch.Tensor:
+    """Pixels usable by the solver: in the mask, finite inputs, weight > 0 (B, N) bool."""
+    valid = torch.isfinite(n) & torch.isfinite(g).all(-1) & torch.isfinite(xy).all(-1)
+    if mask is not None:
+        valid &= mask.bool()
+    if weights is not None:
+        valid &= torch.isfinite(weights) & (weights > 0)
+    return valid
+
+
+def prepare(n, g, xy, weights, valid, scale_of) -> _Data:
+    """Zero invalid pixels, normalise weights, compute the scale s = median of ``scale_of`` over valid pixels.
+
+    Differentiable in n, g, xy, weights (invalid entries are replaced, so NaNs never reach a gradient).
+    """
+    zero = torch.zeros((), dtype=n.dtype, device=n.device)
+    n = torch.where(valid, n, zero)
+    g = torch.where(valid[..., None], g, zero)
+    xy = torch.where(valid[..., None], xy, zero)
+    w = torch.ones_like(n) if weights is None else weights
+    w = torch.where(valid, w, zero)
+    count = valid.sum(1)
+    w = w / w.sum(1, keepdim=True).clamp(min=torch.finfo(n.dtype).tiny)
+    a, b = gA_gB(g, xy)
+    mag = torch.where(valid, scale_of(n, g, a, b), torch.full_like(n, float("nan")))
+    s = torch.nanmedian(mag, dim=1, keepdim=True).values
+    s = torch.where(torch.isfinite(s), s, zero)
+    return _Data(a=a, b=b, n=n, w=w, s=s, valid=valid, count=count)
+
+
+# ----------------------------------------------------------------------------------------------- models
+class CheiralityModel:
+    """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward."""
+
+    sign_free = False
+
+    def __init__(self, d: _Data, penalty: str, tau: float):
+        self.d, self.penalty, self.tau = d, penalty, tau
+        self.s = d.s.clamp(min=torch.finfo(d.n.dtype).tiny)
+
+    def z(self, V, Om):
+        """(z, t, r): z (B, N), t = a.V, r = n - b.Omega (intermediates reused by :meth:`jac`)."""
+        t = dot3(self.d.a, V)
+        r = self.d.n - dot3(self.d.b, Om)
+        return -t * r / self.s, (t, r)
+
+    def jac(self, V, Om, E, cache):
+        """Jacobian (B, 5, N) of z in (tangent coordinates of V in basis E (B, 3, 2), Omega)."""
+        t, r = cache
+        ru, tu = r / self.s, t / self.s
+        aE = [dot3(self.d.a, E[:, :, j]) for j in range(2)]
+        return torch.stack([-aE[0] * ru, -aE[1] * ru, *(self.d.b[:, k] * tu for k in range(3))], 1)
+
+    def objective(self, V, Om):
+        """Weighted mean penalty (B,), differentiable."""
+        z, _ = self.z(V, Om)
+        return (self.d.w * penalty_value(z, self.penalty, self.tau)).sum(1)
+
+    def violations(self, V, Om):
+        z, _ = self.z(V, Om)
+        return (self.d.w * (z > 0).to(z.dtype)).sum(1)
+
+    def translational_ratio(self, V, Om):
+        """Weighted mean |n - b.Omega| / weighted mean |n|: ~0 under pure rotation."""
+        _, (t, r) = self.z(V, Om)
+        num = (self.d.w * r.abs()).sum(1)
+        den = (self.d.w * self.d.n.abs()).sum(1).clamp(min=torch.finfo(r.dtype).tiny)
+        return num / den
+
+
+# ----------------------------------------------------------------------------------------------- LM solver
+def _damped_step(H, grad, lam):
+    """LM step -(H + lam diag(H))^-1 grad (B, 5); zero where the system is singular."""
+    diag = torch.diagonal(H, dim1=1, dim2=2)
+    tiny = 1e-9 * diag.mean(1).clamp(min=torch.finfo(H.dtype).tiny)
+    A = H + torch.diag_embed(lam[:, None] * diag + tiny[:, None])
+    step, info = torch.linalg.solve_ex(A, -grad.unsqueeze(-1))
+    step = step.squeeze(-1)
+    return torch.where(torch.isfinite(step).all(1, keepdim=True) & (info == 0)[:, None], step, 0 * step)
+
+
+def solve_lm(model, V0, Om0, max_iter: int, tol: float):
+    """Batched Levenberg-Marquardt on (tangent V, Omega) of ``model`` from (V0, Om0) (B, 3) each.
+
+    Each iteration tries two damped steps and keeps the better: Gauss-Newton on f (fast far from the
+    solution, where many pixels violate) and Newton on log f (near it, where f falls over many decades and
+    log f behaves like a convex log-sum-exp; this step keeps moving into the feasible region instead of
+    stopping on its boundary). Returns V (B, 3) unit, Omega (B, 3), loss (B,), iterations (B,), converged.
+    """
+    B = V0.shape[0]
+    dtype, dev = V0.dtype, V0.device
+    V, Om = V0.clone(), Om0.clone()
+    lams = [torch.full((B,), 1e-3, dtype=dtype, device=dev) for _ in range(2)]
+    w = model.d.w
+    z, cache = model.z(V, Om)
+    phi, dphi, curv = penalty_terms(z, model.penalty, model.tau)
+    f = (w * phi).sum(1)
+    active = torch.ones(B, dtype=torch.bool, device=dev)
+    iters = torch.zeros(B, dtype=torch.long, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    f_floor = 1e-30 if dtype == torch.float64 else 1e-20
+    kinds = (0, 1) if model.penalty != "gelu" else (0,)  # log f needs f > 0
+    for _ in range(max_iter):
+        E = tangent_basis(V)
+        J = model.jac(V, Om, E, cache)  # (B, 5, N)
+        grad = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
+        H = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
+        best = None
+        for k in kinds:
+            if k == 0:
+                step = _damped_step(H, grad, lams[0])
+            else:
+                fe = (f + f_floor)[:, None]
+                gl = grad / fe
+                Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
+                evals, evecs = torch.linalg.eigh(Hl)
+                evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(dtype).tiny))
+                step = _damped_step(evecs @ torch.diag_embed(evals) @ evecs.transpose(1, 2), gl, lams[1])
+            V_k, Om_k = retract(V, E, step[:, :2]), Om + step[:, 2:]
+            z_k, cache_k = model.z(V_k, Om_k)
+            terms_k = penalty_terms(z_k, model.penalty, model.tau)
+            f_k = (w * terms_k[0]).sum(1)
+            ok_k = f_k < f
+            lams[k] = torch.where(ok_k, (lams[k] / 3).clamp(min=1e-9), (lams[k] * 4).clamp(max=1e12))
+            if best is None:
+                best = [step, V_k, Om_k, cache_k, terms_k, f_k]
+            else:
+                sel = f_k < best[5]
+                best = [_where(sel, new, old) for new, old in zip([step, V_k, Om_k, cache_k, terms_k, f_k], best,
+                                                                   strict=True)]
+        step, V_new, Om_new, cache_new, terms_new, f_new = best
+        ok = active & (f_new < f)
+        V, Om = _where(ok, V_new, V), _where(ok, Om_new, Om)
+        cache = _where(ok, cache_new, cache)
+        phi, dphi, curv = _where(ok, terms_new, (phi, dphi, curv))
+        small_gain = (f - f_new).abs() <= tol * f.abs() + f_floor
+        small_step = step.norm(dim=1) <= tol
+        f = torch.where(ok, f_new, f)
+        iters += active.long()
+        stuck = torch.stack(lams).min(0).values > 1e8
+        done = active & ((ok & (small_gain | small_step)) | (f <= f_floor) | stuck)
+        converged |= done
+        active &= ~done
+        if not bool(active.any()):
+            break
+    return V, Om, f, iters, converged
+
+
+def _where(sel, new, old):
+    """Per-pair select over a tensor or a tuple of tensors with batch first."""
+    if isinstance(new, (tuple, list)):
+        return tuple(_where(sel, a, b) for a, b in zip(new, old, strict=True))
+    return torch.where(sel.view(-1, *[1] * (new.ndim - 1)), new, old)
+
+
+# ----------------------------------------------------------------------------------------------- paper solver
+def solve_paper(model, V0, Om0, max_iter: int = 300, inner_iter: int = 100, clip: float = 100.0):
+    """The paper's solver, per pair: L-BFGS (strong Wolfe) alternating V and Omega steps, gradients clipped
+    at ``clip``, stopping when the loss is below 1e-20 or after ``max_iter`` iterations in all.
+
+    V is optimised unconstrained and normalised inside the objective. Same returns as :func:`solve_lm`.
+    """
+    Vs, Oms, fs, its, convs = [], [], [], [], []
+    full = model.d
+    for i in range(V0.shape[0]):
+        sub = _Data(
+            a=full.a[i : i + 1], b=full.b[i : i + 1], n=full.n[i : i + 1], w=full.w[i : i + 1],
+            s=full.s[i : i + 1], valid=full.valid[i : i + 1], count=full.count[i : i + 1],
+        )
+        m = type(model)(sub, model.penalty, model.tau)
+        V = V0[i : i + 1].clone().requires_grad_(True)
+        Om = Om0[i : i + 1].clone().requires_grad_(True)
+        total, conv = 0, False
+        with torch.enable_grad():
+            while total < max_iter and not conv:
+                for var in (V, Om):
+                    opt = torch.optim.LBFGS(
+                        [var], lr=1, max_iter=min(inner_iter, max_iter - total), line_search_fn="strong_wolfe",
+                        tolerance_grad=1e-30, tolerance_change=1e-30,
+                    )
+
+                    def closure(var=var):
+                        opt.zero_grad()
+                        loss = m.objective(torch.nn.functional.normalize(V, dim=1), Om).sum()
+                        loss.backward()
+                        torch.nn.utils.clip_grad_norm_([var], clip)
+                        return loss
+
+                    opt.step(closure)
+                    total += opt.state[opt._params[0]]["n_iter"]
+                    f = m.objective(torch.nn.functional.normalize(V, dim=1), Om).detach()
+                    if float(f) < 1e-20 or total >= max_iter:
+                        conv = float(f) < 1e-20
+                        break
+                if total > 0 and opt.state[opt._params[0]]["n_iter"] < 2:
+                    conv = True  # neither block moves any more
+        Vs.append(torch.nn.functional.normalize(V.detach(), dim=1))
+        Oms.append(Om.detach())
+        fs.append(f.reshape(1))
+        its.append(total)
+        convs.append(conv)
+    dev = V0.device
+    return (
+        torch.cat(Vs), torch.cat(Oms), torch.cat(fs),
+        torch.tensor(its, device=dev), torch.tensor(convs, device=dev),
+    )
+
+
+# ----------------------------------------------------------------------------------------------- backward
+class _ImplicitPose(torch.autograd.Function):
+    """Identity on the solution (V*, Omega*); backward by implicit differentiation of grad_P f = 0."""
+
+    @staticmethod
+    def forward(ctx, V, Om, build, damping, keep, *data):
+        ctx.build, ctx.damping = build, damping
+        ctx.save_for_backward(V, Om, keep, *data)
+        return V.clone(), Om.clone()
+
+    @staticmethod
+    def backward(ctx, gV, gOm):
+        V, Om, keep, *data = ctx.saved_tensors
+        needs = [ctx.needs_input_grad[5 + i] for i in range(len(data))]
+        if not any(needs):
+            return (None,) * (5 + len(data))
+        with torch.enable_grad():
+            data_ = [x.detach().requires_grad_(nd) for x, nd in zip(data, needs, strict=True)]
+            model = ctx.build(*data_)
+            E = tangent_basis(V)
+            p = torch.zeros(V.shape[0], 5, dtype=V.dtype, device=V.device, requires_grad=True)
+            f = model.objective(retract(V, E, p[:, :2]), Om + p[:, 2:]).sum()
+            (gp,) = torch.autograd.grad(f, p, create_graph=True)
+            H = torch.stack([torch.autograd.grad(gp[:, k].sum(), p, retain_graph=True)[0] for k in range(5)], 1)
+            H = 0.5 * (H + H.transpose(1, 2)).detach()
+            lam = ctx.damping * torch.diagonal(H, dim1=1, dim2=2).abs().mean(1).clamp(min=1e-300)
+            H = H + lam[:, None, None] * torch.eye(5, dtype=H.dtype, device=H.device)
+            rhs = torch.cat([(E.transpose(1, 2) @ gV.unsqueeze(-1)).squeeze(-1), gOm], 1)
+            v = torch.linalg.solve(H, rhs.unsqueeze(-1)).squeeze(-1)
+            v = torch.where(keep[:, None] & torch.isfinite(v), v, torch.zeros_like(v))
+            inputs = [x for x, nd in zip(data_, needs, strict=True) if nd]
+            grads = torch.autograd.grad(-(gp * v).sum(), inputs, allow_unused=True)
+        it = iter(grads)
+        out = [next(it) if nd else None for nd in needs]
+        out = [None if (o is None) else torch.nan_to_num(o) for o in out]
+        return (None, None, None, None, None, *out)
+
+
+# ----------------------------------------------------------------------------------------------- entry
+def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
+    if n.ndim != 2 or field.shape != (*n.shape, 2) or xy.shape != (*n.shape, 2):
+        raise ValueError(f"expected n (B, N), {field_name} (B, N, 2), xy (B, N, 2); got "
+                         f"{tuple(n.shape)}, {tuple(field.shape)}, {tuple(xy.shape)}")
+    if V0.shape != (n.shape[0], 3) or Omega0.shape != (n.shape[0], 3):
+        raise ValueError(f"expected V0, Omega0 (B, 3); got {tuple(V0.shape)}, {tuple(Omega0.shape)}")
+    for name, t in (("mask", mask), ("weights", weights)):
+        if t is not None and t.shape != n.shape:
+            raise ValueError(f"expected {name} (B, N) like n; got {tuple(t.shape)}")
+
+
+def solve_pose(build, scale_of, n, field, xy, V0, Omega0, mask, weights, *, method, max_iter, tol,
+               damping, min_pixels, max_violation, pure_rotation_tol, no_motion_tol, sign_ratio=0.5):
+    """Shared forward of the cheirality and epipolar layers (see :func:`cheirality_pose`).
+
+    ``build(n, field, xy, weights, valid) -> model``; ``scale_of(n, g, a, b)`` per-pixel magnitudes whose
+    valid median is the scale s.
+    """
+    dtype, dev = n.dtype, n.device
+    B = n.shape[0]
+    valid = valid_mask(n if n.ndim == 2 else n[..., 0], field, xy, mask, weights)
+    with torch.no_grad():
+        model = build(n, field, xy, weights, valid)
+        d = model.d
+        V0 = V0.detach().to(dtype)
+        Om0 = Omega0.detach().to(dtype)
+        v0norm = V0.norm(dim=1, keepdim=True)
+        bad_start = ~(torch.isfinite(V0).all(1) & torch.isfinite(Om0).all(1) & (v0norm[:, 0] > 0))
+        fallback_V = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=dev).expand(B, 3)
+        V0 = torch.where(bad_start[:, None], fallback_V, V0 / v0norm.clamp(min=torch.finfo(dtype).tiny))
+        Om0 = torch.where(bad_start[:, None], torch.zeros_like(Om0), Om0)
+        too_few = d.count < min_pixels
+        no_motion = ~too_few & (d.s[:, 0] <= no_motion_tol)
+        # rho is odd in V: choose the sign at the start, and solve both only where the start cannot tell
+        both = build(*(torch.cat([x, x]) if x is not None else None for x in (n, field, xy, weights)),
+                     torch.cat([valid, valid]))
+        f_pm = both.objective(torch.cat([V0, -V0]), torch.cat([Om0, Om0])).view(2, B)
+        minus = f_pm[1] < f_pm[0]
+        f_start = f_pm.min(0).values
+        ambiguous = f_pm.min(0).values > sign_ratio * f_pm.max(0).values
+        Vs = torch.where(minus[:, None], -V0, V0)
+        if method == "lm":
+            solver = lambda m, v, o: solve_lm(m, v, o, max_iter, tol)  # noqa: E731
+        elif method == "paper":
+            solver = solve_paper
+        else:
+            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+        V, Om, f, iters, conv = solver(model, Vs, Om0)
+        if bool(ambiguous.any()) and not model.sign_free:
+            idx = ambiguous.nonzero()[:, 0]
+            sub = build(*(x[idx] if x is not None else None for x in (n, field, xy, weights)), valid[idx])
+            Vb, Ob, fb, ib, cb = solver(sub, -Vs[idx], Om0[idx])
+            better = fb < f[idx]
+            ib = ib + iters[idx]
+            for full, part in ((V, Vb), (Om, Ob), (f, fb), (iters, ib), (conv, cb)):
+                sel = better.view(-1, *[1] * (part.ndim - 1))
+                full[idx] = torch.where(sel, part, full[idx])
+            minus[idx] = torch.where(better, ~minus[idx], minus[idx])
+        sign = torch.where(minus, -1, 1)
+        viol = model.violations(V, Om)
+        pure_rot = ~too_few & ~no_motion & (model.translational_ratio(V, Om) < pure_rotation_tol)
+        trust = ~(too_few | no_motion | bad_start)
+        finite = torch.isfinite(V).all(1) & torch.isfinite(Om).all(1)
+        V = torch.where((trust & ~pure_rot & finite)[:, None], V, V0)
+        Om = torch.where((trust & finite)[:, None], Om, torch.where(no_motion[:, None], 0 * Om0, Om0))
+        f = torch.where(trust & finite, f, f_start)
+        reliable = trust & ~pure_rot & finite & (viol <= max_violation) & (f <= f_start)
+    keep = trust & finite & ~pure_rot
+    data = [x for x in (n, field, xy, weights)]
+    present = [x is not None for x in data]
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in data):
+        def rebuild(*xs):
+            it = iter(xs)
+            full = [next(it) if p else None for p in present]
+            return build(*full, valid)
+
+        tensors = [x for x in data if x is not None]
+        V, Om = _ImplicitPose.apply(V, Om, rebuild, damping, keep, *tensors)
+        # pure rotation: V is the start (no gradient), Omega is still a solution of the objective
+    return PoseResult(
+        V=V, Omega=Om, loss=f, loss_start=f_start, violation_rate=viol, iterations=iters, converged=conv,
+        sign=sign, valid_pixels=d.count, too_few_pixels=too_few, no_motion=no_motion, pure_rotation=pure_rot,
+        bad_start=bad_start, reliable=reliable,
+    )
+
+
+def _abs_n(n, g, a, b):
+    return n.abs()
+
+
+def cheirality_pose(
+    n: torch.Tensor,
+    g: torch.Tensor,
+    xy: torch.Tensor,
+    V0: torch.Tensor,
+    Omega0: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    weights: torch.Tensor | None = None,
+    *,
+    penalty: str = "hinge2",
+    tau: float = 1e-3,
+    method: str = "lm",
+    max_iter: int = 40,
+    tol: float | None = None,
+    damping: float = 1e-7,
+    min_pixels: int = MIN_PIXELS,
+    max_violation: float = 0.1,
+    pure_rotation_tol: float = 0.02,
+    no_motion_tol: float = 1e-9,
+) -> PoseResult:
+    """Relative pose (unit V, Omega) from normal flow by the cheirality constraint, batched and differentiable.
+
+    Args:
+        n: (B, N) signed normal-flow magnitudes n = u.g, calibrated units per frame (pixels / focal length).
+        g: (B, N, 2) unit image-gradient directions (of frame t).
+        xy: (B, N, 2) calibrated coordinates ((u - cx) / fx, (v - cy) / fy) of the pixels in frame t.
+        V0: (B, 3) start translation (any scale; only its direction is used), camera frame at t.
+        Omega0: (B, 3) start rotation, rad/frame, camera frame at t.
+        mask: (B, N) bool, pixels to use (for variable N per pair); non-finite pixels are dropped anyway.
+        weights: (B, N) >= 0 per-pixel weights of the penalty terms; weight 0 leaves the solution unchanged.
+        penalty: one of ``hinge2`` (default: max(0, -rho/s)^2, exactly flat where rho >= 0),
+            ``smooth_hinge2`` (C-infinity, for second derivatives everywhere), ``l1_hinge``, ``cauchy_hinge``,
+            ``gelu`` (the paper's literal choice; biased towards small positive rho).
+        tau: softness of the smooth penalties, in units of s = median |n|.
+        method: ``lm`` (default: batched Levenberg-Marquardt on the sphere x R^3) or ``paper`` (alternating
+            L-BFGS with strong Wolfe, 100 iterations a block, 300 in all, gradients clipped at 100).
+        max_iter: LM iteration limit. tol: relative loss change / step size at which LM stops
+            (default 1e-10 in float64, 1e-6 in float32).
+        damping: relative damping of the Hessian in the implicit backward (its condition number is ~1e7).
+        min_pixels: fewer valid pixels than this flags ``too_few_pixels`` and returns the start.
+        max_violation: ``reliable`` requires a violation rate at the solution at most this.
+        pure_rotation_tol: mean |derotated n| / mean |n| below this flags ``pure_rotation`` (V undetermined:
+            the normalised start is returned for V).
+        no_motion_tol: median |n| at or below this flags ``no_motion`` (V0 direction and Omega = 0 returned).
+
+    Returns:
+        :class:`PoseResult`; ``V`` and ``Omega`` carry implicit gradients to n, weights, g and xy when those
+        require grad.
+
+    Examples:
+        >>> import torch
+        >>> from nfvo.geometry.motion import normal_flow_magnitude
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> xy = torch.rand(1, 4000, 2, generator=gen, dtype=torch.float64) * 2 - 1
+        >>> g = torch.nn.functional.normalize(torch.randn(1, 4000, 2, generator=gen, dtype=torch.float64), dim=-1)
+        >>> inv_z = 1 / (1 + 19 * torch.rand(1, 4000, generator=gen, dtype=torch.float64))
+        >>> V, Om = torch.tensor([0.1, 0.0, 1.0], dtype=torch.float64), torch.tensor([0.0, 0.01, 0.0], dtype=torch.float64)
+        >>> n = normal_flow_magnitude(g, xy, inv_z, V, Om)
+        >>> res = cheirality_pose(n, g, xy, torch.tensor([[0.0, 0.0, 1.0]]), torch.zeros(1, 3))
+        >>> angle = torch.rad2deg(torch.arccos((res.V[0] @ V / V.norm()).clamp(max=1)))
+        >>> bool(angle < 2.0), bool(res.reliable[0])
+        (True, True)
+    """
+    if penalty not in PENALTIES:
+        raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+    _check_shapes(n, g, xy, V0, Omega0, mask, weights, "g")
+    if tol is None:
+        tol = 1e-10 if n.dtype == torch.float64 else 1e-6
+
+    def build(n_, g_, xy_, w_, valid_):
+        return CheiralityModel(prepare(n_, g_, xy_, w_, valid_, _abs_n), penalty, tau)
+
+    return solve_pose(
+        build, _abs_n, n, g, xy, V0, Omega0, mask, weights, method=method, max_iter=max_iter, tol=tol,
+        damping=damping, min_pixels=min_pixels, max_violation=max_violation,
+        pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
+    )
