@@ -151,3 +151,12 @@ def test_associate_by_frame_index():
     a = associate(est, gt)
     assert a.by == "index" and len(a) == len(est)
     np.testing.assert_array_equal(gt.frames[a.gt_idx], est.frames)
+
+
+def test_timed_estimate_meets_untimed_ground_truth_by_nominal_time():
+    """An output of TartanAir frames 80-99 (stamped 8.0-9.9 s) must meet rows 80-99, not rows 0-19."""
+    gt = read_trajectory(shared_path("tartanair", "P000", "pose_left.txt"))
+    est = from_poses(np.arange(80, 100) * 0.1, gt.poses[80:100])
+    a = associate(est, gt)
+    assert a.by == "time"
+    assert a.gt_idx.tolist() == list(range(80, 100))

@@ -96,9 +96,11 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         offset=o["offset"],
     )
     result = evaluate(est_traj, gt_traj, options)
-    if result.association.by == "index" and (est_traj.timed or gt_traj.timed):
+    untimed = [t.path for t in (est_traj, gt_traj) if not t.timed]
+    if len(untimed) == 1:
         warn(
-            "one trajectory has no timestamps: associated by frame index (pass --est-times/--gt-times to use time)"
+            f"{untimed[0]} has no timestamps: its frame index / {o['fps']:g} Hz stands in for time "
+            "(pass --fps, or --est-times/--gt-times)"
         )
 
     if o["save_aligned"]:

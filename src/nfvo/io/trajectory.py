@@ -5,8 +5,10 @@ timestamps in seconds. TartanAir's NED axes are converted to the camera conventi
 z forward) here, once. EuRoC ground truth is body-to-world ``T_WB`` as the file gives it.
 
 Formats carrying no timestamps (KITTI without a times file, TartanAir) keep their frame indices in
-``Trajectory.frames`` and get ``timestamps = frames / fps``; two trajectories of which either one has no
-real timestamps are associated by frame index (as evo does for KITTI files), otherwise by time.
+``Trajectory.frames`` and get ``timestamps = frames / fps``. Two trajectories that both lack real timestamps
+are associated by frame index (as evo does for KITTI files); otherwise by time, the nominal ``frames / fps``
+standing in for the missing side (so an nfvo output of TartanAir frames 80-99, stamped 8.0-9.9 s, meets
+rows 80-99 of ``pose_left.txt``).
 """
 
 from __future__ import annotations
@@ -445,7 +447,7 @@ def from_poses(timestamps, poses, format: str = "tum") -> Trajectory:
 class Association:
     """Matched rows of two trajectories: ``est_idx[k]`` of the estimate pairs with ``gt_idx[k]`` of the GT.
 
-    ``by`` is ``"time"`` or ``"index"`` (frame indices, when either side has no timestamps).
+    ``by`` is ``"time"`` or ``"index"`` (frame indices, when neither side has real timestamps).
     """
 
     est_idx: np.ndarray
@@ -485,12 +487,13 @@ def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.01, offset: f
     By time when both carry timestamps: for each stamp of the shorter trajectory the nearest stamp of the
     longer within ``max_diff`` seconds, after adding ``offset`` to the estimate's stamps (evo's
     ``associate_trajectories`` with ``--t_max_diff``/``--t_offset``, made one-to-one by keeping the closest
-    where two stamps pick the same partner). By frame index when either has none (KITTI, TartanAir).
+    where two stamps pick the same partner). By frame index when neither has real timestamps (two KITTI
+    files); a side without real timestamps otherwise takes its nominal ``frames / fps``.
 
     Raises:
         TrajectoryError: when nothing matches; the message gives both time ranges and what to try.
     """
-    if not est.timed or not gt.timed:
+    if not est.timed and not gt.timed:
         fe = est.frames if est.frames is not None else np.arange(len(est))
         fg = gt.frames if gt.frames is not None else np.arange(len(gt))
         _, ie, ig = np.intersect1d(fe, fg, assume_unique=True, return_indices=True)
