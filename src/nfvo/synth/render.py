@@ -26,7 +26,6 @@ from nfvo.geometry.motion import motion_field, velocity_from_discrete
 from nfvo.geometry.warp import (
     evaluation_mask,
     flow_from_depth,
-    gradient_direction,
     image_gradient,
     normal_flow_from_flow,
 )
@@ -176,26 +175,35 @@ def render(scene: Scene, bank: TextureBank, camera: Camera, T_wc: np.ndarray, ps
         bank.origins[scene.tile], scene.shade[:, None],
         -np.log2(np.sqrt(camera.fx * camera.fy) * scene.texel)[:, None]
         - 0.5 * np.log2(np.maximum(np.abs(dist), NEAR))[:, None],
-    ], 1).astype(np.float32)[f]  # (H, W, 12)
+    ], 1).T.astype(np.float32)[:, f]  # (12, H, W): per-pixel coefficients of the hit face
     x, y, log_len = _rays(camera)
     z = (1.0 / np.where(hit, inv, 1.0)).astype(np.float32)
-    tu = (table[..., 0] * x + table[..., 1] * y + table[..., 2]) * z + table[..., 3]
-    tv = (table[..., 4] * x + table[..., 5] * y + table[..., 6]) * z + table[..., 7]
-    tu = np.mod(tu, TILE) + table[..., 8]
-    tv = np.mod(tv, TILE) + table[..., 9]
-    level = np.clip(1.5 * (log_len + np.log2(z)) + table[..., 11], 0.0, LEVELS - 1.0)
-    img = np.zeros(face.shape, np.float32)
+    tu = (table[0] * x + table[1] * y + table[2]) * z + table[3]
+    tv = (table[4] * x + table[5] * y + table[6]) * z + table[7]
+    tu = np.mod(tu, TILE) + table[8]
+    tv = np.mod(tv, TILE) + table[9]
+    level = np.clip(1.5 * (log_len + np.log2(z)) + table[11], 0.0, LEVELS - 1.0)
+    img = np.zeros(face.shape, np.float32)  # trilinear mip-mapping
+    mx, my = tu, tv
     for L in range(int(np.ceil(level.max())) + 1):
-        weight = np.clip(1.0 - np.abs(level - L), 0.0, 1.0)
-        s = 2.0**-L
-        mx, my = (tu + 0.5) * s - 0.5, (tv + 0.5) * s - 0.5
+        if L > 0:  # texel centres of level L: (t + 0.5) / 2^L - 0.5
+            mx, my = mx * 0.5 - 0.25, my * 0.5 - 0.25
+        weight = np.maximum(1.0 - np.abs(level - L), 0.0)
         img += cv2.remap(bank.pyramid[L], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) * weight
-    img *= table[..., 10]
+    img *= table[10]
     img[~hit] = 0.0
     if psf > 0:
         img = cv2.GaussianBlur(img, (0, 0), psf)
     depth = np.where(hit, 1.0 / np.where(hit, inv, 1.0), np.inf).astype(np.float32)
     return View(np.clip(img, 0.0, 255.0), depth, face)
+
+
+@functools.lru_cache(maxsize=4)
+def _radius2(h: int, w: int) -> np.ndarray:
+    """(H, W) float32 squared distance from the image centre, 1 at the corners."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    return r2.astype(np.float32)
 
 
 @dataclass
@@ -225,10 +233,7 @@ class Nuisance:
         if self.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         if self.vignette > 0:
-            h, w = img.shape
-            yy, xx = np.mgrid[0:h, 0:w]
-            r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
-            img = img * (1.0 - self.vignette * r2).astype(np.float32)
+            img = img * (1.0 - self.vignette * _radius2(*img.shape))
         if second:
             img = img * self.gain + self.bias
         if self.noise > 0:
@@ -289,20 +294,31 @@ def normal_flow_truth(gray0: np.ndarray, flow: np.ndarray, valid: np.ndarray,
         flow: (H, W, 2) optical flow i -> i+1, pixels.
         valid: (H, W) bool, where the flow is defined; normal flow is zeroed elsewhere.
     """
+    import cv2
+
     grad = image_gradient(gray0)
-    _, mag = gradient_direction(grad)
-    n = np.where(valid[..., None], normal_flow_from_flow(flow, grad), 0.0).astype(np.float32)
+    mag = cv2.magnitude(np.ascontiguousarray(grad[..., 0]), np.ascontiguousarray(grad[..., 1]))
+    n = normal_flow_from_flow(flow, grad)
+    n[~valid] = 0.0
     return NormalFlowTruth(grad, mag, n, valid & (mag >= min_gradient), evaluation_mask(valid, mag))
 
 
 def pair_flow(view0: View, view1: View, T_rel: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Exact flow (H, W, 2) float32 pixels of frame i and its validity (in view, in front, same face seen)."""
     flow, valid = flow_from_depth(view0.depth, T_rel, camera)
-    grid = camera.pixel_grid()
-    ui = np.clip(np.rint(grid[..., 0] + flow[..., 0]).astype(np.int64), 0, camera.width - 1)
-    vi = np.clip(np.rint(grid[..., 1] + flow[..., 1]).astype(np.int64), 0, camera.height - 1)
+    u, v = _pixel_axes(camera)
+    ui = np.clip(np.rint(u + flow[..., 0]), 0, camera.width - 1).astype(np.intp)
+    vi = np.clip(np.rint(v + flow[..., 1]), 0, camera.height - 1).astype(np.intp)
     valid &= view1.face[vi, ui] == view0.face
-    return np.where(valid[..., None], flow, 0.0).astype(np.float32), valid
+    flow[~valid] = 0.0
+    return flow, valid
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_axes(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates u (1, W) and v (H, 1), float32."""
+    return (np.arange(camera.width, dtype=np.float32)[None, :],
+            np.arange(camera.height, dtype=np.float32)[:, None])
 
 
 def instantaneous_flow(depth: np.ndarray, V: np.ndarray, Omega: np.ndarray, camera: Camera) -> np.ndarray:
