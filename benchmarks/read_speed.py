@@ -3,7 +3,8 @@
 The peer is what a user would write: ``for p in sorted(paths): cv2.imread -> cvtColor -> float32 -> resize``,
 one thread. nfvo iterates ``open_sequence(..., resize=W)`` (background decoding threads, prefetch), which
 also keeps the resized colour image. Files are read once before timing (warm page cache, as in a run that
-has just listed them); each figure is the median of ``--repeats`` passes over all frames.
+has just listed them); each figure is the median of ``--repeats`` passes over all frames, the readers
+taking turns within each pass.
 
     python benchmarks/read_speed.py [PATH] [--resize 320] [--repeats 5]
 
@@ -43,13 +44,15 @@ def _nfvo(seq, workers: int, depth: bool) -> int:
     return n
 
 
-def _rate(fn, repeats: int) -> float:
-    rates = []
+def _rates(methods: dict, repeats: int) -> dict:
+    """Median frames/s of each method; the methods take turns within each repeat, so load drift hits all alike."""
+    rates: dict = {name: [] for name in methods}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        n = fn()
-        rates.append(n / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        for name, fn in methods.items():
+            t0 = time.perf_counter()
+            n = fn()
+            rates[name].append(n / (time.perf_counter() - t0))
+    return {name: statistics.median(r) for name, r in rates.items()}
 
 
 @click.command()
@@ -65,13 +68,14 @@ def main(path: str, resize: int, repeats: int) -> None:
     paths = [f.path for f in seq.frames(workers=1, depth=False)]  # also warms the page cache
     for p in paths:
         Path(p).read_bytes()
-    peer = _rate(lambda: _peer(paths, size), repeats)
-    rows = [("plain cv2.imread loop (peer, 1 thread)", peer)]
+    peer_name = "plain cv2.imread loop (peer, 1 thread)"
+    methods = {peer_name: lambda: _peer(paths, size)}
     for workers in (1, 2, 3):
-        rows.append((f"nfvo Sequence, {workers} decoding thread(s)",
-                     _rate(lambda w=workers: _nfvo(seq, w, depth=False), repeats)))
+        methods[f"nfvo Sequence, {workers} decoding thread(s)"] = lambda w=workers: _nfvo(seq, w, depth=False)
     if seq.has_depth:
-        rows.append(("nfvo Sequence, 2 threads, with depth", _rate(lambda: _nfvo(seq, 2, depth=True), repeats)))
+        methods["nfvo Sequence, 2 threads, with depth"] = lambda: _nfvo(seq, 2, depth=True)
+    rates = _rates(methods, repeats)
+    peer = rates[peer_name]
 
     src = f"{seq.source_size[0]}x{seq.source_size[1]}"
     table = Table(title=f"read + gray + resize {src} -> {size[0]}x{size[1]}, {len(paths)} frames of {path} "
@@ -80,7 +84,7 @@ def main(path: str, resize: int, repeats: int) -> None:
     table.add_column("frames/s", justify="right")
     table.add_column("ms/frame", justify="right")
     table.add_column("vs peer", justify="right")
-    for name, rate in rows:
+    for name, rate in rates.items():
         table.add_row(name, f"{rate:.0f}", f"{1000 / rate:.2f}", f"{rate / peer:.2f}x")
     Console().print(table)
 
