@@ -4,13 +4,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 NFVO=.venv/bin/nfvo
 SAMPLE=examples/tartanair_p000_val
-CAM=(--fx 160 --fy 160 --cx 159.75 --cy 119.75)   # TartanAir's 320/320/320/240 at half size
+
 OUT=demo_out
 mkdir -p "$OUT"
 
-$NFVO info "$SAMPLE" "${CAM[@]}"
+$NFVO info "$SAMPLE"
 # Until `nfvo track` lands, the trajectory comes from the OpenCV monocular VO peer (benchmarks/opencv_vo.py).
-.venv/bin/python benchmarks/opencv_vo.py "$SAMPLE" "${CAM[@]}" --out "$OUT/opencv_vo.txt"
+.venv/bin/python benchmarks/opencv_vo.py "$SAMPLE" --out "$OUT/opencv_vo.txt"
 $NFVO eval "$OUT/opencv_vo.txt" "$SAMPLE/pose_left.txt" --plot "$OUT/opencv_vo_eval.png"
 echo
 echo "demo: trajectory $OUT/opencv_vo.txt, evaluation plot $OUT/opencv_vo_eval.png"

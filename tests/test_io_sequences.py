@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -412,3 +413,11 @@ def test_bad_options(tmp_path):
         open_sequence(folder, fov=200)
     with pytest.raises(SequenceError, match="rgb.txt"):
         open_sequence(folder, layout="tum")
+
+
+def test_downsized_tartanair_copy_scales_the_default_intrinsics():
+    """The bundled sample (P000 at 320x240) keeps TartanAir's field of view: fx = 160, cx = 159.75."""
+    root = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
+    seq = open_sequence(root)
+    assert seq.layout == "tartanair" and len(seq) == 20
+    assert seq.camera == Camera(320.0, 320.0, 320.0, 240.0, 640, 480).resized(320, 240)

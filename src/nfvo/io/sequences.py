@@ -43,6 +43,7 @@ DEFAULT_FPS = 10.0
 GT_MAX_DIFF = 0.02  # seconds, nearest-timestamp association (TUM's associate.py default)
 TUM_DEPTH_FACTOR = 5000.0  # depth PNG units per metre
 TARTANAIR_INTRINSICS = (320.0, 320.0, 320.0, 240.0)
+TARTANAIR_SIZE = (640, 480)  # every TartanAir frame is rendered at this size with these intrinsics
 # TUM RGB-D published colour intrinsics and distortion (k1 k2 p1 p2 k3); fr3 images are already undistorted.
 TUM_CAMERAS = {
     "freiburg1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
@@ -85,6 +86,7 @@ class _Source:
     timestamps: np.ndarray
     timestamps_from: str
     K: tuple[float, float, float, float] | None = None
+    K_size: tuple[int, int] | None = None  # image size K belongs to, when frames may come resized (TartanAir)
     distortion: tuple[str, np.ndarray] | None = None  # ("radtan" | "equidistant", coefficients)
     depths: list[str | None] | None = None
     gt: object | None = None  # Trajectory, camera-to-world
@@ -228,7 +230,7 @@ def _tartanair(root: Path, fps: float | None, warn) -> _Source:
     if (root / "pose_left.txt").is_file():
         gt = _read_trajectory(root / "pose_left.txt", "tartanair", fps=rate, warn=warn)
     return _Source("tartanair", root, [str(p) for p in images], np.arange(len(images)) / rate,
-                   f"frame index / {rate:g} Hz", K=TARTANAIR_INTRINSICS, depths=depths, gt=gt, gt_by_index=True,
+                   f"frame index / {rate:g} Hz", K=TARTANAIR_INTRINSICS, K_size=TARTANAIR_SIZE, depths=depths, gt=gt, gt_by_index=True,
                    calib_from="TartanAir default")
 
 
@@ -845,6 +847,10 @@ def open_sequence(
     if src.K is not None and src.distortion is not None:
         maps, cam = _undistortion(src.K, src.distortion, width, height)
         calib_from += ", undistorted"
+    elif src.K is not None and src.K_size is not None and src.K_size != (width, height):
+        # A downsized copy of the dataset keeps its field of view: scale the default intrinsics with it.
+        cam = Camera(*map(float, src.K), *src.K_size).resized(width, height)
+        calib_from += f", scaled from {src.K_size[0]}x{src.K_size[1]}"
     elif src.K is not None:
         cam = Camera(*map(float, src.K), width, height)
     else:
