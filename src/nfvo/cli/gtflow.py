@@ -82,7 +82,7 @@ def gt_flow(seq: str, out_dir: str, start: int, stop: int | None, optical: bool,
                 mag = np.linalg.norm(gt.flow, axis=-1)[gt.valid]
                 if png:
                     cv2.imwrite(str(tmp / f"{i:06d}_preview.png"),
-                                _preview(gt.normal_flow, gt.valid, g0, float(np.percentile(mag, 95)) if mag.size else 1))
+                                _preview(gt.normal_flow, gt.grad_mask, g0, float(np.percentile(mag, 95)) if mag.size else 1))
                 rows.append({"pair": i, "valid_fraction": float(gt.valid.mean()),
                              "mean_flow_px": float(mag.mean()) if mag.size else float("nan"),
                              "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,

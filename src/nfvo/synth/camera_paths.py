@@ -88,9 +88,9 @@ def _curve(profile: str, rng, sigma: np.ndarray) -> np.ndarray:
         y = 0.02 * np.tanh(_smooth(rng, sigma, (5, 20)))
         return np.stack([x, y, sigma], 1)
     if profile == "handheld":
-        return np.stack([0.25 * np.tanh(_smooth(rng, sigma, (0.6, 2.0)) * 0.3),
-                         0.12 * np.tanh(_smooth(rng, sigma, (0.6, 2.0)) * 0.3),
-                         0.2 * np.tanh(_smooth(rng, sigma, (0.8, 2.5)) * 0.3)], 1)
+        return np.stack([0.3 * np.tanh(3.0 * _smooth(rng, sigma, (1.0, 3.0))),
+                         0.15 * np.tanh(3.0 * _smooth(rng, sigma, (1.0, 3.0))),
+                         0.2 * np.tanh(3.0 * _smooth(rng, sigma, (1.0, 3.0)))], 1)
     # drone: a wandering 3-D curve, mostly forward
     return np.stack([4.0 * np.tanh(_smooth(rng, sigma, (10, 40)) * 0.2),
                      1.0 * np.tanh(_smooth(rng, sigma, (10, 40)) * 0.2),
@@ -118,10 +118,15 @@ def make_path(profile: str, n_frames: int, seed: int | np.random.Generator, *, s
     trans, rot, pan, segments = _envelopes(rng, n, stretches)
     # arc length travelled at each frame, then the curve re-parameterised by arc length
     s = np.concatenate([[0.0], np.cumsum(speed * trans[:-1])])
+    curve_seed = int(rng.integers(2**63))
     extent = max(s[-1], speed) * 1.5 + 1.0
-    sigma = np.linspace(0.0, extent, 4096)
-    curve = _curve(profile, rng, sigma)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+    while True:  # a curve parameter range long enough to hold the whole arc length
+        sigma = np.linspace(0.0, extent, 4096 if extent < 200 else int(extent * 20))
+        curve = _curve(profile, np.random.default_rng(curve_seed), sigma)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve, axis=0), axis=1))])
+        if arc[-1] >= s[-1] * 1.05:
+            break
+        extent *= 2.0
     pos = np.stack([np.interp(s, arc, curve[:, k]) for k in range(3)], 1)
     pos -= pos[0]
     tangent = np.stack([np.interp(s, arc, np.gradient(curve[:, k], sigma)) for k in range(3)], 1)
