@@ -81,8 +81,17 @@ def classical_flow(
                 w / flow.shape[1]
             )
         ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        for _ in range(iterations):
-            bw = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        finest = a is pyr1[0]
+        for k in range(iterations):
+            if finest and k == iterations - 1:
+                # cv2.remap rounds positions to 1/32 px and bilinear blurs sub-pixel warps (together a bias
+                # of ~0.02 px): the last warp is a cubic spline at full precision
+                from scipy.ndimage import map_coordinates
+
+                bw = map_coordinates(b, [ys + flow[..., 1], xs + flow[..., 0]], order=3, mode="nearest")
+            else:
+                bw = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
             mean = 0.5 * (a + bw)
             ix = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3) / 8.0
             iy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3) / 8.0

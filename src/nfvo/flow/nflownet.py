@@ -5,8 +5,8 @@ residual blocks with transposed convolutions, 2 + 2 blocks, expansion factor 2 (
 What the paper does not say, and nfvo adds because the real frames move 10-100 px per frame:
 
 * The network can start from an initial optical flow (``init="dis"``: OpenCV DIS, a fast matcher) and sees the
-  evidence of that flow's errors: frame 2 warped by it, the brightness residual, and two local correlation
-  volumes (radius 3 at 1/2 and 1/4 resolution) of contrast-normalised images, which are insensitive to the
+  evidence of that flow's errors: frame 2 warped by it, the brightness residual, and three local correlation
+  volumes (radius 3 at 1/2, 1/4 and 1/8 resolution, reaching 6, 12 and 24 px) of contrast-normalised images, which are insensitive to the
   exposure jumps of real sequences. It predicts a smooth correction at 1/4 resolution; the result is projected
   onto the full-resolution gradient of frame 1 (normal flow n = (u.g) g), which is what the loss supervises.
 * With ``init="zero"`` the same network sees the frames alone (the paper's image-only setting).
@@ -120,7 +120,7 @@ class NFlowNet(nn.Module):
         cin = 4 + 2 + ncorr  # n1, n2w, n1-n2w, |residual|; init flow; correlation at 1/2
         self.stem = nn.Sequential(nn.Conv2d(cin, c, 3, 2, 1), nn.ReLU(inplace=True))  # -> 1/4
         self.enc1 = ResBlock(c + ncorr, 2 * c, stride=2)  # -> 1/8 (correlation at 1/4 joins here)
-        self.enc2 = ResBlock(2 * c, 4 * c, stride=2)  # -> 1/16
+        self.enc2 = ResBlock(2 * c + ncorr, 4 * c, stride=2)  # -> 1/16 (correlation at 1/8 joins here)
         self.dec1 = TransposedResBlock(4 * c, 2 * c)  # -> 1/8
         self.dec2 = TransposedResBlock(4 * c, c)  # -> 1/4 (after the skip from enc1)
         self.head = nn.Sequential(
@@ -157,9 +157,14 @@ class NFlowNet(nn.Module):
             [n1, n2, n1 - n2, (i1h - i2w).abs() / 32.0, f0h / (FLOW_SCALE / 2), correlation(n1, n2, r)], dim=1
         )
         s = self.stem(x)
-        corr4 = correlation(F.avg_pool2d(n1, 2), F.avg_pool2d(n2, 2), r)
+        # coarser correlations of the coarser images (normalised after pooling, so structure survives):
+        # radius r at 1/4 and 1/8 of the input reaches 4r and 8r input pixels around the initial flow
+        i1q, i2q = F.avg_pool2d(i1h, 2), F.avg_pool2d(i2w, 2)
+        corr4 = correlation(contrast_normalise(i1q), contrast_normalise(i2q), r)
+        i1e, i2e = F.avg_pool2d(i1q, 2), F.avg_pool2d(i2q, 2)
+        corr8 = correlation(contrast_normalise(i1e, 5), contrast_normalise(i2e, 5), r)
         e1 = self.enc1(torch.cat([s, corr4], dim=1))
-        e2 = self.enc2(e1)
+        e2 = self.enc2(torch.cat([e1, corr8], dim=1))
         d1 = self.dec1(e2)
         d2 = self.dec2(torch.cat([d1, e1], dim=1))
         out = self.head(torch.cat([d2, s, corr4], dim=1))

@@ -33,7 +33,8 @@ class TrainConfig:
 
     steps: int = 4000
     batch: int = 8
-    lr: float = 1e-4
+    lr: float = 3e-4
+    cosine: bool = True  # decay the learning rate to 0 over ``steps`` (half cosine)
     crop: tuple[int, int] = (192, 256)  # (H, W) pixels
     seed: int = 0
     real: str | None = None  # TartanAir-layout folder with depth + pose
@@ -83,31 +84,38 @@ def _downscale(gray1, gray2, flow, valid):
 
 
 def real_pairs(path, frames: tuple[int, int], init_method: str, scales=(1, 2)) -> list[Pair]:
-    """Pairs (i, i+1), both frames inside ``frames`` = [a, b), of a sequence with depth and ground-truth poses."""
-    from nfvo.flow.groundtruth import ground_truth_flow
-    from nfvo.io.sequences import open_sequence
+    """Pairs (i, i+1), both frames inside ``frames`` = [a, b), of a TartanAir-layout folder (depth + poses),
+    with ground truth from :mod:`nfvo.flow.groundtruth`, at full and (scale 2) half resolution."""
+    from nfvo.flow.groundtruth import TartanAirSequence
 
-    seq = open_sequence(path, start=frames[0], stop=frames[1])
-    if not seq.has_depth or seq.ground_truth is None:
-        raise InputError(f"{path}: training needs depth and ground-truth poses (a TartanAir-layout folder)")
-    frames_list = list(seq)
+    seq = TartanAirSequence(path)
+    stop = min(frames[1], len(seq))
+    if stop - frames[0] < 2:
+        raise InputError(f"{path}: frames {frames[0]}..{frames[1] - 1} hold no pair ({len(seq)} frames)")
     out = []
-    for f1, f2 in zip(frames_list[:-1], frames_list[1:], strict=True):
-        flow, valid = ground_truth_flow(f1, f2, seq.camera)
+    for i in range(frames[0], stop - 1):
+        gt = seq.pair(i)
         for s in scales:
-            items = (f1.gray, f2.gray, flow, valid)
+            items = (seq.gray(i), seq.gray(i + 1), gt.flow, gt.valid)
             if s == 2:
                 items = _downscale(*items)
             out.append(_make_pair(*items, init_method))
     return out
 
 
+_SYNTH: dict = {}
+
+
 def synth_pair(index: int, seed: int, crop: tuple[int, int], init_method: str) -> Pair:
     """Synthetic pair ``index`` of the on-the-fly generator (exact flow), at the crop size."""
-    from nfvo.synth.dataset import training_pair
+    from nfvo.synth.dataset import SynthPairs
 
-    s = training_pair(index, seed=seed, size=(crop[1], crop[0]))
-    return _make_pair(s.gray1, s.gray2, s.flow, s.valid, init_method)
+    key = (seed, crop)
+    if key not in _SYNTH:
+        _SYNTH.clear()
+        _SYNTH[key] = SynthPairs(length=10**9, size=(crop[1], crop[0]), seed=seed)
+    s = _SYNTH[key].pair(index)
+    return _make_pair(s.image0, s.image1, s.flow, s.valid, init_method)
 
 
 def _crop(p: Pair, rng, crop) -> tuple[np.ndarray, ...]:
@@ -240,6 +248,9 @@ def train_nflownet(cfg: TrainConfig, run_dir, *, resume: bool = False, on_progre
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            if cfg.cosine:
+                for group in opt.param_groups:
+                    group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / cfg.steps))
             opt.step()
             step += 1
             row_val = ""
@@ -262,7 +273,10 @@ def train_nflownet(cfg: TrainConfig, run_dir, *, resume: bool = False, on_progre
         val_pee = evaluate(model, val)
     wall = wall_before + time.monotonic() - t0
     meta = dict(cfg.meta)
-    meta.update({"steps": step, "wall_s": round(wall, 1), "train_config": _jsonable(asdict(cfg)),
+    data = {"real": f"{cfg.real} pairs in frames {list(cfg.train_frames)} at scales 1 and 1/2"} if cfg.real else {}
+    if cfg.synth_fraction > 0:
+        data["synthetic"] = f"nfvo.synth.dataset.SynthPairs(seed={cfg.seed}, size={cfg.crop[1]}x{cfg.crop[0]})"
+    meta.update({"data": data, "synth_fraction": cfg.synth_fraction, "steps": step, "wall_s": round(wall, 1), "train_config": _jsonable(asdict(cfg)),
                  "val_pee": None if val_pee is None or math.isnan(val_pee) else round(val_pee, 4),
                  "val_frames": list(cfg.val_frames) if val else None})
     out = run_dir / "nflownet.pt"

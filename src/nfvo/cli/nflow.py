@@ -1,0 +1,127 @@
+"""``nfvo nflow SEQ --out DIR``: dense normal flow of every consecutive pair of a sequence, as .npy (+ png)."""
+
+from __future__ import annotations
+
+import click
+
+from nfvo.cli._common import err_console, print_json, warn
+from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
+
+METHOD_CHOICES = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium", "farneback")
+
+
+@click.command()
+@click.argument("path", type=click.Path())
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Output folder: DIR/%06d.npy per pair (float32 H x W x 2, pixels, zeros where undefined).")
+@click.option("--method", type=click.Choice(METHOD_CHOICES), default="nflownet", show_default=True,
+              help="nflownet (shipped network), classical (coarse-to-fine derivative normal flow), derivative "
+                   "(one-step -I_t grad I/|grad I|^2), or an OpenCV optical flow projected on the gradient.")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None,
+              help="NFlowNet checkpoint to use instead of the shipped one.")
+@click.option("--png", is_flag=True, help="Also write DIR/%06d.png: direction as hue, magnitude as brightness.")
+@click.option("--confidence", is_flag=True,
+              help="Also write DIR/%06d_conf.npy (float32 H x W in (0, 1], higher = more reliable; "
+                   "1/(1 + predicted |error| in px)); shown as saturation in the png. nflownet only.")
+@click.option("--min-gradient", type=click.FloatRange(min=0.0), default=4.0, show_default=True,
+              help="|grad I| (grey levels/px) below which normal flow is undefined (written as 0).")
+@click.option("--max-flow", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Magnitude (px) shown at full brightness in the png (default: 99th percentile of each pair).")
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch/OpenCV threads (default: all).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary instead of a progress bar.")
+@sequence_options
+def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flow, threads, as_json, **options):
+    """Write the normal flow of each consecutive pair (i, i+1) of the sequence at PATH into DIR.
+
+    Files are named by i, the position of the pair's first frame in the selection (zero-based), at the
+    sequence's input resolution (after --resize/--max-width).
+    """
+    from pathlib import Path
+
+    import numpy as np
+
+    from nfvo.errors import CalibrationError, NfvoError
+    from nfvo.flow.infer import NormalFlowEstimator
+    from nfvo.io.files import atomic_path
+    from nfvo.io.sequences import open_sequence
+
+    if confidence and method != "nflownet":
+        raise NfvoError(f"--confidence needs --method nflownet (method {method} has no error model yet)")
+    if threads is not None:
+        import cv2
+        import torch
+
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+    seq_kwargs = sequence_kwargs(options)
+    try:
+        seq = open_sequence(path, **seq_kwargs, warn=warn)
+    except CalibrationError:
+        # normal flow in pixels needs no intrinsics: a plain folder or video without them is fine here
+        if any(seq_kwargs.get(k) is not None for k in ("fx", "fy", "cx", "cy", "fov")):
+            raise
+        seq = open_sequence(path, **{**seq_kwargs, "fov": 60.0}, warn=warn)
+    if len(seq) < 2:
+        raise NfvoError(f"{path}: need at least 2 frames for a pair, the selection has {len(seq)}")
+    estimator = NormalFlowEstimator(method, weights, min_gradient)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = 0
+
+    def run(advance):
+        nonlocal written
+        prev = None
+        for pos, frame in enumerate(seq):
+            if prev is not None:
+                nf = estimator(prev.gray, frame.gray)
+                i = pos - 1
+                with atomic_path(out / f"{i:06d}.npy") as tmp:
+                    np.save(tmp, nf.n)
+                if confidence:
+                    with atomic_path(out / f"{i:06d}_conf.npy") as tmp:
+                        np.save(tmp, nf.confidence)
+                if png:
+                    _write_png(out / f"{i:06d}.png", nf, max_flow, confidence)
+                written += 1
+                advance()
+            prev = frame
+
+    if as_json:
+        run(lambda: None)
+    else:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+        with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                      TimeRemainingColumn(), console=err_console(), transient=True) as progress:
+            task = progress.add_task(f"normal flow ({method})", total=len(seq) - 1)
+            run(lambda: progress.advance(task))
+    summary = {"out": str(out), "pairs": written, "method": method, "width": seq.camera.width,
+               "height": seq.camera.height, "png": png, "confidence": confidence}
+    if method == "nflownet":
+        summary["weights"] = str(weights) if weights else "shipped"
+    if as_json:
+        print_json(summary)
+    else:
+        err_console().print(f"wrote {written} normal-flow fields ({method}) to {out}")
+
+
+def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
+    """Direction as hue, magnitude as brightness (saturation = confidence when asked); black = undefined."""
+    import cv2
+    import numpy as np
+
+    from nfvo.io.files import atomic_path
+
+    mag = np.linalg.norm(nf.n, axis=-1)
+    scale = max_flow or (float(np.percentile(mag[nf.mask], 99)) if nf.mask.any() else 1.0) or 1.0
+    hue = (np.degrees(np.arctan2(nf.n[..., 1], nf.n[..., 0])) % 360.0) / 2.0  # OpenCV hue 0-180
+    sat = nf.confidence if with_confidence and nf.confidence is not None else np.ones_like(mag)
+    val = np.clip(mag / scale, 0.0, 1.0)
+    hsv = np.stack([hue, sat * 255.0, val * 255.0], axis=-1)
+    hsv = np.where(nf.mask[..., None], hsv, 0.0).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)):
+            raise OSError(f"could not write {path}")
+
+
+COMMANDS = [nflow]
