@@ -1,0 +1,157 @@
+"""``nfvo track SEQ --out traj.txt``: the whole visual odometry, sequence in, TUM trajectory out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from nfvo.cli._common import console, err_console, print_json, warn
+from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
+
+# Same as nfvo.track.FLOWS / SCALES and nfvo.pose.init.INITS (not imported: --help reads no NumPy).
+_FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
+_INITS = ("posenet", "search", "constant-velocity")
+_SCALES = ("posenet", "gt", "none")
+_PIPELINE = [
+    click.option("--flow", type=click.Choice(_FLOWS), default="auto", show_default=True,
+                 help="Normal flow: auto = NFlowNet when its checkpoint is shipped, else dis-medium; "
+                      "groundtruth = from depth + ground-truth poses (evaluation upper bound)."),
+    click.option("--weights", type=click.Path(dir_okay=False), default=None,
+                 help="NFlowNet checkpoint (implies --flow nflownet) [default: shipped]."),
+    click.option("--posenet-weights", type=click.Path(dir_okay=False), default=None,
+                 help="PoseNet checkpoint [default: shipped]."),
+    click.option("--init", type=click.Choice(_INITS), default="search", show_default=True,
+                 help="Start of the cheirality layer: PoseNet's pose (+ the previous pair's), a coarse search "
+                      "over translation directions, or the previous pair's solution."),
+    click.option("--scale", type=click.Choice(_SCALES), default="posenet", show_default=True,
+                 help="Step length: PoseNet's |V|, the ground truth's step length (evaluation protocol: "
+                      "needs ground truth), or unit steps."),
+    click.option("--work-width", type=click.IntRange(min=32), default=320, show_default=True,
+                 help="Frames wider than this are shrunk for flow and pose (intrinsics scaled)."),
+    click.option("--max-pixels", type=click.IntRange(min=30), default=1500, show_default=True,
+                 help="Pixels the cheirality layer sees per pair."),
+    click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
+                 help="Fraction of valid pixels kept by --score before sampling --max-pixels."),
+    click.option("--score", type=click.Choice(["gradient", "confidence"]), default="gradient", show_default=True,
+                 help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet)."),
+    click.option("--weighting", type=click.Choice(["uniform", "confidence", "gradient"]), default="uniform",
+                 show_default=True, help="Per-pixel weights in the cheirality loss."),
+    click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+                 help="Where the networks run."),
+]
+
+
+def pipeline_options(func):
+    """The options of the pipeline, shared by ``nfvo track`` and ``nfvo pose``."""
+    for option in reversed(_PIPELINE):
+        func = option(func)
+    return func
+
+
+def config_from(o: dict):
+    """TrackConfig from the command's options (pops them)."""
+    from nfvo.track import TrackConfig
+
+    flow = o.pop("flow")
+    weights = o.pop("weights")
+    if weights is not None and flow == "auto":
+        flow = "nflownet"
+    return TrackConfig(flow=flow, flow_weights=weights, init=o.pop("init"), scale=o.pop("scale"),
+                       posenet_weights=o.pop("posenet_weights"), work_width=o.pop("work_width"),
+                       max_pixels=o.pop("max_pixels"), keep=o.pop("keep"), score=o.pop("score"),
+                       weighting=o.pop("weighting"), device=o.pop("device"))
+
+
+def open_checked(path: str, seq_kwargs: dict, config):
+    """The sequence, with every frame's size checked and the options that need ground truth validated."""
+    from nfvo.errors import NfvoError
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(path, **seq_kwargs, warn=warn)
+    seq.check_sizes()
+    if (config.scale == "gt" or config.flow == "groundtruth") and seq.ground_truth is None:
+        raise NfvoError(f"{path}: --scale gt / --flow groundtruth need ground truth; pass --gt FILE")
+    if config.flow == "groundtruth" and not seq.has_depth:
+        raise NfvoError(f"{path}: --flow groundtruth needs depth maps (TartanAir or TUM layout)")
+    return seq
+
+
+def run_with_progress(seq, out, config, *, resume, quiet, label, pairs_out=None):
+    from nfvo.track import track
+
+    if quiet:
+        return track(seq, out, config, resume=resume, pairs_out=pairs_out)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} fps"),
+                  TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=err_console(),
+                  transient=False) as progress:
+        task = progress.add_task(label, total=len(seq), fps="-", info="")
+
+        def on_pair(pair, done):
+            speed = progress.tasks[0].speed
+            progress.update(task, completed=done, fps=f"{speed:.1f}" if speed else "-",
+                            info=f"{pair.policy}" if pair.policy != "solved" else "")
+
+        return track(seq, out, config, resume=resume, on_pair=on_pair, pairs_out=pairs_out)
+
+
+@click.command("track")
+@click.argument("seq", metavar="SEQ")
+@click.option("--out", required=True, type=click.Path(dir_okay=False),
+              help="TUM trajectory (camera-to-world, the sequence's timestamps, first pose identity).")
+@pipeline_options
+@sequence_options
+@click.option("--resume", is_flag=True, help="Continue a killed run from OUT.partial.")
+@click.option("--plot", type=click.Path(dir_okay=False), default=None,
+              help="PNG of the trajectory against the ground truth (needs ground truth).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary (frames, fps, per-stage ms, flags).")
+def track_cmd(seq: str, out: str, resume: bool, plot: str | None, as_json: bool, **options) -> None:
+    """Track the camera through SEQ (any layout `nfvo info` reads) and write its trajectory.
+
+    Normal flow -> PoseNet / search start -> cheirality layer -> scale -> chained poses, streamed to OUT.partial
+    and renamed to OUT at the end. With --gt FILE, ATE (Sim3-aligned) and RPE are printed as `nfvo eval` would.
+    """
+    from nfvo.errors import NfvoError
+
+    seq_kwargs = sequence_kwargs(options)
+    gt_given = seq_kwargs.get("gt") is not None
+    config = config_from(options)
+    sequence = open_checked(seq, seq_kwargs, config)
+    if plot and sequence.ground_truth is None:
+        raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
+    summary = run_with_progress(sequence, out, config, resume=resume, quiet=as_json, label="track")
+    result = None
+    if gt_given or plot:
+        from nfvo.io.trajectory import read_trajectory
+        from nfvo.metrics.evaluate import EvalOptions, evaluate
+
+        result = evaluate(read_trajectory(out, "tum"), sequence.ground_truth, EvalOptions())
+        if plot:
+            from nfvo.io.files import atomic_path
+            from nfvo.metrics.plots import plot_eval
+
+            with atomic_path(plot) as tmp:
+                plot_eval(result, tmp, title=f"nfvo track {Path(seq).name}  vs  ground truth")
+    d = summary.to_dict()
+    if result is not None:
+        d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
+                     "rpe_rot": result.rpe.rot.as_dict(), "matched": result.matched,
+                     "scale": result.alignment.scale}
+    if as_json:
+        print_json(d)
+        return
+    stages = "  ".join(f"{k} {v:.1f}" for k, v in summary.stage_ms.items())
+    flags = ", ".join(f"{k} {v}" for k, v in sorted(summary.policies.items()))
+    resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
+    console().print(f"{summary.frames} poses -> {out}{resumed}: {summary.fps:.1f} pairs/s at "
+                    f"{summary.work_size[0]}x{summary.work_size[1]}, flow {summary.flow}, init {config.init}, "
+                    f"scale {config.scale}")
+    console().print(f"  ms/pair: {stages}   pairs: {flags}", style="dim")
+    if result is not None:
+        console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "
+                        f"{result.rpe.trans.rmse:.4f} m   rot {result.rpe.rot.rmse:.4f} deg")
+
+
+COMMANDS = [track_cmd]

@@ -1,0 +1,128 @@
+"""Starting points of the cheirality layer, and the batched multi-start solve that picks among them.
+
+Three sources of (V0, Omega0), all in the camera frame at t (x right, y down, z forward), Omega in rad/frame:
+
+- ``posenet``: the learned coarse pose (:mod:`nfvo.pose.posenet`), plus the previous pair's solution as a
+  second start when there is one.
+- ``search``: no learned prior. Translation directions on a Fibonacci half-sphere (the layer tries both signs of
+  each start itself); for each, Omega from the pixels whose translational normal flow vanishes (g.A(x).V ~ 0,
+  where n = g.B(x).Omega exactly), then the cheirality objective ranks the candidates and the best few go to
+  the layer.
+- ``constant-velocity``: the previous pair's solution (the first pair falls back to ``search``).
+
+:func:`solve_multistart` runs the layer once, batched over all starts, and keeps the lowest final loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+INITS = ("posenet", "search", "constant-velocity")
+
+
+def fibonacci_hemisphere(count: int) -> np.ndarray:
+    """(count, 3) unit vectors spread evenly over the half-sphere z >= 0 (forward-looking hemisphere)."""
+    k = np.arange(count) + 0.5
+    z = 1.0 - k / count  # uniform in z over (0, 1]: equal-area
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def _rows(g: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """a = g.A(x) and b = g.B(x), each (N, 3), for unit gradients g (N, 2) at calibrated xy (N, 2)."""
+    gx, gy, x, y = g[:, 0], g[:, 1], xy[:, 0], xy[:, 1]
+    a = np.stack([-gx, -gy, gx * x + gy * y], axis=-1)
+    b = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], axis=-1)
+    return a, b
+
+
+def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.15, ridge: float = 1e-6) -> np.ndarray:
+    """Omega (K, 3) rad/frame for each candidate direction V (K, 3), from the pixels where g.A(x).V ~ 0.
+
+    At such pixels the normal flow is purely rotational, n = g.B(x).Omega, whatever the depth; the ``fraction``
+    of pixels with the smallest |g.A V| / |g.A| give a 3x3 least-squares problem per candidate.
+
+    Args:
+        n: (N,) calibrated normal-flow magnitudes; g: (N, 2) calibrated unit gradients; xy: (N, 2) calibrated.
+    """
+    a, b = _rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
+    n = np.asarray(n, np.float64)
+    ratio = np.abs(V @ a.T) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)  # (K, N)
+    m = max(12, int(fraction * len(n)))
+    idx = np.argpartition(ratio, min(m, len(n)) - 1, axis=1)[:, :m]  # (K, m)
+    B = b[idx]  # (K, m, 3)
+    rhs = n[idx]
+    BtB = np.einsum("kmi,kmj->kij", B, B) + ridge * np.eye(3)
+    Btn = np.einsum("kmi,km->ki", B, rhs)
+    return np.linalg.solve(BtB, Btn[..., None])[..., 0]
+
+
+def cheirality_loss(n, g, xy, V: np.ndarray, Omega: np.ndarray, weights=None) -> np.ndarray:
+    """Weighted mean hinge^2 of -rho / median|n| (K,) for candidates V, Omega (K, 3): the layer's objective."""
+    a, b = _rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
+    n = np.asarray(n, np.float64)
+    w = np.ones_like(n) if weights is None else np.asarray(weights, np.float64)
+    w = w / w.sum()
+    s = max(float(np.median(np.abs(n))), 1e-12)
+    rho = (V @ a.T) * (n[None] - Omega @ b.T)
+    return (np.maximum(-rho / s, 0.0) ** 2 * w).sum(1)
+
+
+def search_starts(n, g, xy, weights=None, *, directions: int = 48, best: int = 3,
+                  omega_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse search over translation directions: the ``best`` starts (V0 (K, 3) unit, Omega0 (K, 3) rad/frame).
+
+    Both signs of every direction are scored (the hemisphere grid and its mirror); ``omega_prior`` (3,), when
+    given, is scored as the rotation of every direction too.
+    """
+    H = fibonacci_hemisphere(directions)
+    V = np.concatenate([H, -H])
+    Om = rotation_given_translation(n, g, xy, V)
+    if omega_prior is not None:
+        V = np.concatenate([V, V])
+        Om = np.concatenate([Om, np.broadcast_to(np.asarray(omega_prior, np.float64), Om.shape)])
+    loss = cheirality_loss(n, g, xy, V, Om, weights)
+    order = np.argsort(loss)
+    picked: list[int] = []
+    for i in order:  # distinct directions only: the layer handles the sign
+        if all(abs(float(V[i] @ V[j])) < 0.95 for j in picked):
+            picked.append(int(i))
+        if len(picked) == best:
+            break
+    return V[picked], Om[picked]
+
+
+@dataclass
+class Start:
+    """Starting points of one pair: V0 (K, 3), Omega0 (K, 3) rad/frame and the name of each (K,)."""
+
+    V: np.ndarray
+    Omega: np.ndarray
+    names: list[str]
+
+
+def solve_multistart(sample, start: Start, **layer_options):
+    """Run the cheirality layer from every start in one batch; return (PoseResult row dict, winner index).
+
+    Args:
+        sample: :class:`~nfvo.pose.sampling.PixelSample` (calibrated units).
+        start: the starts.
+        layer_options: passed to :func:`nfvo.pose.cheirality.cheirality_pose`.
+    """
+    import torch
+
+    from nfvo.pose.cheirality import cheirality_pose
+
+    K = len(start.names)
+    n = torch.from_numpy(sample.n).expand(K, -1)
+    g = torch.from_numpy(sample.g).expand(K, -1, -1)
+    xy = torch.from_numpy(sample.xy).expand(K, -1, -1)
+    w = torch.from_numpy(sample.weights).expand(K, -1)
+    res = cheirality_pose(n, g, xy, torch.from_numpy(start.V).float(), torch.from_numpy(start.Omega).float(),
+                          weights=w, **layer_options)
+    loss = torch.where(torch.isfinite(res.loss), res.loss, torch.full_like(res.loss, float("inf")))
+    k = int(torch.argmin(loss))
+    return res, k

@@ -1,0 +1,505 @@
+"""The pipeline: sequence -> normal flow -> init -> cheirality -> scale -> chained trajectory, streamed and resumable.
+
+Conventions: poses camera-to-world ``T_wc`` (metres; camera x right, y down, z forward). A pair (i -> j) gives
+``T_rel = T_wc(i)^-1 T_wc(j)`` built from the layer's unit V, the scale s and Omega as
+``discrete_from_velocity(s V, Omega)`` (R = exp(Omega), t = s V), and the chain is ``T_wc(j) = T_wc(i) T_rel``.
+
+Degenerate pairs (the layer's flags) never give a NaN pose:
+
+- ``no_motion`` (static pair): identity motion.
+- ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined).
+- ``too_few_pixels``, ``bad_start``, non-finite output, or a solve the layer calls unreliable while the previous
+  pair was reliable: the previous pair's motion is repeated (constant velocity); identity for the first pair.
+
+Streaming: one pose line is appended (and flushed) to ``OUT.partial`` per frame, with the full-precision state
+(last pose, last motion) in ``OUT.partial.state.json``; at the end ``OUT.partial`` is renamed to ``OUT``. Memory
+does not grow with the sequence. ``resume=True`` continues from the state file, so a killed run finishes with the
+same bytes as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nfvo.errors import InputError, NfvoError
+from nfvo.geometry.camera import Camera
+from nfvo.geometry.lie import inverse, matrix_to_quat
+from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
+
+SCALES = ("posenet", "gt", "none")
+FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
+FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")
+STAGES = ("read", "flow", "sample", "init", "solve", "write")
+
+
+@dataclass
+class TrackConfig:
+    """Settings of the pipeline (defaults are the benchmarked ones; see benchmarks/vo_accuracy.py).
+
+    Attributes:
+        flow: normal-flow method; ``auto`` = NFlowNet when its checkpoint is shipped, else ``dis-medium``;
+            ``groundtruth`` = from depth and ground-truth poses (an upper bound for evaluation only).
+        flow_weights: NFlowNet checkpoint (None: shipped).
+        init: ``posenet`` | ``search`` | ``constant-velocity`` (:mod:`nfvo.pose.init`).
+        scale: ``posenet`` (|V| of PoseNet), ``gt`` (step length from ground truth: evaluation protocol), ``none``.
+        posenet_weights: PoseNet checkpoint (None: shipped).
+        work_width: frames wider than this are shrunk (area) for flow and pose (intrinsics scaled).
+        max_pixels, keep, score, weighting: pixel selection (:func:`nfvo.pose.sampling.sample_pixels`).
+        search_directions, search_best: the coarse search grid and how many of its starts the layer refines.
+        max_iter: cheirality LM iteration limit. threads: torch threads (1 is fastest for this batch size).
+        device: ``cpu`` or ``cuda`` (networks only; the layer's small solves stay on the CPU).
+    """
+
+    flow: str = "auto"
+    flow_weights: str | None = None
+    init: str = "search"
+    scale: str = "posenet"
+    posenet_weights: str | None = None
+    work_width: int = 320
+    max_pixels: int = 1500
+    keep: float = 0.5
+    score: str = "gradient"
+    weighting: str = "uniform"
+    search_directions: int = 48
+    search_best: int = 2
+    max_iter: int = 25
+    threads: int = 1
+    device: str = "cpu"
+
+    def fingerprint(self) -> str:
+        """Hash of the settings that change the output (a resumed run must use the same)."""
+        d = asdict(self)
+        d.pop("device")
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class PairResult:
+    """One frame pair (i -> j) after the whole chain.
+
+    Attributes:
+        index0, index1: frame positions in the sequence; t0, t1: their timestamps (s).
+        V: (3,) unit translation direction, camera frame at i (zero for static / pure-rotation pairs).
+        scale: metres per frame applied to V (1 for ``scale=none``).
+        Omega: (3,) rad/frame, camera frame at i.
+        T_rel: (4, 4) pose of camera j in camera i's frame as chained.
+        loss, violation_rate, iterations, converged, reliable: the cheirality layer's diagnostics.
+        flags: the layer's degeneracy flags that were set.
+        init: which start won (``posenet``, ``previous``, ``search``); policy: what the chain used
+            (``solved``, ``static``, ``pure-rotation``, ``repeat-previous``).
+        valid_pixels: pixels the layer used. ms: per-stage milliseconds.
+    """
+
+    index0: int
+    index1: int
+    t0: float
+    t1: float
+    V: np.ndarray
+    scale: float
+    Omega: np.ndarray
+    T_rel: np.ndarray
+    loss: float
+    violation_rate: float
+    iterations: int
+    converged: bool
+    reliable: bool
+    flags: list[str]
+    init: str
+    policy: str
+    valid_pixels: int
+    ms: dict = field(default_factory=dict)
+
+    def row(self) -> dict:
+        """Flat dict for CSV / JSON."""
+        return {
+            "index0": self.index0, "index1": self.index1, "t0": self.t0, "t1": self.t1,
+            "vx": float(self.V[0]), "vy": float(self.V[1]), "vz": float(self.V[2]), "scale": self.scale,
+            "wx": float(self.Omega[0]), "wy": float(self.Omega[1]), "wz": float(self.Omega[2]),
+            "loss": self.loss, "violation_rate": self.violation_rate, "iterations": self.iterations,
+            "converged": self.converged, "reliable": self.reliable, "flags": "|".join(self.flags),
+            "init": self.init, "policy": self.policy, "valid_pixels": self.valid_pixels,
+        }
+
+
+CSV_COLUMNS = list(PairResult(0, 0, 0.0, 0.0, np.zeros(3), 0.0, np.zeros(3), np.eye(4), 0.0, 0.0, 0, False, False,
+                              [], "", "", 0).row())
+
+
+def resolve_flow(method: str) -> str:
+    """``auto`` -> ``nflownet`` when the shipped checkpoint exists, else ``dis-medium``."""
+    if method != "auto":
+        return method
+    return "nflownet" if (Path(__file__).parent / "weights" / "nflownet.pt").is_file() else "dis-medium"
+
+
+def _resize(gray: np.ndarray, camera: Camera, work: Camera) -> np.ndarray:
+    if (work.width, work.height) == (camera.width, camera.height):
+        return gray
+    import cv2
+
+    return cv2.resize(gray, (work.width, work.height), interpolation=cv2.INTER_AREA)
+
+
+class PairEstimator:
+    """Relative motion of frame pairs: normal flow -> pixels -> starts -> cheirality -> scale -> policy.
+
+    Holds the networks and the previous pair's motion (for ``constant-velocity`` starts and the degenerate
+    policy). Call :meth:`__call__` with consecutive frames in order.
+    """
+
+    def __init__(self, camera: Camera, config: TrackConfig):
+        import torch
+
+        from nfvo.pose.init import INITS
+
+        if config.init not in INITS:
+            raise NfvoError(f"unknown --init {config.init!r}; choose one of {', '.join(INITS)}")
+        if config.scale not in SCALES:
+            raise NfvoError(f"unknown --scale {config.scale!r}; choose one of {', '.join(SCALES)}")
+        if config.device == "cuda" and not torch.cuda.is_available():
+            raise NfvoError("--device cuda: no CUDA device is available; use --device cpu")
+        torch.set_num_threads(config.threads)
+        self.config = config
+        self.camera = camera
+        self.work = camera if camera.width <= config.work_width else camera.resized(
+            config.work_width, max(1, int(round(camera.height * config.work_width / camera.width))))
+        self.flow_method = resolve_flow(config.flow)
+        self.flow = None
+        if self.flow_method != "groundtruth":
+            from nfvo.flow.infer import NormalFlowEstimator
+
+            weights = config.flow_weights if self.flow_method == "nflownet" else None
+            self.flow = NormalFlowEstimator(self.flow_method, weights)
+        self.posenet = None
+        if config.init == "posenet" or config.scale == "posenet":
+            from nfvo.pose.posenet import load_posenet
+
+            self.posenet = load_posenet(config.posenet_weights, device=config.device)
+        self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
+        self.prev_reliable = False
+
+    # state for --resume ----------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"prev": None if self.prev is None else [self.prev[0].tolist(), self.prev[1].tolist()],
+                "prev_reliable": self.prev_reliable}
+
+    def restore(self, state: dict) -> None:
+        p = state.get("prev")
+        self.prev = None if p is None else (np.array(p[0]), np.array(p[1]))
+        self.prev_reliable = bool(state.get("prev_reliable", False))
+
+    # ------------------------------------------------------------------------------------------------
+    def normal_flow(self, f0, f1):
+        """NormalFlow of the pair at the working resolution."""
+        g0 = _resize(f0.gray, self.camera, self.work)
+        g1 = _resize(f1.gray, self.camera, self.work)
+        if self.flow_method != "groundtruth":
+            return self.flow(g0, g1)
+        return groundtruth_normal_flow(f0, f1, g0, self.camera, self.work)
+
+    def __call__(self, f0, f1, ms: dict | None = None) -> PairResult:
+        """Motion of the pair (f0 -> f1), two :class:`~nfvo.io.sequences.Frame` objects of one camera."""
+        import torch
+
+        from nfvo.pose.cheirality import MIN_PIXELS
+        from nfvo.pose.init import Start, search_starts, solve_multistart
+        from nfvo.pose.sampling import sample_pixels
+
+        cfg = self.config
+        ms = {} if ms is None else ms
+        clock = time.perf_counter()
+
+        def lap(name):
+            nonlocal clock
+            now = time.perf_counter()
+            ms[name] = ms.get(name, 0.0) + 1e3 * (now - clock)
+            clock = now
+
+        nf = self.normal_flow(f0, f1)
+        lap("flow")
+        sample = sample_pixels(nf, self.work, max_pixels=cfg.max_pixels, keep=cfg.keep, score=cfg.score,
+                               weighting=cfg.weighting, seed=int(f0.index))
+        lap("sample")
+        prior = None
+        if self.posenet is not None:
+            prior = self.posenet.predict(nf, self.work)  # (V metres/frame, Omega rad/frame)
+        starts_V, starts_O, names = [], [], []
+        if cfg.init == "posenet" and prior is not None:
+            starts_V.append(prior[0]), starts_O.append(prior[1]), names.append("posenet")
+        if cfg.init in ("posenet", "constant-velocity") and self.prev is not None and np.linalg.norm(self.prev[0]) > 0:
+            starts_V.append(self.prev[0]), starts_O.append(self.prev[1]), names.append("previous")
+        if (cfg.init == "search" or not names) and len(sample) >= MIN_PIXELS:
+            sub = slice(None, None, max(1, len(sample) // 800))  # the search needs no more pixels than this
+            V, O = search_starts(sample.n[sub], sample.g[sub], sample.xy[sub], sample.weights[sub],
+                                 directions=cfg.search_directions, best=cfg.search_best,
+                                 omega_prior=None if self.prev is None else self.prev[1])
+            starts_V.extend(V), starts_O.extend(O), names.extend(["search"] * len(V))
+        lap("init")
+        flags: list[str] = []
+        if len(sample) < MIN_PIXELS or not names:
+            flags = ["too_few_pixels"]
+            V, Om, loss, viol, iters, conv, reliable, won = np.zeros(3), np.zeros(3), float("nan"), float("nan"), \
+                0, False, False, "none"
+        else:
+            start = Start(np.asarray(starts_V, np.float64), np.asarray(starts_O, np.float64), names)
+            with torch.no_grad():
+                res, k = solve_multistart(sample, start, max_iter=cfg.max_iter)
+            row = res[k]
+            V, Om = np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64)
+            loss, viol, iters = float(row["loss"]), float(row["violation_rate"]), int(row["iterations"])
+            conv, reliable, won = bool(row["converged"]), bool(row["reliable"]), names[k]
+            flags = [f for f in FLAGS if row[f]]
+        lap("solve")
+        scale = self._scale(f0, f1, prior)
+        V, scale, Om, policy = self._policy(V, scale, Om, flags, reliable)
+        T_rel = discrete_from_velocity(scale * V, Om)[0]
+        self.prev = velocity_from_discrete(T_rel[None])
+        self.prev = (self.prev[0][0], self.prev[1][0])
+        self.prev_reliable = policy == "solved" and reliable
+        return PairResult(int(f0.index), int(f1.index), float(f0.timestamp), float(f1.timestamp), V, float(scale),
+                          Om, T_rel, loss, viol, iters, conv, reliable, flags, won, policy, len(sample), ms)
+
+    def _scale(self, f0, f1, prior) -> float:
+        cfg = self.config
+        if cfg.scale == "none":
+            return 1.0
+        if cfg.scale == "gt":
+            if f0.gt_pose is None or f1.gt_pose is None:
+                prev = 0.0 if self.prev is None else float(np.linalg.norm(self.prev[0]))
+                return prev if prev > 0 else 1.0
+            return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
+        return float(np.linalg.norm(prior[0]))
+
+    def _policy(self, V, scale, Om, flags, reliable):
+        """The degenerate-pair policy of the module docstring: (V, scale, Omega, policy name)."""
+        finite = np.isfinite(V).all() and np.isfinite(Om).all() and np.isfinite(scale)
+        if finite and "no_motion" in flags:
+            return np.zeros(3), 0.0, np.zeros(3), "static"
+        if finite and "pure_rotation" in flags:
+            return np.zeros(3), 0.0, Om, "pure-rotation"
+        repeat = (not finite or "too_few_pixels" in flags or "bad_start" in flags
+                  or (not reliable and self.prev_reliable))
+        if repeat:
+            if self.prev is None:
+                return np.zeros(3), 0.0, np.zeros(3), "repeat-previous"
+            t, w = self.prev
+            s = float(np.linalg.norm(t))
+            return (t / s if s > 0 else np.zeros(3)), s, w.copy(), "repeat-previous"
+        return V / np.linalg.norm(V), scale, Om, "solved"
+
+
+def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work: Camera):
+    """NormalFlow from frame i's depth and the ground-truth relative pose, at the working resolution."""
+    import cv2
+
+    from nfvo.flow.infer import DEFAULT_MIN_GRADIENT, NormalFlow
+    from nfvo.geometry.warp import flow_from_depth, gradient_direction, image_gradient
+
+    if f0.depth is None or f1.depth is None or f0.gt_pose is None or f1.gt_pose is None:
+        raise InputError(f"{f0.path}: --flow groundtruth needs depth and ground-truth poses for every frame")
+    size = (work.width, work.height)
+    d0, d1 = (d if d.shape[::-1] == size else cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+              for d in (f0.depth, f1.depth))
+    flow, valid = flow_from_depth(d0, inverse(f0.gt_pose) @ f1.gt_pose, work, d1)
+    g, mag = gradient_direction(image_gradient(gray0_work))
+    mask = valid & (mag >= DEFAULT_MIN_GRADIENT)
+    n = np.where(mask[..., None], (flow * g).sum(-1, keepdims=True) * g, 0.0).astype(np.float32)
+    return NormalFlow(n, g, mag, mask, None, None, "groundtruth", flow)
+
+
+# ----------------------------------------------------------------------------------------------- chaining
+
+
+def chain(T_rels: Iterable[np.ndarray], T0: np.ndarray | None = None) -> np.ndarray:
+    """Camera-to-world poses (N+1, 4, 4) from N relative poses ``T_wc(i)^-1 T_wc(i+1)``, starting at T0 (identity)."""
+    poses = [np.eye(4) if T0 is None else np.asarray(T0, np.float64)]
+    for T in T_rels:
+        poses.append(poses[-1] @ T)
+    return np.stack(poses)
+
+
+def tum_line(timestamp: float, T_wc: np.ndarray) -> str:
+    """One TUM line ``t tx ty tz qx qy qz qw`` formatted exactly as :func:`nfvo.io.trajectory.write_trajectory`."""
+    q = matrix_to_quat(T_wc[None, :3, :3])[0]
+    values = [*T_wc[:3, 3], *q]
+    return f"{timestamp:.9f} " + " ".join(repr(float(v)) for v in values) + "\n"
+
+
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+
+
+@dataclass
+class TrackSummary:
+    """What a run did. stage_ms: mean milliseconds per pair of each stage; counts of flags, policies, inits."""
+
+    out: str
+    frames: int
+    pairs: int
+    wall_s: float
+    fps: float
+    stage_ms: dict
+    flags: dict
+    policies: dict
+    inits: dict
+    flow: str
+    resumed_from: int = 0
+    work_size: tuple[int, int] = (0, 0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _partial_paths(out: Path) -> tuple[Path, Path]:
+    return out.with_name(out.name + ".partial"), out.with_name(out.name + ".partial.state.json")
+
+
+def _write_state(path: Path, state: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(state))
+    os.replace(tmp, path)
+
+
+def _read_resume(out: Path, partial: Path, state_path: Path, fingerprint: str, n_frames: int):
+    """(state or None, complete) of a previous run for --resume."""
+    if state_path.is_file() and partial.is_file():
+        try:
+            state = json.loads(state_path.read_text())
+        except (OSError, ValueError):
+            raise InputError(f"{state_path}: unreadable resume state; delete it and {partial} to start over") from None
+        if state.get("fingerprint") != fingerprint:
+            raise InputError(f"{partial}: written with other settings; rerun with the same options or drop --resume")
+        return state, False
+    if out.is_file():
+        lines = [ln for ln in out.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+        if len(lines) == n_frames:
+            return None, True
+        raise InputError(f"{out}: exists with {len(lines)} of {n_frames} poses and no resume state "
+                         f"({state_path.name}); drop --resume to start over")
+    return None, False
+
+
+def track(
+    seq,
+    out: str | os.PathLike,
+    config: TrackConfig | None = None,
+    *,
+    resume: bool = False,
+    on_pair: Callable[[PairResult, int], None] | None = None,
+    pairs_out: Callable[[PairResult], None] | None = None,
+) -> TrackSummary:
+    """Run the pipeline over a :class:`~nfvo.io.sequences.Sequence` and write its TUM trajectory to ``out``.
+
+    Args:
+        seq: the sequence (any layout); its timestamps become the trajectory's.
+        out: TUM file (camera-to-world; the first pose is identity).
+        config: :class:`TrackConfig`.
+        resume: continue a killed run from ``out.partial`` (see the module docstring).
+        on_pair: callback(pair, frames_done) after each pair (progress).
+        pairs_out: callback(pair) receiving every pair (``nfvo pose`` writes them as CSV).
+    Returns:
+        :class:`TrackSummary`.
+    """
+    config = config or TrackConfig()
+    out = Path(out)
+    partial, state_path = _partial_paths(out)
+    n_frames = len(seq)
+    if n_frames < 2:
+        raise InputError(f"{seq.path}: {n_frames} frame selected; tracking needs at least 2")
+    fp = hashlib.sha1(f"{config.fingerprint()} {seq.path} {list(seq.frame_indices[:3])} {n_frames}".encode())
+    fingerprint = fp.hexdigest()[:16]
+    state, complete = _read_resume(out, partial, state_path, fingerprint, n_frames) if resume else (None, False)
+    est = PairEstimator(seq.camera, config)
+    summary = TrackSummary(str(out), n_frames, 0, 0.0, 0.0, {}, {}, {}, {}, est.flow_method,
+                           work_size=(est.work.width, est.work.height))
+    if complete:
+        summary.resumed_from = n_frames
+        return summary
+    flags, policies, inits = Counter(), Counter(), Counter()
+    stage_ms: dict = {}
+    T = np.eye(4)
+    done = 0  # poses written
+    last_index = -1
+    if state is not None:
+        T = np.array(state["T"], np.float64)
+        done, last_index = int(state["done"]), int(state["last_index"])
+        est.restore(state["estimator"])
+        flags.update(state["flags"]), policies.update(state["policies"]), inits.update(state["inits"])
+        lines = partial.read_text().splitlines(keepends=True)
+        partial.write_text("".join(lines[: 1 + done]))  # drop a line written after the last saved state
+        summary.resumed_from = done
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    prev = None
+    pairs_now = 0
+    try:
+        with open(partial, "a" if state is not None else "w") as fh:
+            if state is None:
+                fh.write(TUM_HEADER)
+            frames: Iterator = seq.frames(depth=est.flow_method == "groundtruth")
+            clock = time.perf_counter()
+            for frame in frames:
+                read_ms = 1e3 * (time.perf_counter() - clock)
+                if prev is not None and (prev.gray.shape != frame.gray.shape):
+                    raise InputError(f"{frame.path}: frame size {frame.gray.shape[::-1]} differs from "
+                                     f"{prev.gray.shape[::-1]}; all frames must have the same size")
+                if frame.index < last_index:
+                    clock = time.perf_counter()
+                    continue
+                if frame.index == last_index or (prev is None and state is None):
+                    if state is None and prev is None:
+                        fh.write(tum_line(frame.timestamp, T))
+                        fh.flush()
+                        done = 1
+                        last_index = frame.index
+                    prev = frame
+                    clock = time.perf_counter()
+                    continue
+                ms = {"read": read_ms}
+                pair = est(prev, frame, ms)
+                T = T @ pair.T_rel
+                t0 = time.perf_counter()
+                fh.write(tum_line(frame.timestamp, T))
+                fh.flush()
+                done += 1
+                last_index = frame.index
+                flags.update(pair.flags), policies.update([pair.policy]), inits.update([pair.init])
+                _write_state(state_path, {"fingerprint": fingerprint, "T": T.tolist(), "done": done,
+                                          "last_index": last_index, "estimator": est.state(),
+                                          "flags": flags, "policies": policies, "inits": inits})
+                if pairs_out is not None:
+                    pairs_out(pair)
+                ms["write"] = 1e3 * (time.perf_counter() - t0)
+                for k, v in ms.items():
+                    stage_ms[k] = stage_ms.get(k, 0.0) + v
+                pairs_now += 1
+                if on_pair is not None:
+                    on_pair(pair, done)
+                prev = frame
+                clock = time.perf_counter()
+    except BaseException as exc:
+        # bad input cannot be resumed: leave nothing behind; an interrupted run keeps OUT.partial for --resume
+        if isinstance(exc, NfvoError) or (done <= 1 and state is None):
+            for p in (partial, state_path):
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+        raise
+    os.replace(partial, out)
+    with contextlib.suppress(FileNotFoundError):
+        state_path.unlink()
+    wall = time.perf_counter() - t_start
+    summary.pairs = pairs_now
+    summary.wall_s = wall
+    summary.fps = pairs_now / wall if wall > 0 else float("nan")
+    summary.stage_ms = {k: v / max(pairs_now, 1) for k, v in stage_ms.items()}
+    summary.flags, summary.policies, summary.inits = dict(flags), dict(policies), dict(inits)
+    return summary
