@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import shared_path
 
+from conftest import shared_path
 from nfvo.errors import SequenceError
 from nfvo.flow.groundtruth import TartanAirSequence, pair_ground_truth, photometric_check
 from nfvo.synth.layouts import synthesize

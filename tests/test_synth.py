@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import SHARED_DATA
 from nfvo.geometry import Camera, camera_to_ned, discrete_from_velocity, ned_to_camera, so3_exp
 from nfvo.geometry.warp import image_gradient
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
@@ -19,8 +20,6 @@ from nfvo.synth.layouts import METADATA, synthesize
 from nfvo.synth.render import Nuisance, instantaneous_flow, pair_flow, render, render_pair
 from nfvo.synth.scenes import SCENE_KINDS, Scene, make_scene
 from nfvo.synth.textures import TARTANAIR_TRAIN_FRAMES, make_bank, real_image_paths
-
-from conftest import SHARED_DATA
 
 CAM = Camera(100.0, 100.0, 63.5, 47.5, 128, 96)
 

@@ -79,7 +79,8 @@ def cast(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple[np.ndarray, np
     drawn in their bounding box.
 
     Returns:
-        inv_depth (H, W) float64 1/Z (0 where nothing was hit) and face (H, W) int32 (-1: none).
+        inv_depth (H, W) float32 1/Z (0 where nothing was hit; float32 rounding, relative error ~1e-7) and
+        face (H, W) int32 (-1: none).
     """
     H, W = camera.height, camera.width
     xs = ((np.arange(W) - camera.cx) / camera.fx).astype(np.float32)
@@ -132,12 +133,7 @@ def cast(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple[np.ndarray, np
         hit &= np.abs((cb[0] * x + cb[2])[None, :] + (cb[1] * y)[:, None]) <= w
         np.copyto(wv, w, where=hit)
         np.copyto(face[v0:v1, u0:u1], k, where=hit)
-    hit = face >= 0
-    # exact float64 inverse depth of the winning face at every pixel centre
-    grid = _grid(camera)
-    nd = n_over_d[np.where(hit, face, 0)]
-    inv = nd[..., 0] * grid[..., 0] + nd[..., 1] * grid[..., 1] + nd[..., 2]
-    return np.where(hit, inv, 0.0), face
+    return wbuf, face
 
 
 @functools.lru_cache(maxsize=8)
@@ -175,26 +171,30 @@ def render(scene: Scene, bank: TextureBank, camera: Camera, T_wc: np.ndarray, ps
         bank.origins[scene.tile], scene.shade[:, None],
         -np.log2(np.sqrt(camera.fx * camera.fy) * scene.texel)[:, None]
         - 0.5 * np.log2(np.maximum(np.abs(dist), NEAR))[:, None],
-    ], 1).T.astype(np.float32)[:, f]  # (12, H, W): per-pixel coefficients of the hit face
+    ], 1).T.astype(np.float32).take(f, axis=1)  # (12, H, W): per-pixel coefficients of the hit face
     x, y, log_len = _rays(camera)
-    z = (1.0 / np.where(hit, inv, 1.0)).astype(np.float32)
+    with np.errstate(divide="ignore"):
+        depth = (1.0 / inv).astype(np.float32)  # inf where nothing was hit (inv = 0)
+    z = np.where(hit, depth, np.float32(1.0))
     tu = (table[0] * x + table[1] * y + table[2]) * z + table[3]
     tv = (table[4] * x + table[5] * y + table[6]) * z + table[7]
-    tu = np.mod(tu, TILE) + table[8]
-    tv = np.mod(tv, TILE) + table[9]
+    inv_tile = np.float32(1.0 / TILE)  # wrap into the tile (np.mod is slow on float32)
+    tu = tu - np.floor(tu * inv_tile) * TILE + table[8]
+    tv = tv - np.floor(tv * inv_tile) * TILE + table[9]
     level = np.clip(1.5 * (log_len + np.log2(z)) + table[11], 0.0, LEVELS - 1.0)
     img = np.zeros(face.shape, np.float32)  # trilinear mip-mapping
-    mx, my = tu, tv
-    for L in range(int(np.ceil(level.max())) + 1):
-        if L > 0:  # texel centres of level L: (t + 0.5) / 2^L - 0.5
-            mx, my = mx * 0.5 - 0.25, my * 0.5 - 0.25
+    first, last = int(np.floor(level.min())), int(np.ceil(level.max()))
+    s = np.float32(2.0**-first)  # texel centres of level L: (t + 0.5) / 2^L - 0.5
+    mx, my = tu * s + (0.5 * s - 0.5), tv * s + (0.5 * s - 0.5)
+    for L in range(first, last + 1):
+        if L > first:
+            mx, my = mx * np.float32(0.5) - np.float32(0.25), my * np.float32(0.5) - np.float32(0.25)
         weight = np.maximum(1.0 - np.abs(level - L), 0.0)
         img += cv2.remap(bank.pyramid[L], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) * weight
     img *= table[10]
     img[~hit] = 0.0
     if psf > 0:
         img = cv2.GaussianBlur(img, (0, 0), psf)
-    depth = np.where(hit, 1.0 / np.where(hit, inv, 1.0), np.inf).astype(np.float32)
     return View(np.clip(img, 0.0, 255.0), depth, face)
 
 
@@ -237,7 +237,7 @@ class Nuisance:
         if second:
             img = img * self.gain + self.bias
         if self.noise > 0:
-            img = img + rng.normal(0, self.noise, img.shape).astype(np.float32)
+            img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise)
         return np.clip(img, 0.0, 255.0)
 
 

@@ -86,7 +86,7 @@ class _Builder:
                           shade=shade)
 
     def scene(self, kind: str, **meta) -> Scene:
-        cols = list(zip(*self.faces))
+        cols = list(zip(*self.faces, strict=True))
         return Scene(kind, np.stack(cols[0]), np.stack(cols[1]), np.stack(cols[2]), np.stack(cols[3]),
                      np.array(cols[4], bool), np.array(cols[5], int), np.array(cols[6], float),
                      np.stack(cols[7]), np.array(cols[8], float), meta)

@@ -31,11 +31,11 @@ def _fractal_noise(rng: np.random.Generator, beta: float, cutoff: float = 0.35) 
     return (out - out.mean()) / max(out.std(), 1e-9)
 
 
-def _wrapped(draw, rng_args=()) -> None:
+def _wrapped(draw) -> None:
     """Call ``draw(dx, dy)`` for the 9 periodic copies so shapes crossing a tile border wrap around."""
     for dy in (-TILE, 0, TILE):
         for dx in (-TILE, 0, TILE):
-            draw(dx, dy, *rng_args)
+            draw(dx, dy)
 
 
 def _edges(rng: np.random.Generator) -> np.ndarray:
