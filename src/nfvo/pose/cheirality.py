@@ -220,6 +220,22 @@ class CheiralityModel:
         aE = [dot3(self.d.a, E[:, :, j]) for j in range(2)]
         return torch.stack([-aE[0] * ru, -aE[1] * ru, *(self.d.b[:, k] * tu for k in range(3))], 1)
 
+    def second(self, V, Om, E, cache, coef):
+        """sum_n coef_n d^2 z_n / dP^2 (B, 5, 5): the part of the Hessian that Gauss-Newton leaves out.
+
+        z is bilinear in (V, Omega), and the retraction V(theta) = (V + E theta)/|V + E theta| curves.
+        """
+        t, r = cache
+        aE = torch.stack([dot3(self.d.a, E[:, :, j]) for j in range(2)], 1)  # (B, 2, N)
+        cross = (aE * (coef / self.s[:, :1]).unsqueeze(1)) @ self.d.b.transpose(1, 2)  # (B, 2, 3)
+        z = -t * r / self.s
+        curve = -(coef * z).sum(1)  # d^2 V / d theta^2 = -V at theta = 0
+        S = torch.zeros(V.shape[0], 5, 5, dtype=V.dtype, device=V.device)
+        S[:, :2, 2:] = cross
+        S[:, 2:, :2] = cross.transpose(1, 2)
+        S[:, 0, 0] = S[:, 1, 1] = curve
+        return S
+
     def objective(self, V, Om):
         """Weighted mean penalty (B,), differentiable."""
         z, _ = self.z(V, Om)
@@ -238,6 +254,13 @@ class CheiralityModel:
 
 
 # ----------------------------------------------------------------------------------------------- LM solver
+def _psd(H):
+    """Symmetric H (B, 5, 5) with its eigenvalues clamped to at least 1e-6 of the largest."""
+    evals, evecs = torch.linalg.eigh(H)
+    evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(H.dtype).tiny))
+    return evecs @ torch.diag_embed(evals) @ evecs.transpose(1, 2)
+
+
 def _damped_step(H, grad, lam):
     """LM step -(H + lam diag(H))^-1 grad (B, 5); zero where the system is singular."""
     diag = torch.diagonal(H, dim1=1, dim2=2)
@@ -273,18 +296,15 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float):
         E = tangent_basis(V)
         J = model.jac(V, Om, E, cache)  # (B, 5, N)
         grad = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
-        H = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
+        H = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2) + model.second(V, Om, E, cache, w * dphi)
         best = None
         for k in kinds:
             if k == 0:
-                step = _damped_step(H, grad, lams[0])
+                step = _damped_step(_psd(H), grad, lams[0])
             else:
                 fe = (f + f_floor)[:, None]
                 gl = grad / fe
-                Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
-                evals, evecs = torch.linalg.eigh(Hl)
-                evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(dtype).tiny))
-                step = _damped_step(evecs @ torch.diag_embed(evals) @ evecs.transpose(1, 2), gl, lams[1])
+                step = _damped_step(_psd(H / fe[..., None] - gl[:, :, None] * gl[:, None, :]), gl, lams[1])
             V_k, Om_k = retract(V, E, step[:, :2]), Om + step[:, 2:]
             z_k, cache_k = model.z(V_k, Om_k)
             terms_k = penalty_terms(z_k, model.penalty, model.tau)
@@ -323,56 +343,51 @@ def _where(sel, new, old):
 
 
 # ----------------------------------------------------------------------------------------------- paper solver
+def _lbfgs_block(m, V, Om, var, iters: int, clip: float) -> int:
+    """Minimise m's objective over one block ``var`` (V or Om) with L-BFGS; returns iterations taken."""
+    opt = torch.optim.LBFGS([var], lr=1, max_iter=iters, line_search_fn="strong_wolfe",
+                            tolerance_grad=1e-30, tolerance_change=1e-30)
+
+    def closure():
+        opt.zero_grad()
+        loss = m.objective(torch.nn.functional.normalize(V, dim=1), Om).sum()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([var], clip)
+        return loss
+
+    opt.step(closure)
+    return int(opt.state[var].get("n_iter", 0))
+
+
 def solve_paper(model, V0, Om0, max_iter: int = 300, inner_iter: int = 100, clip: float = 100.0):
-    """The paper's solver, per pair: L-BFGS (strong Wolfe) alternating V and Omega steps, gradients clipped
-    at ``clip``, stopping when the loss is below 1e-20 or after ``max_iter`` iterations in all.
+    """The paper's solver, pair by pair: L-BFGS (strong Wolfe) alternating V and Omega blocks of up to
+    ``inner_iter`` iterations, gradients clipped at ``clip``, stopping when the loss is below 1e-20, when a
+    round moves neither block, or after ``max_iter`` iterations in all.
 
     V is optimised unconstrained and normalised inside the objective. Same returns as :func:`solve_lm`.
     """
-    Vs, Oms, fs, its, convs = [], [], [], [], []
+    out = []
     full = model.d
     for i in range(V0.shape[0]):
-        sub = _Data(
-            a=full.a[i : i + 1], b=full.b[i : i + 1], n=full.n[i : i + 1], w=full.w[i : i + 1],
-            s=full.s[i : i + 1], valid=full.valid[i : i + 1], count=full.count[i : i + 1],
-        )
+        sub = _Data(**{k: getattr(full, k)[i : i + 1] for k in ("a", "b", "n", "w", "s", "valid", "count")})
         m = type(model)(sub, model.penalty, model.tau)
         V = V0[i : i + 1].clone().requires_grad_(True)
         Om = Om0[i : i + 1].clone().requires_grad_(True)
         total, conv = 0, False
         with torch.enable_grad():
             while total < max_iter and not conv:
+                moved = 0
                 for var in (V, Om):
-                    opt = torch.optim.LBFGS(
-                        [var], lr=1, max_iter=min(inner_iter, max_iter - total), line_search_fn="strong_wolfe",
-                        tolerance_grad=1e-30, tolerance_change=1e-30,
-                    )
-
-                    def closure(var=var):
-                        opt.zero_grad()
-                        loss = m.objective(torch.nn.functional.normalize(V, dim=1), Om).sum()
-                        loss.backward()
-                        torch.nn.utils.clip_grad_norm_([var], clip)
-                        return loss
-
-                    opt.step(closure)
-                    total += opt.state[opt._params[0]]["n_iter"]
+                    k = _lbfgs_block(m, V, Om, var, min(inner_iter, max_iter - total), clip)
+                    total, moved = total + k, moved + k
                     f = m.objective(torch.nn.functional.normalize(V, dim=1), Om).detach()
-                    if float(f) < 1e-20 or total >= max_iter:
-                        conv = float(f) < 1e-20
+                    conv = float(f) < 1e-20 or moved == 0
+                    if conv or total >= max_iter:
                         break
-                if total > 0 and opt.state[opt._params[0]]["n_iter"] < 2:
-                    conv = True  # neither block moves any more
-        Vs.append(torch.nn.functional.normalize(V.detach(), dim=1))
-        Oms.append(Om.detach())
-        fs.append(f.reshape(1))
-        its.append(total)
-        convs.append(conv)
+        out.append((torch.nn.functional.normalize(V.detach(), dim=1), Om.detach(), f.reshape(1), total, conv))
+    V, Om, f, its, convs = zip(*out, strict=True)
     dev = V0.device
-    return (
-        torch.cat(Vs), torch.cat(Oms), torch.cat(fs),
-        torch.tensor(its, device=dev), torch.tensor(convs, device=dev),
-    )
+    return torch.cat(V), torch.cat(Om), torch.cat(f), torch.tensor(its, device=dev), torch.tensor(convs, device=dev)
 
 
 # ----------------------------------------------------------------------------------------------- backward
