@@ -39,7 +39,7 @@ def _rows(g: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.15, ridge: float = 1e-6) -> np.ndarray:
+def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.05, ridge: float = 1e-6) -> np.ndarray:
     """Omega (K, 3) rad/frame for each candidate direction V (K, 3), from the pixels where g.A(x).V ~ 0.
 
     At such pixels the normal flow is purely rotational, n = g.B(x).Omega, whatever the depth; the ``fraction``

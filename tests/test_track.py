@@ -1,0 +1,157 @@
+"""The pipeline: chaining conventions on real ground truth, pixel sampling, search starts, degenerate policy, resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nfvo.geometry.camera import Camera
+from nfvo.geometry.lie import relative_poses, rotation_angle
+from nfvo.geometry.motion import discrete_from_velocity, normal_flow_magnitude, velocity_from_discrete
+from nfvo.io.trajectory import read_trajectory
+from nfvo.track import TUM_HEADER, PairEstimator, TrackConfig, chain, track, tum_line
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
+
+
+@pytest.mark.parametrize("parts", [("tartanair", "P000", "pose_left.txt"), ("kitti", "poses", "s1.txt")])
+def test_chaining_ground_truth_relative_poses_reproduces_trajectory(shared_data, tmp_path, parts):
+    raw = read_trajectory(shared_data(*parts))
+    # KITTI's 3x4 rows carry 6-7 digits, so their rotation blocks are orthonormal to ~1e-6 only; the TUM
+    # writer's quaternions project them onto SO(3). Compare against that projection (exact for TartanAir).
+    from nfvo.io.trajectory import write_trajectory
+
+    write_trajectory(tmp_path / "gt.txt", raw, "tum")
+    gt = read_trajectory(tmp_path / "gt.txt", "tum")
+    assert np.abs(gt.poses - raw.poses).max() < 5e-6
+    rel = relative_poses(gt.poses)
+    # through the pipeline's own parametrisation: T_rel -> (V, Omega) -> T_rel, then chain from the first pose
+    V, Om = velocity_from_discrete(rel)
+    poses = chain(discrete_from_velocity(V, Om), gt.poses[0])
+    np.testing.assert_allclose(poses, gt.poses, atol=1e-9)
+    out = tmp_path / "traj.txt"
+    out.write_text(TUM_HEADER + "".join(tum_line(t, T) for t, T in zip(gt.timestamps, poses, strict=True)))
+    back = read_trajectory(out, "tum")
+    np.testing.assert_allclose(back.poses, gt.poses, atol=1e-9)
+    np.testing.assert_allclose(back.timestamps, gt.timestamps, atol=1e-9)
+
+
+def test_calibrated_conversion_matches_a_calibrated_plane_wave():
+    from nfvo.flow.infer import NormalFlow
+    from nfvo.pose.sampling import sample_pixels, to_calibrated
+
+    cam = Camera(300.0, 180.0, 80.0, 60.0, 160, 120)
+    a, b = 7.0, -3.0  # I = f(a x + b y): the calibrated gradient direction is (a, b)/|(a, b)| everywhere
+    g_px = np.array([a / cam.fx, b / cam.fy])
+    g_px /= np.linalg.norm(g_px)
+    u_cal = np.array([0.013, -0.02])
+    u_px = u_cal * [cam.fx, cam.fy]
+    n_cal, g_cal = to_calibrated(np.array(u_px @ g_px), g_px, cam)
+    g_true = np.array([a, b]) / np.hypot(a, b)
+    np.testing.assert_allclose(g_cal, g_true, atol=1e-12)
+    np.testing.assert_allclose(n_cal, u_cal @ g_true, atol=1e-12)
+    # the dense path: every pixel gets the same values
+    H, W = cam.height, cam.width
+    g = np.broadcast_to(g_px, (H, W, 2)).astype(np.float32)
+    n = (g * (u_px @ g_px)).astype(np.float32)
+    mag = np.linspace(1, 50, H * W, dtype=np.float32).reshape(H, W)
+    nf = NormalFlow(n, g, mag, np.ones((H, W), bool), None, None, "test")
+    s = sample_pixels(nf, cam, max_pixels=500, keep=0.25)
+    assert len(s) == 500
+    assert mag[s.uv[:, 1], s.uv[:, 0]].min() >= np.quantile(mag[4:-4, 4:-4], 0.74)  # top quarter by gradient
+    np.testing.assert_allclose(s.n, u_cal @ g_true, rtol=1e-5)
+    np.testing.assert_allclose(s.xy, cam.to_calibrated(s.uv.astype(float)), atol=1e-6)
+
+
+def _synthetic_pixels(V, Om, N=3000, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-0.8, 0.8, (N, 2))
+    g = rng.normal(size=(N, 2))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    inv_z = 1 / rng.uniform(1, 20, N)
+    return normal_flow_magnitude(g, xy, inv_z, V, Om), g, xy
+
+
+@pytest.mark.parametrize("V", [[0.0, 0.0, 1.0], [0.9, 0.1, 0.3], [-0.2, 0.6, -0.7]])
+def test_search_starts_and_layer_recover_the_motion(V):
+    from nfvo.pose.init import Start, rotation_given_translation, search_starts, solve_multistart
+    from nfvo.pose.sampling import PixelSample
+
+    V = np.array(V) / np.linalg.norm(V)
+    Om = np.array([0.01, -0.02, 0.005])
+    n, g, xy = _synthetic_pixels(V, Om)
+    # at the true direction, the pixels of least translational flow give the rotation to a few percent
+    np.testing.assert_allclose(rotation_given_translation(n, g, xy, V[None])[0], Om, atol=3e-3)
+    V0, O0 = search_starts(n, g, xy, directions=48, best=2)
+    assert np.degrees(np.arccos(np.abs(V0 @ V).max())) < 25
+    s = PixelSample(n.astype(np.float32), g.astype(np.float32), xy.astype(np.float32),
+                    np.ones(len(n), np.float32), np.zeros((len(n), 2), int))
+    res, k = solve_multistart(s, Start(V0, O0, ["search"] * len(V0)))
+    assert np.degrees(np.arccos(np.clip(res.V[k].double().numpy() @ V, -1, 1))) < 2.0
+    # hinge2 is flat inside the feasible set: the layer stops anywhere in it, ~0.1 deg wide here
+    assert np.linalg.norm(res.Omega[k].double().numpy() - Om) < np.radians(0.2)
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    return PairEstimator(Camera(160.0, 160.0, 159.75, 119.75, 320, 240),
+                         TrackConfig(flow="dis-fast", init="search", scale="none"))
+
+
+def test_degenerate_policy_never_gives_nan(estimator):
+    est = estimator
+    est.prev, est.prev_reliable = None, False
+    V, s, Om, p = est._policy(np.full(3, np.nan), 1.0, np.full(3, np.nan), [], False)
+    assert p == "repeat-previous" and s == 0 and np.all(V == 0) and np.all(Om == 0)  # first pair: identity
+    V, s, Om, p = est._policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ["no_motion"], False)
+    assert p == "static" and s == 0 and np.all(Om == 0)
+    V, s, Om, p = est._policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ["pure_rotation"], False)
+    assert p == "pure-rotation" and s == 0 and np.all(V == 0) and Om[1] == 0.01
+    est.prev, est.prev_reliable = (np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.02, 0.0])), True
+    for flags, V_in in ((["too_few_pixels"], np.zeros(3)), (["bad_start"], np.array([1.0, 0, 0])),
+                        ([], np.full(3, np.nan))):
+        V, s, Om, p = est._policy(V_in, 2.0, np.zeros(3), flags, False)
+        assert p == "repeat-previous" and s == pytest.approx(0.3) and np.allclose(V, [0, 0, 1])
+        assert np.allclose(Om, [0, 0.02, 0])
+    V, s, Om, p = est._policy(np.array([0, 0, 2.0]), 0.5, np.zeros(3), [], True)
+    assert p == "solved" and np.allclose(V, [0, 0, 1]) and s == 0.5
+    T = discrete_from_velocity(s * V, Om)[0]
+    assert np.isfinite(T).all() and rotation_angle(T[None, :3, :3])[0] == 0
+
+
+def test_a_pair_without_texture_is_flagged_and_chained(estimator):
+    from nfvo.io.sequences import Frame
+
+    est = estimator
+    est.prev, est.prev_reliable = None, False
+    flat = np.full((240, 320), 100.0, np.float32)
+    f0 = Frame(0, 0.0, flat, None, None, None, "a")
+    f1 = Frame(1, 0.1, flat, None, None, None, "b")
+    pair = est(f0, f1)
+    assert pair.flags == ["too_few_pixels"] and pair.policy == "repeat-previous"
+    np.testing.assert_array_equal(pair.T_rel, np.eye(4))
+
+
+def test_resume_gives_the_same_trajectory(tmp_path):
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75)
+    cfg = TrackConfig(flow="dis-fast", init="constant-velocity", scale="none", max_pixels=600)
+    full = tmp_path / "full.txt"
+    track(seq, full, cfg)
+    killed = tmp_path / "killed.txt"
+
+    def die(pair, done):
+        if done == 9:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        track(seq, killed, cfg, on_pair=die)
+    assert not killed.exists() and (tmp_path / "killed.txt.partial").exists()
+    summary = track(seq, killed, cfg, resume=True)
+    assert summary.resumed_from == 9 and summary.pairs == 11
+    assert killed.read_bytes() == full.read_bytes()
+    assert not (tmp_path / "killed.txt.partial").exists()
+    assert len(read_trajectory(full, "tum")) == 20
