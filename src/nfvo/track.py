@@ -396,6 +396,7 @@ def track(
     resume: bool = False,
     on_pair: Callable[[PairResult, int], None] | None = None,
     pairs_out: Callable[[PairResult], None] | None = None,
+    estimator: PairEstimator | None = None,
 ) -> TrackSummary:
     """Run the pipeline over a :class:`~nfvo.io.sequences.Sequence` and write its TUM trajectory to ``out``.
 
@@ -406,6 +407,7 @@ def track(
         resume: continue a killed run from ``out.partial`` (see the module docstring).
         on_pair: callback(pair, frames_done) after each pair (progress).
         pairs_out: callback(pair) receiving every pair (``nfvo pose`` writes them as CSV).
+        estimator: a fresh :class:`PairEstimator` for ``seq.camera`` and ``config`` (built here when None).
     Returns:
         :class:`TrackSummary`.
     """
@@ -418,7 +420,7 @@ def track(
     fp = hashlib.sha1(f"{config.fingerprint()} {seq.path} {list(seq.frame_indices[:3])} {n_frames}".encode())
     fingerprint = fp.hexdigest()[:16]
     state, complete = _read_resume(out, partial, state_path, fingerprint, n_frames) if resume else (None, False)
-    est = PairEstimator(seq.camera, config)
+    est = estimator if estimator is not None else PairEstimator(seq.camera, config)
     summary = TrackSummary(str(out), n_frames, 0, 0.0, 0.0, {}, {}, {}, {}, est.flow_method,
                            work_size=(est.work.width, est.work.height))
     if complete:

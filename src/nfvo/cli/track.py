@@ -78,10 +78,11 @@ def open_checked(path: str, seq_kwargs: dict, config):
 
 
 def run_with_progress(seq, out, config, *, resume, quiet, label, pairs_out=None):
-    from nfvo.track import track
+    from nfvo.track import PairEstimator, track
 
+    est = PairEstimator(seq.camera, config)  # loads the networks: a bad weights file fails before any output
     if quiet:
-        return track(seq, out, config, resume=resume, pairs_out=pairs_out)
+        return track(seq, out, config, resume=resume, pairs_out=pairs_out, estimator=est)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} fps"),
@@ -94,7 +95,7 @@ def run_with_progress(seq, out, config, *, resume, quiet, label, pairs_out=None)
             progress.update(task, completed=done, fps=f"{speed:.1f}" if speed else "-",
                             info=f"{pair.policy}" if pair.policy != "solved" else "")
 
-        return track(seq, out, config, resume=resume, on_pair=on_pair, pairs_out=pairs_out)
+        return track(seq, out, config, resume=resume, on_pair=on_pair, pairs_out=pairs_out, estimator=est)
 
 
 @click.command("track")

@@ -135,9 +135,9 @@ def train_posenet(cfg: PoseTrainConfig, run_dir, log: Callable[[str], None] = la
             opt.zero_grad()
             loss.backward()
             opt.step()
-            tot += float(loss) * len(idx)
-            tv += float(ev.sum())
-            tw += float(ew.sum())
+            tot += float(loss.detach()) * len(idx)
+            tv += float(ev.detach().sum())
+            tw += float(ew.detach().sum())
             count += len(idx)
         sched.step()
         loss_value = tot / count
