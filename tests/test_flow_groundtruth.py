@@ -62,7 +62,7 @@ def test_zero_motion_gives_zero_flow():
 
 
 def test_bad_sequence_is_one_clear_error(tmp_path):
-    with pytest.raises(SequenceError, match="image_left"):
+    with pytest.raises(SequenceError, match="no images"):
         TartanAirSequence(tmp_path)
 
 

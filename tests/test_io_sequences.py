@@ -421,3 +421,16 @@ def test_downsized_tartanair_copy_scales_the_default_intrinsics():
     seq = open_sequence(root)
     assert seq.layout == "tartanair" and len(seq) == 20
     assert seq.camera == Camera(320.0, 320.0, 320.0, 240.0, 640, 480).resized(320, 240)
+
+
+def test_generated_sequences_read_back_without_flags(tmp_path):
+    """A TUM folder of any name and a KITTI dataset root written by nfvo synth open as they are."""
+    from nfvo.synth.layouts import synthesize
+
+    tum = synthesize(tmp_path / "desk", "tum", frames=3, size=(160, 120), seed=2)
+    seq = open_sequence(tum.path)
+    assert seq.layout == "tum" and seq.calib_from == "nfvo_synth.json"
+    assert (seq.camera.fx, seq.camera.cy) == (tum.camera.fx, tum.camera.cy)
+    kitti = synthesize(tmp_path / "kitti", "kitti", frames=3, size=(160, 48), seed=2)
+    seq = open_sequence(kitti.path)
+    assert seq.layout == "kitti" and seq.path == kitti.path / "sequences" / "00" and seq.gt_frames == 3

@@ -88,9 +88,6 @@ def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, s
                             progress=lambda done, total: bar.update(task, completed=done))
     seq_path = result.path / "sequences" / kitti_sequence if layout == "kitti" else result.path
     read_cmd = f"nfvo info {seq_path}"
-    if layout == "tum" and "freiburg3" not in result.path.name:  # the TUM reader knows cameras by folder name
-        c = result.camera
-        read_cmd += f" --fx {c.fx:.6g} --fy {c.fy:.6g} --cx {c.cx:.6g} --cy {c.cy:.6g}"
     meta = dict(result.metadata, path=str(result.path), sequence_path=str(seq_path), read_with=read_cmd)
     if as_json:
         print_json(meta)

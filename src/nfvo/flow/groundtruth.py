@@ -8,7 +8,7 @@ generator uses (:func:`nfvo.synth.render.normal_flow_truth`). Exact for static s
 
 from __future__ import annotations
 
-import json
+import functools
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,11 +19,8 @@ import numpy as np
 from nfvo.errors import SequenceError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
-from nfvo.geometry.warp import flow_from_depth, to_gray255
+from nfvo.geometry.warp import flow_from_depth
 from nfvo.synth.render import MIN_GRADIENT, normal_flow_truth
-
-TARTANAIR_CAMERA = (320.0, 320.0, 320.0, 240.0)  # fx fy cx cy of TartanAir's 640x480 images
-SYNTH_METADATA = "nfvo_synth.json"  # written by `nfvo synth`: its camera overrides TartanAir's
 
 
 @dataclass
@@ -96,67 +93,45 @@ def photometric_check(gray0: np.ndarray, gray1: np.ndarray, flow: np.ndarray, va
 
 
 class TartanAirSequence:
-    """Frames, depth and poses of a TartanAir-layout folder (``image_left``, ``depth_left``, ``pose_left.txt``).
+    """Frames, depth and poses of a sequence with both (TartanAir layout, or any layout ``open_sequence`` reads
+    with depth and ground truth, e.g. a TUM-layout folder written by ``nfvo synth``).
 
-    The camera is TartanAir's (fx = fy = 320, cx = 320, cy = 240 at 640x480), or the one recorded in
-    ``nfvo_synth.json`` for a sequence written by ``nfvo synth``, or ``camera`` when given.
+    The camera is the reader's (TartanAir's fx = fy = 320, cx = 320, cy = 240 at 640x480, scaled to the image
+    size; the one in ``nfvo_synth.json`` for a generated sequence), or ``camera`` when given.
     """
 
     def __init__(self, root: str | os.PathLike, camera: Camera | None = None):
-        from nfvo.io.trajectory import read_trajectory
+        from nfvo.io.sequences import open_sequence
 
-        self.root = Path(root)
-        images = sorted((self.root / "image_left").glob("*_left.png"))
-        if not images:
-            raise SequenceError(f"{self.root}: no image_left/*_left.png; pass a TartanAir-layout folder")
-        pose_file = self.root / "pose_left.txt"
-        if not pose_file.is_file():
-            raise SequenceError(f"{pose_file}: missing; ground-truth flow needs the poses")
-        self.images = images
-        self.depths = [self.root / "depth_left" / f"{p.stem}_depth.npy" for p in images]
-        missing = [d for d in self.depths if not d.is_file()]
-        if missing:
-            raise SequenceError(f"{missing[0]}: missing ({len(missing)} depth files missing); "
-                                "ground-truth flow needs depth_left/NNNNNN_left_depth.npy for every frame")
-        self.poses = read_trajectory(pose_file, "tartanair").poses
-        if len(self.poses) < len(images):
-            raise SequenceError(f"{pose_file}: {len(self.poses)} poses for {len(images)} images; one per frame needed")
-        first = self._gray(0)
-        h, w = first.shape
-        self.camera = camera or self._camera(w, h)
-        if (self.camera.width, self.camera.height) != (w, h):
-            raise SequenceError(f"{images[0]}: {w}x{h} images but the camera is "
-                                f"{self.camera.width}x{self.camera.height}; pass the intrinsics of these images")
-
-    def _camera(self, w: int, h: int) -> Camera:
-        meta = self.root / SYNTH_METADATA
-        if meta.is_file():
-            c = json.loads(meta.read_text())["camera"]
-            return Camera(c["fx"], c["fy"], c["cx"], c["cy"], w, h)
-        cam = Camera(*TARTANAIR_CAMERA, 640, 480)
-        return cam if (w, h) == (640, 480) else cam.resized(w, h)
+        overrides = {} if camera is None else {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy}
+        self.sequence = open_sequence(root, **overrides)
+        self.root = Path(self.sequence.path)
+        if not self.sequence.has_depth:
+            raise SequenceError(f"{self.root}: no depth maps (depth_left/NNNNNN_left_depth.npy or depth/); "
+                                "ground-truth flow needs depth for every frame")
+        if self.sequence.gt_frames < len(self.sequence):
+            raise SequenceError(f"{self.sequence.gt_path or self.root}: ground truth covers "
+                                f"{self.sequence.gt_frames} of {len(self.sequence)} frames; one pose per frame needed")
+        self.camera = self.sequence.camera
+        self.poses = self.sequence.ground_truth.poses
 
     def __len__(self) -> int:
-        return len(self.images)
+        return len(self.sequence)
 
-    def _gray(self, i: int) -> np.ndarray:
-        import cv2
-
-        img = cv2.imread(str(self.images[i]), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise SequenceError(f"{self.images[i]}: cannot decode; the file is corrupt or not an image")
-        return to_gray255(img[..., :3] if img.ndim == 3 else img)
+    @functools.lru_cache(maxsize=4)  # noqa: B019 - a pair reads frames i and i+1 several times
+    def _frame(self, i: int):
+        frame = self.sequence[i]
+        if frame.depth is None:
+            raise SequenceError(f"{frame.path}: its depth map is missing or unreadable")
+        return frame
 
     def gray(self, i: int) -> np.ndarray:
         """(H, W) float32 grey levels 0-255 of frame i."""
-        return self._gray(i)
+        return self._frame(i).gray
 
     def depth(self, i: int) -> np.ndarray:
-        """(H, W) float32 z-depth of frame i, metres."""
-        d = np.load(self.depths[i])
-        if d.shape != (self.camera.height, self.camera.width):
-            raise SequenceError(f"{self.depths[i]}: depth {d.shape} does not match the images")
-        return d.astype(np.float32)
+        """(H, W) float32 z-depth of frame i, metres (NaN where unknown)."""
+        return self._frame(i).depth
 
     def relative_pose(self, i: int) -> np.ndarray:
         """(4, 4) ``T_wc(i)^{-1} T_wc(i+1)`` in the camera convention."""

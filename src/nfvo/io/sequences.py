@@ -24,6 +24,7 @@ frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Callable, Iterator
@@ -193,6 +194,23 @@ def _nearest(query: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
     return np.where(np.abs(ref[j] - query) <= max_diff, j, -1)
 
 
+SYNTH_METADATA = "nfvo_synth.json"  # written by `nfvo synth` beside the layout it writes
+
+
+def _synth_camera(root: Path) -> tuple[tuple[float, float, float, float], tuple[int, int]] | None:
+    """(fx, fy, cx, cy) and (width, height) recorded by ``nfvo synth`` in the sequence folder, if any."""
+    meta = root / SYNTH_METADATA
+    if not meta.is_file():
+        return None
+    try:
+        info = json.loads(meta.read_text())
+        c = info["camera"]
+        return (float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"])), (int(info["width"]),
+                                                                                   int(info["height"]))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CalibrationError(f"{meta}: unreadable camera ({exc}); fix the file or pass --fx --fy --cx --cy") from exc
+
+
 def _tum(root: Path, fps: float | None, warn) -> _Source:
     stamps, names = _read_assoc_list(root / "rgb.txt")
     order = np.argsort(stamps, kind="stable")
@@ -203,17 +221,20 @@ def _tum(root: Path, fps: float | None, warn) -> _Source:
         d_order = np.argsort(d_stamps, kind="stable")
         match = _nearest(stamps, d_stamps[d_order], GT_MAX_DIFF)
         depths = [str(root / d_names[d_order[j]]) if j >= 0 else None for j in match]
-    K = distortion = None
+    K = distortion = K_size = None
     calib_from = ""
     for key, (k, d) in TUM_CAMERAS.items():
         if key in root.name:
             K, calib_from = k, f"TUM {key} published"
             distortion = ("radtan", np.asarray(d)) if d else None
+    synth = _synth_camera(root)
+    if synth is not None:
+        (K, K_size), distortion, calib_from = synth, None, SYNTH_METADATA
     gt = None
     if (root / "groundtruth.txt").is_file():
         gt = _read_trajectory(root / "groundtruth.txt", "tum", fps=fps or DEFAULT_FPS, warn=warn)
-    return _Source("tum", root, [str(root / n) for n in names], stamps, "rgb.txt", K=K, distortion=distortion,
-                   depths=depths, gt=gt, calib_from=calib_from,
+    return _Source("tum", root, [str(root / n) for n in names], stamps, "rgb.txt", K=K, K_size=K_size,
+                   distortion=distortion, depths=depths, gt=gt, calib_from=calib_from,
                    calib_missing=f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r}")
 
 
@@ -229,9 +250,13 @@ def _tartanair(root: Path, fps: float | None, warn) -> _Source:
     gt = None
     if (root / "pose_left.txt").is_file():
         gt = _read_trajectory(root / "pose_left.txt", "tartanair", fps=rate, warn=warn)
+    K, K_size, calib_from = TARTANAIR_INTRINSICS, TARTANAIR_SIZE, "TartanAir default"
+    synth = _synth_camera(root)
+    if synth is not None:
+        (K, K_size), calib_from = synth, SYNTH_METADATA
     return _Source("tartanair", root, [str(p) for p in images], np.arange(len(images)) / rate,
-                   f"frame index / {rate:g} Hz", K=TARTANAIR_INTRINSICS, K_size=TARTANAIR_SIZE, depths=depths, gt=gt, gt_by_index=True,
-                   calib_from="TartanAir default")
+                   f"frame index / {rate:g} Hz", K=K, K_size=K_size, depths=depths, gt=gt, gt_by_index=True,
+                   calib_from=calib_from)
 
 
 def _yaml_list(text: str, key: str) -> list[float] | None:
@@ -363,6 +388,12 @@ def detect_layout(path: str | os.PathLike) -> tuple[str, Path]:
         return "tartanair", path.parent
     if any((path / f"image_{i}").is_dir() for i in range(4)):
         return "kitti", path
+    if (path / "sequences").is_dir():  # a KITTI dataset root: read its sequence when there is one
+        seqs = sorted(p for p in (path / "sequences").iterdir() if p.is_dir())
+        if len(seqs) == 1:
+            return detect_layout(seqs[0])
+        if seqs:
+            raise SequenceError(f"{path}: a KITTI dataset of {len(seqs)} sequences; pass one, e.g. {seqs[0]}")
     if (path / "rgb.txt").is_file():
         return "tum", path
     if (path / "image_left").is_dir():

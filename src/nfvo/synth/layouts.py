@@ -5,13 +5,12 @@
   at 640x480 (TartanAir's), scaled for other sizes.
 - ``tum``: ``rgb/<t>.png``, ``depth/<t>.png`` (16-bit, 5000 per metre, 0 = no reading beyond 13.1 m),
   ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` with TUM's ``#`` header lines; camera: TUM freiburg3's
-  published (undistorted) intrinsics at 640x480, scaled. The reader finds them when the folder name contains
-  ``freiburg3``; otherwise pass the intrinsics from ``nfvo_synth.json``.
+  published (undistorted) intrinsics at 640x480, scaled.
 - ``kitti``: ``sequences/XX/image_0/NNNNNN.png`` (grey), ``calib.txt`` (``P0:`` .. ``P3:``, ``Tr:``),
   ``times.txt``, ``poses/XX.txt`` (first pose identity, as in KITTI); camera KITTI 00-02's at 1241x376, scaled.
 
 Every layout also gets ``nfvo_synth.json``: seed, profile, scene, camera, whether real-image textures were
-used. Output is written into a temporary folder beside ``out`` and renamed at the end, so an interrupted run
+used; the TartanAir and TUM readers take the camera from it. Output is written into a temporary folder beside ``out`` and renamed at the end, so an interrupted run
 leaves nothing half-written; the same arguments give byte-identical files.
 """
 
