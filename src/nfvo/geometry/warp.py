@@ -6,12 +6,25 @@ against frame i+1's depth, the gradient of the Gaussian-blurred first frame, and
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from nfvo.geometry.camera import Camera
 
 MIN_PROJECTED_DEPTH = 0.01  # metres
 OCCLUSION_TOLERANCE = 0.05  # relative depth difference against frame i+1
+
+
+@functools.lru_cache(maxsize=8)
+def _grids(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel (u, v) and calibrated (x, y) coordinates of every pixel centre, (H, W) float64 each, read-only."""
+    uv = camera.pixel_grid()
+    xy = camera.to_calibrated(uv)
+    grids = (uv[..., 0], uv[..., 1], xy[..., 0], xy[..., 1])
+    for g in grids:
+        g.setflags(write=False)
+    return grids
 
 
 def flow_from_depth(
@@ -31,26 +44,29 @@ def flow_from_depth(
         flow (H, W, 2) float32 pixels (u' - u, v' - v), zero where invalid, and valid (H, W) bool.
     """
     depth = np.asarray(depth, dtype=np.float64)
-    grid = camera.pixel_grid()
-    xy = camera.to_calibrated(grid)
+    u, v, x, y = _grids(camera)
     valid = np.isfinite(depth) & (depth > 0)
     Z = np.where(valid, depth, 1.0)
-    X = np.stack([xy[..., 0] * Z, xy[..., 1] * Z, Z], axis=-1)
-    R, t = T_rel[:3, :3], T_rel[:3, 3]
-    X1 = (X - t) @ R  # R^T (X - t), row-vector form
-    z1 = X1[..., 2]
+    R, t = np.asarray(T_rel[:3, :3], np.float64), np.asarray(T_rel[:3, 3], np.float64)
+    # X1 = R^T (X - t) with X = Z (x, y, 1): component k is Z (R0k x + R1k y + R2k) - (R^T t)_k
+    c = R.T @ t
+    X1 = [Z * (R[0, k] * x + R[1, k] * y + R[2, k]) - c[k] for k in range(3)]
+    z1 = X1[2]
     valid &= z1 > MIN_PROJECTED_DEPTH
-    z1s = np.where(valid, z1, 1.0)
-    uv1 = camera.to_pixels(np.stack([X1[..., 0] / z1s, X1[..., 1] / z1s], axis=-1))
+    inv_z1 = 1.0 / np.where(valid, z1, 1.0)
+    u1 = camera.fx * X1[0] * inv_z1 + camera.cx
+    v1 = camera.fy * X1[1] * inv_z1 + camera.cy
     H, W = depth.shape
-    valid &= (uv1[..., 0] > -0.5) & (uv1[..., 0] < W - 0.5) & (uv1[..., 1] > -0.5) & (uv1[..., 1] < H - 0.5)
+    valid &= (u1 > -0.5) & (u1 < W - 0.5) & (v1 > -0.5) & (v1 < H - 0.5)
     if depth_next is not None:
-        ui = np.clip(np.rint(uv1[..., 0]).astype(int), 0, W - 1)
-        vi = np.clip(np.rint(uv1[..., 1]).astype(int), 0, H - 1)
+        ui = np.clip(np.rint(u1), 0, W - 1).astype(np.intp)
+        vi = np.clip(np.rint(v1), 0, H - 1).astype(np.intp)
         d1 = np.asarray(depth_next, dtype=np.float64)[vi, ui]
         with np.errstate(invalid="ignore"):
             valid &= np.isfinite(d1) & (np.abs(z1 - d1) <= OCCLUSION_TOLERANCE * d1)
-    flow = np.where(valid[..., None], uv1 - grid, 0.0).astype(np.float32)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = np.where(valid, u1 - u, 0.0)
+    flow[..., 1] = np.where(valid, v1 - v, 0.0)
     return flow, valid
 
 
