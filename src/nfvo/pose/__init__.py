@@ -1,1 +1,20 @@
-"""Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, inits."""
+"""Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, inits.
+
+``cheirality_pose``, ``epipolar_pose`` and ``PoseResult`` are loaded on first use, so that importing this
+package does not import torch.
+"""
+
+_LAZY = {
+    "cheirality_pose": "nfvo.pose.cheirality",
+    "PoseResult": "nfvo.pose.cheirality",
+    "epipolar_pose": "nfvo.pose.epipolar",
+}
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'nfvo.pose' has no attribute {name!r}")

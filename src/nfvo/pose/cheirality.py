@@ -205,7 +205,15 @@ class CheiralityModel:
 
     def __init__(self, d: _Data, penalty: str, tau: float):
         self.d, self.penalty, self.tau = d, penalty, tau
-        self.s = d.s.clamp(min=torch.finfo(d.n.dtype).tiny)
+        self.positive = penalty != "gelu"  # log f exists
+        self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))
+
+    def terms(self, z):
+        return penalty_terms(z, self.penalty, self.tau)
+
+    def orient(self, V, Om):
+        """The sign of V is fixed by the objective itself."""
+        return V
 
     def z(self, V, Om):
         """(z, t, r): z (B, N), t = a.V, r = n - b.Omega (intermediates reused by :meth:`jac`)."""
@@ -254,21 +262,16 @@ class CheiralityModel:
 
 
 # ----------------------------------------------------------------------------------------------- LM solver
-def _psd(H):
-    """Symmetric H (B, 5, 5) with its eigenvalues clamped to at least 1e-6 of the largest."""
-    evals, evecs = torch.linalg.eigh(H)
-    evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(H.dtype).tiny))
-    return evecs @ torch.diag_embed(evals) @ evecs.transpose(1, 2)
-
-
-def _damped_step(H, grad, lam):
-    """LM step -(H + lam diag(H))^-1 grad (B, 5); zero where the system is singular."""
-    diag = torch.diagonal(H, dim1=1, dim2=2)
-    tiny = 1e-9 * diag.mean(1).clamp(min=torch.finfo(H.dtype).tiny)
-    A = H + torch.diag_embed(lam[:, None] * diag + tiny[:, None])
-    step, info = torch.linalg.solve_ex(A, -grad.unsqueeze(-1))
-    step = step.squeeze(-1)
-    return torch.where(torch.isfinite(step).all(1, keepdim=True) & (info == 0)[:, None], step, 0 * step)
+def _damped_step(H, grad, lam, d):
+    """LM step -(H + lam I)^-1 grad (B, 5) in Jacobi-scaled coordinates (P / d, d = sqrt diag of the
+    Gauss-Newton matrix), with the scaled H's eigenvalues clamped to >= 1e-6 of its largest: invariant to
+    the units of V and Omega. Zero where the system is singular."""
+    Hs = torch.nan_to_num(H / (d[:, :, None] * d[:, None, :]), nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e8, 1e8)
+    evals, evecs = torch.linalg.eigh(Hs)
+    evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(H.dtype).tiny)) + lam[:, None]
+    step = -(evecs @ (((evecs.transpose(1, 2) @ (grad / d).unsqueeze(-1)).squeeze(-1)) / evals).unsqueeze(-1))
+    step = step.squeeze(-1) / d
+    return torch.where(torch.isfinite(step).all(1, keepdim=True), step, 0 * step)
 
 
 def solve_lm(model, V0, Om0, max_iter: int, tol: float):
@@ -285,29 +288,34 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float):
     lams = [torch.full((B,), 1e-3, dtype=dtype, device=dev) for _ in range(2)]
     w = model.d.w
     z, cache = model.z(V, Om)
-    phi, dphi, curv = penalty_terms(z, model.penalty, model.tau)
+    phi, dphi, curv = model.terms(z)
     f = (w * phi).sum(1)
     active = torch.ones(B, dtype=torch.bool, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     f_floor = 1e-30 if dtype == torch.float64 else 1e-20
-    kinds = (0, 1) if model.penalty != "gelu" else (0,)  # log f needs f > 0
+    kinds = (0, 1) if model.positive else (0,)  # log f needs f > 0
     for _ in range(max_iter):
         E = tangent_basis(V)
         J = model.jac(V, Om, E, cache)  # (B, 5, N)
         grad = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
-        H = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2) + model.second(V, Om, E, cache, w * dphi)
+        H_gn = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
+        H = H_gn + model.second(V, Om, E, cache, w * dphi)
+        d = torch.diagonal(H_gn, dim1=1, dim2=2).sqrt()
+        dmax = d.amax(1, keepdim=True)
+        d = torch.where(dmax > 0, torch.maximum(d, 1e-6 * dmax), torch.ones_like(d))
         best = None
         for k in kinds:
             if k == 0:
-                step = _damped_step(_psd(H), grad, lams[0])
+                step = _damped_step(H, grad, lams[0], d)
             else:
                 fe = (f + f_floor)[:, None]
                 gl = grad / fe
-                step = _damped_step(_psd(H / fe[..., None] - gl[:, :, None] * gl[:, None, :]), gl, lams[1])
+                Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
+                step = _damped_step(Hl, gl, lams[1], d / fe.sqrt())
             V_k, Om_k = retract(V, E, step[:, :2]), Om + step[:, 2:]
             z_k, cache_k = model.z(V_k, Om_k)
-            terms_k = penalty_terms(z_k, model.penalty, model.tau)
+            terms_k = model.terms(z_k)
             f_k = (w * terms_k[0]).sum(1)
             ok_k = f_k < f
             lams[k] = torch.where(ok_k, (lams[k] / 3).clamp(min=1e-9), (lams[k] * 4).clamp(max=1e12))
@@ -440,19 +448,20 @@ def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
             raise ValueError(f"expected {name} (B, N) like n; got {tuple(t.shape)}")
 
 
-def solve_pose(build, scale_of, n, field, xy, V0, Omega0, mask, weights, *, method, max_iter, tol,
-               damping, min_pixels, max_violation, pure_rotation_tol, no_motion_tol, sign_ratio=0.5):
+def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, damping, min_pixels,
+               max_violation, pure_rotation_tol, no_motion_tol, sign_ratio=0.5) -> PoseResult:
     """Shared forward of the cheirality and epipolar layers (see :func:`cheirality_pose`).
 
-    ``build(n, field, xy, weights, valid) -> model``; ``scale_of(n, g, a, b)`` per-pixel magnitudes whose
-    valid median is the scale s.
+    ``build(*inputs, valid) -> model``; ``inputs`` are per-pixel tensors with batch first (None allowed),
+    differentiable ones get implicit gradients.
     """
-    dtype, dev = n.dtype, n.device
-    B = n.shape[0]
-    valid = valid_mask(n if n.ndim == 2 else n[..., 0], field, xy, mask, weights)
+    ref = inputs[0]
+    dtype, dev = ref.dtype, ref.device
+    B = ref.shape[0]
+    cat2 = lambda xs: [None if x is None else torch.cat([x, x]) for x in xs]  # noqa: E731
     with torch.no_grad():
-        model = build(n, field, xy, weights, valid)
-        d = model.d
+        probe = build(*inputs, valid)
+        count, scale = probe.d.count, probe.d.s[:, 0]
         V0 = V0.detach().to(dtype)
         Om0 = Omega0.detach().to(dtype)
         v0norm = V0.norm(dim=1, keepdim=True)
@@ -460,57 +469,53 @@ def solve_pose(build, scale_of, n, field, xy, V0, Omega0, mask, weights, *, meth
         fallback_V = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=dev).expand(B, 3)
         V0 = torch.where(bad_start[:, None], fallback_V, V0 / v0norm.clamp(min=torch.finfo(dtype).tiny))
         Om0 = torch.where(bad_start[:, None], torch.zeros_like(Om0), Om0)
-        too_few = d.count < min_pixels
-        no_motion = ~too_few & (d.s[:, 0] <= no_motion_tol)
-        # rho is odd in V: choose the sign at the start, and solve both only where the start cannot tell
-        both = build(*(torch.cat([x, x]) if x is not None else None for x in (n, field, xy, weights)),
-                     torch.cat([valid, valid]))
-        f_pm = both.objective(torch.cat([V0, -V0]), torch.cat([Om0, Om0])).view(2, B)
-        minus = f_pm[1] < f_pm[0]
-        f_start = f_pm.min(0).values
-        ambiguous = f_pm.min(0).values > sign_ratio * f_pm.max(0).values
-        Vs = torch.where(minus[:, None], -V0, V0)
+        too_few = count < min_pixels
+        no_motion = ~too_few & (scale <= no_motion_tol)
+        trust = ~(too_few | no_motion)
+        valid = valid & trust[:, None]  # degenerate pairs: no pixels, so the solver leaves them at once
+        model = build(*inputs, valid)
         if method == "lm":
             solver = lambda m, v, o: solve_lm(m, v, o, max_iter, tol)  # noqa: E731
         elif method == "paper":
             solver = solve_paper
         else:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
-        V, Om, f, iters, conv = solver(model, Vs, Om0)
+        # rho is odd in V: pick the sign at the start; solve both only where the start cannot tell
+        f_pm = build(*cat2(inputs), torch.cat([valid, valid])).objective(
+            torch.cat([V0, -V0]), torch.cat([Om0, Om0])).view(2, B)
+        minus = (f_pm[1] < f_pm[0]) & (not model.sign_free)
+        f_start = f_pm.min(0).values
+        V, Om, f, iters, conv = solver(model, torch.where(minus[:, None], -V0, V0), Om0)
+        ambiguous = trust & (f_pm.min(0).values > sign_ratio * f_pm.max(0).values)
         if bool(ambiguous.any()) and not model.sign_free:
             idx = ambiguous.nonzero()[:, 0]
-            sub = build(*(x[idx] if x is not None else None for x in (n, field, xy, weights)), valid[idx])
-            Vb, Ob, fb, ib, cb = solver(sub, -Vs[idx], Om0[idx])
+            sub = build(*[None if x is None else x[idx] for x in inputs], valid[idx])
+            Vb, Ob, fb, ib, cb = solver(sub, torch.where(minus[idx, None], V0[idx], -V0[idx]), Om0[idx])
             better = fb < f[idx]
-            ib = ib + iters[idx]
-            for full, part in ((V, Vb), (Om, Ob), (f, fb), (iters, ib), (conv, cb)):
-                sel = better.view(-1, *[1] * (part.ndim - 1))
-                full[idx] = torch.where(sel, part, full[idx])
-            minus[idx] = torch.where(better, ~minus[idx], minus[idx])
-        sign = torch.where(minus, -1, 1)
+            for full, part in ((V, Vb), (Om, Ob), (f, fb), (iters, ib + iters[idx]), (conv, cb)):
+                full[idx] = _where(better, part, full[idx])
+        V = model.orient(V, Om)
+        sign = torch.where((V * V0).sum(1) < 0, -1, 1)
         viol = model.violations(V, Om)
-        pure_rot = ~too_few & ~no_motion & (model.translational_ratio(V, Om) < pure_rotation_tol)
-        trust = ~(too_few | no_motion | bad_start)
-        finite = torch.isfinite(V).all(1) & torch.isfinite(Om).all(1)
-        V = torch.where((trust & ~pure_rot & finite)[:, None], V, V0)
+        pure_rot = trust & (model.translational_ratio(V, Om) < pure_rotation_tol)
+        finite = torch.isfinite(V).all(1) & torch.isfinite(Om).all(1) & torch.isfinite(f)
+        keep = trust & finite & ~pure_rot  # pairs whose V is a solution (and that get gradients)
+        V = torch.where(keep[:, None], V, V0)
         Om = torch.where((trust & finite)[:, None], Om, torch.where(no_motion[:, None], 0 * Om0, Om0))
-        f = torch.where(trust & finite, f, f_start)
-        reliable = trust & ~pure_rot & finite & (viol <= max_violation) & (f <= f_start)
-    keep = trust & finite & ~pure_rot
-    data = [x for x in (n, field, xy, weights)]
-    present = [x is not None for x in data]
-    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in data):
+        f = torch.where(trust & finite, f, torch.where(torch.isfinite(f_start), f_start, 0 * f_start))
+        reliable = keep & ~bad_start & (viol <= max_violation) & (f <= f_start)
+    present = [x is not None for x in inputs]
+    tensors = [x for x in inputs if x is not None]
+    if torch.is_grad_enabled() and any(x.requires_grad for x in tensors):
         def rebuild(*xs):
             it = iter(xs)
-            full = [next(it) if p else None for p in present]
-            return build(*full, valid)
+            return build(*[next(it) if p else None for p in present], valid)
 
-        tensors = [x for x in data if x is not None]
+        # degenerate pairs (V not determined by the data) get zero gradients
         V, Om = _ImplicitPose.apply(V, Om, rebuild, damping, keep, *tensors)
-        # pure rotation: V is the start (no gradient), Omega is still a solution of the objective
     return PoseResult(
         V=V, Omega=Om, loss=f, loss_start=f_start, violation_rate=viol, iterations=iters, converged=conv,
-        sign=sign, valid_pixels=d.count, too_few_pixels=too_few, no_motion=no_motion, pure_rotation=pure_rot,
+        sign=sign, valid_pixels=count, too_few_pixels=too_few, no_motion=no_motion, pure_rotation=pure_rot,
         bad_start=bad_start, reliable=reliable,
     )
 
@@ -591,8 +596,9 @@ def cheirality_pose(
     def build(n_, g_, xy_, w_, valid_):
         return CheiralityModel(prepare(n_, g_, xy_, w_, valid_, _abs_n), penalty, tau)
 
+    valid = valid_mask(n, g, xy, mask, weights)
     return solve_pose(
-        build, _abs_n, n, g, xy, V0, Omega0, mask, weights, method=method, max_iter=max_iter, tol=tol,
+        build, (n, g, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol,
         damping=damping, min_pixels=min_pixels, max_violation=max_violation,
         pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
     )

@@ -1,0 +1,179 @@
+"""The epipolar counterpart of the cheirality layer: relative pose from optical flow.
+
+The instantaneous (differential) epipolar constraint: the derotated flow u - B(x) Omega is parallel to the
+translational field A(x) V, so their 2-D cross product
+
+    e(V, Omega) = (u - B Omega) x (A V)
+
+vanishes at every pixel whatever the depth. The layer minimises the weighted mean of a penalty of e / s
+(s = median |u|) over unit V and Omega with the same batched Levenberg-Marquardt solver, diagnostics and
+implicit backward as :mod:`nfvo.pose.cheirality` (the paper's BiLevelOpt comparison, on optical flow).
+e is even in V, so the sign of V is taken afterwards from cheirality of the flow: (A V).(u - B Omega) > 0 on
+the weighted majority of pixels.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from nfvo.pose.cheirality import (
+    MIN_PIXELS,
+    PoseResult,
+    _check_shapes,
+    _Data,
+    dot3,
+    solve_pose,
+    valid_mask,
+)
+
+EPIPOLAR_PENALTIES = ("l2", "cauchy")
+
+
+def epipolar_terms(z: torch.Tensor, penalty: str, tau: float):
+    """phi(z), phi'(z) and a non-negative curvature for ``l2`` (z^2) or ``cauchy`` (tau^2 log(1 + z^2/tau^2))."""
+    if penalty == "l2":
+        return z * z, 2 * z, torch.full_like(z, 2.0)
+    if penalty == "cauchy":
+        u = 1 + (z / tau) ** 2
+        return tau * tau * torch.log(u), 2 * z / u, 2 / u
+    raise ValueError(f"unknown penalty {penalty!r}; choose one of {EPIPOLAR_PENALTIES}")
+
+
+def _prepare_flow(flow, xy, weights, valid) -> _Data:
+    """Planar rows of A (ax, ay) and B (bx, by) at the valid pixels, flow, weights and s = median |u|.
+
+    Stored in a :class:`_Data`: a = (ax, ay) stacked (B, 6, N), b = (bx, by) stacked (B, 6, N), n = flow
+    (B, 2, N) planar.
+    """
+    zero = torch.zeros((), dtype=flow.dtype, device=flow.device)
+    flow = torch.where(valid[..., None], flow, zero)
+    xy = torch.where(valid[..., None], xy, zero)
+    w = torch.ones_like(flow[..., 0]) if weights is None else weights
+    w = torch.where(valid, w, zero)
+    w = w / w.sum(1, keepdim=True).clamp(min=torch.finfo(flow.dtype).tiny)
+    x, y = xy[..., 0], xy[..., 1]
+    one, nil = torch.ones_like(x), torch.zeros_like(x)
+    a = torch.stack([-one, nil, x, nil, -one, y], 1)
+    b = torch.stack([x * y, -(x * x + 1), y, y * y + 1, -x * y, -x], 1)
+    mag = torch.where(valid, flow.norm(dim=-1), torch.full_like(x, float("nan")))
+    s = torch.nanmedian(mag, dim=1, keepdim=True).values
+    s = torch.where(torch.isfinite(s), s, zero)
+    return _Data(a=a, b=b, n=flow.transpose(1, 2), w=w, s=s, valid=valid, count=valid.sum(1))
+
+
+class EpipolarModel:
+    """z_i = e_i / s with e = (u - B Omega) x (A V); same interface as CheiralityModel."""
+
+    sign_free = True
+    positive = True
+
+    def __init__(self, d: _Data, penalty: str, tau: float):
+        self.d, self.penalty, self.tau = d, penalty, tau
+        self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))
+
+    def terms(self, z):
+        return epipolar_terms(z, self.penalty, self.tau)
+
+    def _parts(self, V, Om):
+        a, b, u = self.d.a, self.d.b, self.d.n
+        mx, my = dot3(a[:, :3], V), dot3(a[:, 3:], V)
+        dx, dy = u[:, 0] - dot3(b[:, :3], Om), u[:, 1] - dot3(b[:, 3:], Om)
+        return mx, my, dx, dy
+
+    def z(self, V, Om):
+        mx, my, dx, dy = self._parts(V, Om)
+        return (dx * my - dy * mx) / self.s, (mx, my, dx, dy)
+
+    def jac(self, V, Om, E, cache):
+        mx, my, dx, dy = cache
+        a, b = self.d.a, self.d.b
+        rows = []
+        for j in range(2):
+            rows.append((dx * dot3(a[:, 3:], E[:, :, j]) - dy * dot3(a[:, :3], E[:, :, j])) / self.s)
+        for k in range(3):
+            rows.append((-b[:, k] * my + b[:, 3 + k] * mx) / self.s)
+        return torch.stack(rows, 1)
+
+    def second(self, V, Om, E, cache, coef):
+        a, b = self.d.a, self.d.b
+        c = coef / self.s
+        S = torch.zeros(V.shape[0], 5, 5, dtype=V.dtype, device=V.device)
+        for j in range(2):
+            axE, ayE = dot3(a[:, :3], E[:, :, j]), dot3(a[:, 3:], E[:, :, j])
+            for k in range(3):
+                S[:, j, 2 + k] = S[:, 2 + k, j] = (c * (-b[:, k] * ayE + b[:, 3 + k] * axE)).sum(1)
+        z, _ = self.z(V, Om)
+        S[:, 0, 0] = S[:, 1, 1] = -(coef * z).sum(1)
+        return S
+
+    def objective(self, V, Om):
+        z, _ = self.z(V, Om)
+        return (self.d.w * epipolar_terms(z, self.penalty, self.tau)[0]).sum(1)
+
+    def _cheirality(self, V, Om):
+        mx, my, dx, dy = self._parts(V, Om)
+        return mx * dx + my * dy
+
+    def orient(self, V, Om):
+        """Flip V where the weighted majority of pixels would see negative depth."""
+        vote = (self.d.w * torch.sign(self._cheirality(V, Om))).sum(1)
+        return torch.where((vote < 0)[:, None], -V, V)
+
+    def violations(self, V, Om):
+        return (self.d.w * (self._cheirality(V, Om) < 0).to(V.dtype)).sum(1)
+
+    def translational_ratio(self, V, Om):
+        _, _, dx, dy = self._parts(V, Om)
+        u = self.d.n
+        num = (self.d.w * torch.sqrt(dx * dx + dy * dy)).sum(1)
+        den = (self.d.w * torch.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2)).sum(1).clamp(min=torch.finfo(V.dtype).tiny)
+        return num / den
+
+
+def epipolar_pose(
+    flow: torch.Tensor,
+    xy: torch.Tensor,
+    V0: torch.Tensor,
+    Omega0: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    weights: torch.Tensor | None = None,
+    *,
+    penalty: str = "l2",
+    tau: float = 0.1,
+    method: str = "lm",
+    max_iter: int = 40,
+    tol: float | None = None,
+    damping: float = 1e-7,
+    min_pixels: int = MIN_PIXELS,
+    max_violation: float = 0.1,
+    pure_rotation_tol: float = 0.02,
+    no_motion_tol: float = 1e-9,
+) -> PoseResult:
+    """Relative pose (unit V, Omega) from optical flow by the differential epipolar constraint.
+
+    Args:
+        flow: (B, N, 2) optical flow at the pixels, calibrated units per frame (pixels / focal length).
+        xy: (B, N, 2) calibrated coordinates of the pixels in frame t.
+        V0, Omega0: (B, 3) start (V any scale; Omega rad/frame), camera frame at t.
+        mask, weights: (B, N) as in :func:`nfvo.pose.cheirality_pose`.
+        penalty: ``l2`` (default) or ``cauchy`` (robust, scale ``tau`` in units of s = median |u|).
+        Others: as in :func:`nfvo.pose.cheirality_pose`.
+
+    Returns:
+        :class:`nfvo.pose.cheirality.PoseResult`; differentiable (implicit backward) in flow, weights, xy.
+    """
+    if penalty not in EPIPOLAR_PENALTIES:
+        raise ValueError(f"unknown penalty {penalty!r}; choose one of {EPIPOLAR_PENALTIES}")
+    _check_shapes(flow[..., 0], flow, xy, V0, Omega0, mask, weights, "flow")
+    if tol is None:
+        tol = 1e-10 if flow.dtype == torch.float64 else 1e-6
+
+    def build(flow_, xy_, w_, valid_):
+        return EpipolarModel(_prepare_flow(flow_, xy_, w_, valid_), penalty, tau)
+
+    valid = valid_mask(flow[..., 0] + flow[..., 1], flow, xy, mask, weights)
+    return solve_pose(
+        build, (flow, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol,
+        damping=damping, min_pixels=min_pixels, max_violation=max_violation,
+        pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
+    )
