@@ -8,8 +8,8 @@ Degenerate pairs (the layer's flags) never give a NaN pose:
 
 - ``no_motion`` (static pair): identity motion.
 - ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined).
-- ``too_few_pixels``, ``bad_start``, non-finite output, or a solve the layer calls unreliable while the previous
-  pair was reliable: the previous pair's motion is repeated (constant velocity); identity for the first pair.
+- ``too_few_pixels``, ``bad_start``, ``solver_error`` (a numerical failure inside the layer), non-finite output,
+  or a solve the layer calls unreliable while the previous pair was reliable: the previous pair's motion is repeated (constant velocity); identity for the first pair.
 
 Streaming: one pose line is appended (and flushed) to ``OUT.partial`` per frame, with the full-precision state
 (last pose, last motion) in ``OUT.partial.state.json``; at the end ``OUT.partial`` is renamed to ``OUT``. Memory
@@ -62,17 +62,17 @@ class TrackConfig:
 
     flow: str = "auto"
     flow_weights: str | None = None
-    init: str = "search"
+    init: str = "posenet"
     scale: str = "posenet"
     posenet_weights: str | None = None
     work_width: int = 320
-    max_pixels: int = 1500
+    max_pixels: int = 4000
     keep: float = 0.5
     score: str = "gradient"
     weighting: str = "uniform"
     search_directions: int = 48
     search_best: int = 2
-    max_iter: int = 25
+    max_iter: int = 40
     threads: int = 1
     device: str = "cpu"
 
@@ -252,13 +252,21 @@ class PairEstimator:
                 0, False, False, "none"
         else:
             start = Start(np.asarray(starts_V, np.float64), np.asarray(starts_O, np.float64), names)
-            with torch.no_grad():
-                res, k = solve_multistart(sample, start, max_iter=cfg.max_iter)
-            row = res[k]
-            V, Om = np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64)
-            loss, viol, iters = float(row["loss"]), float(row["violation_rate"]), int(row["iterations"])
-            conv, reliable, won = bool(row["converged"]), bool(row["reliable"]), names[k]
-            flags = [f for f in FLAGS if row[f]]
+            try:
+                with torch.no_grad():
+                    res, k = solve_multistart(sample, start, max_iter=cfg.max_iter)
+            except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
+                res = None
+            if res is None:
+                flags = ["solver_error"]
+                V, Om, loss, viol, iters, conv, reliable, won = np.full(3, np.nan), np.full(3, np.nan), \
+                    float("nan"), float("nan"), 0, False, False, "none"
+            else:
+                row = res[k]
+                V, Om = np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64)
+                loss, viol, iters = float(row["loss"]), float(row["violation_rate"]), int(row["iterations"])
+                conv, reliable, won = bool(row["converged"]), bool(row["reliable"]), names[k]
+                flags = [f for f in FLAGS if row[f]]
         lap("solve")
         scale = self._scale(f0, f1, prior)
         V, scale, Om, policy = self._policy(V, scale, Om, flags, reliable)

@@ -21,7 +21,7 @@ _PIPELINE = [
                  help="NFlowNet checkpoint (implies --flow nflownet) [default: shipped]."),
     click.option("--posenet-weights", type=click.Path(dir_okay=False), default=None,
                  help="PoseNet checkpoint [default: shipped]."),
-    click.option("--init", type=click.Choice(_INITS), default="search", show_default=True,
+    click.option("--init", type=click.Choice(_INITS), default="posenet", show_default=True,
                  help="Start of the cheirality layer: PoseNet's pose (+ the previous pair's), a coarse search "
                       "over translation directions, or the previous pair's solution."),
     click.option("--scale", type=click.Choice(_SCALES), default="posenet", show_default=True,
@@ -29,7 +29,7 @@ _PIPELINE = [
                       "needs ground truth), or unit steps."),
     click.option("--work-width", type=click.IntRange(min=32), default=320, show_default=True,
                  help="Frames wider than this are shrunk for flow and pose (intrinsics scaled)."),
-    click.option("--max-pixels", type=click.IntRange(min=30), default=1500, show_default=True,
+    click.option("--max-pixels", type=click.IntRange(min=30), default=4000, show_default=True,
                  help="Pixels the cheirality layer sees per pair."),
     click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
                  help="Fraction of valid pixels kept by --score before sampling --max-pixels."),

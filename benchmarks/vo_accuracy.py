@@ -1,0 +1,232 @@
+"""Visual-odometry accuracy and speed: nfvo (default and each init), PoseNet alone, the cheirality layer on
+ground-truth normal flow (upper bound), and the OpenCV monocular peer (KLT / ORB), side by side in one run.
+
+Sequences: TartanAir P000 validation frames 80-99, KITTI s1, EuRoC micro (static: a zero-motion check), TUM where
+present, and two synthetic 200-frame drives (``nfvo synth --layout tartanair --profile driving``, seeds 7 and 8,
+640x480, cached under benchmarks/out/synth). Protocol of shared/design/EVALUATION.md: ATE after Sim(3) alignment,
+RPE over 1 frame (of the Sim(3)-scaled estimate), per-pair translation-direction error (pairs moving > 1 cm) and
+rotation error (deg/frame) as medians, frames/s = pairs / wall time of the whole chain from reading to the written
+trajectory (no process start-up), torch and OpenCV at their settings in nfvo (1 torch thread).
+
+    .venv/bin/python benchmarks/vo_accuracy.py [--only tartanair,kitti] [--methods nfvo,klt] [--frames 200]
+
+Writes benchmarks/out/vo_accuracy.json, benchmarks/out/vo_accuracy.png (trajectories) and prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+OUT = ROOT / "benchmarks" / "out"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def sequences(frames: int):
+    """(name, path, open_sequence kwargs) of every sequence present."""
+    seqs = []
+    if (DATA / "tartanair" / "P000").is_dir():
+        seqs.append(("tartanair-P000-val", DATA / "tartanair" / "P000", {"start": 80, "stop": 100}))
+    if (DATA / "kitti" / "s1").is_dir():
+        seqs.append(("kitti-s1", DATA / "kitti" / "s1", {"gt": str(DATA / "kitti" / "poses" / "s1.txt")}))
+    if (DATA / "euroc" / "micro").is_dir():
+        seqs.append(("euroc-micro (static)", DATA / "euroc" / "micro", {}))
+    for tum in sorted((DATA / "tum").glob("*")) if (DATA / "tum").is_dir() else []:
+        seqs.append((f"tum-{tum.name}", tum, {}))
+    for seed in (7, 8):
+        path = OUT / "synth" / f"drive{seed}_{frames}"
+        if not path.is_dir():
+            from nfvo.synth.layouts import synthesize
+
+            synthesize(path, "tartanair", profile="driving", frames=frames, seed=seed)
+        seqs.append((f"synth-drive-seed{seed}", path, {}))
+    return seqs
+
+
+def pair_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pair translation-direction error (deg; NaN where the camera moves < 1 cm) and rotation error (deg)."""
+    from nfvo.geometry.lie import relative_poses, rotation_angle
+
+    re, rg = relative_poses(est), relative_poses(gt)
+    rot = np.degrees(rotation_angle(np.swapaxes(re[:, :3, :3], 1, 2) @ rg[:, :3, :3]))
+    te, tg = re[:, :3, 3], rg[:, :3, 3]
+    ne, ng = np.linalg.norm(te, axis=1), np.linalg.norm(tg, axis=1)
+    cos = (te * tg).sum(1) / np.maximum(ne * ng, 1e-12)
+    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    ang[(ng < 0.01) | (ne == 0)] = np.nan
+    ang[(ng >= 0.01) & (ne == 0)] = 90.0  # a zero step where the camera moved: as bad as an orthogonal guess
+    return ang, rot
+
+
+def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dict:
+    from nfvo.io.trajectory import from_poses
+    from nfvo.metrics.evaluate import EvalOptions, evaluate
+
+    gt = seq.ground_truth
+    res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions())
+    ang, rot = pair_errors(poses, gt.poses) if len(gt) == len(poses) else (np.array([np.nan]), np.array([np.nan]))
+    moving = np.isfinite(ang)
+    return {"ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
+            "dir_med": float(np.median(ang[moving])) if moving.any() else float("nan"),
+            "rot_med": float(np.median(rot)), "fps": (len(poses) - 1) / wall, "scale": res.alignment.scale,
+            "aligned": res.est_aligned.positions.tolist(), "gt": res.gt_matched.positions.tolist(), **(extra or {})}
+
+
+def run_nfvo(seq, name, config):
+    from nfvo.io.trajectory import read_trajectory
+    from nfvo.track import track
+
+    out = OUT / "traj" / f"{name}.txt"
+    t = time.perf_counter()
+    summary = track(seq, out, config)
+    wall = time.perf_counter() - t
+    poses = read_trajectory(out, "tum").poses
+    return poses, wall, {"stage_ms": summary.stage_ms, "policies": summary.policies, "inits": summary.inits}
+
+
+def run_posenet_alone(seq, config):
+    from nfvo.geometry.motion import discrete_from_velocity
+    from nfvo.track import PairEstimator
+
+    est = PairEstimator(seq.camera, config)
+    poses, prev = [np.eye(4)], None
+    t = time.perf_counter()
+    for frame in seq.frames(depth=False):
+        if prev is not None:
+            V, Om = est.posenet.predict(est.normal_flow(prev, frame), est.work)
+            poses.append(poses[-1] @ discrete_from_velocity(V, Om)[0])
+        prev = frame
+    return np.stack(poses), time.perf_counter() - t, {}
+
+
+def run_opencv(seq, features):
+    import opencv_vo
+
+    t = time.perf_counter()
+    frames = (np.clip(f.gray, 0, 255).astype(np.uint8) for f in seq.frames(depth=False))
+    poses, results = opencv_vo.run(frames, seq.camera.K, features)
+    return poses, time.perf_counter() - t, {"failed": sum(not r.ok for r in results)}
+
+
+def methods(has_depth: bool, posenet: bool):
+    from nfvo.track import TrackConfig
+
+    m = {"nfvo (default)": ("nfvo", TrackConfig())}
+    for init in ("search", "constant-velocity") + (("posenet",) if posenet else ()):
+        m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
+    m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
+    m["nfvo --scale none"] = ("nfvo", TrackConfig(scale="none"))
+    if posenet:
+        m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
+    if has_depth:
+        m["cheirality on GT normal flow"] = ("nfvo", TrackConfig(flow="groundtruth"))
+    m["OpenCV KLT (unit steps)"] = ("klt", None)
+    m["OpenCV ORB (unit steps)"] = ("orb", None)
+    return m
+
+
+def main() -> None:
+    import argparse
+
+    import torch
+
+    from nfvo.io.sequences import open_sequence
+    from nfvo.pose.posenet import SHIPPED
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--only", default=None, help="comma-separated substrings of sequence names")
+    p.add_argument("--methods", default=None, help="comma-separated substrings of method names")
+    p.add_argument("--frames", type=int, default=200)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    import cv2
+
+    cv2.setNumThreads(2)
+    posenet = SHIPPED.is_file()
+    results = {}
+    for name, path, kwargs in sequences(a.frames):
+        if a.only and not any(s in name for s in a.only.split(",")):
+            continue
+        seq = open_sequence(path, **kwargs)
+        size = f"{seq.camera.width}x{seq.camera.height}"
+        results[name] = {"frames": len(seq), "size": size, "gt_length_m": seq.ground_truth.length_m,
+                         "methods": {}}
+        for label, (kind, cfg) in methods(seq.has_depth, posenet).items():
+            if a.methods and not any(s in label for s in a.methods.split(",")):
+                continue
+            if cfg is not None and cfg.scale == "posenet" and not posenet:
+                cfg.scale = "none"
+            tag = f"{name.split()[0]}_{label.split()[0]}_{abs(hash(label)) % 10**6}"
+            if kind == "nfvo":
+                poses, wall, extra = run_nfvo(seq, tag, cfg)
+            elif kind == "posenet":
+                poses, wall, extra = run_posenet_alone(seq, cfg)
+            else:
+                poses, wall, extra = run_opencv(seq, kind)
+            r = score(poses, seq, wall, extra)
+            results[name]["methods"][label] = r
+            print(f"{name:24s} {label:30s} ATE {r['ate']:.4f}  dir {r['dir_med']:.2f}  rot {r['rot_med']:.3f}"
+                  f"  {r['fps']:.1f} fps", file=sys.stderr, flush=True)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "vo_accuracy.json").write_text(json.dumps(results, indent=1, default=float))
+    print_table(results)
+    plot(results, OUT / "vo_accuracy.png")
+
+
+def print_table(results: dict) -> None:
+    head = ("| sequence | method | ATE m (sim3) | RPE t m | RPE r deg | dir err med deg | rot err med deg/frame "
+            "| frames/s | ATE / best OpenCV |")
+    print(head)
+    print("|" + "---|" * 9)
+    for name, r in results.items():
+        ms = r["methods"]
+        peers = [v["ate"] for k, v in ms.items() if k.startswith("OpenCV")]
+        best = min(peers) if peers else float("nan")
+        for label, v in ms.items():
+            print(f"| {name} ({r['frames']} fr, {r['size']}) | {label} | {v['ate']:.4f} | {v['rpe_t']:.4f} | "
+                  f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
+                  f"{v['ate'] / best:.2f} |")
+    for name, r in results.items():
+        d = r["methods"].get("nfvo (default)")
+        if d and "stage_ms" in d:
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items())
+            print(f"\n{name}: nfvo default ms/pair: {stages}; pairs {d['policies']}; winning starts {d['inits']}")
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    from nfvo.metrics.plots import _plane
+
+    names = [n for n in results if "static" not in n]
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4.5), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        ms = results[name]["methods"]
+        ref = np.array(next(iter(ms.values()))["aligned"])
+        gt = np.array(next(iter(ms.values()))["gt"])
+        i, j = _plane(gt if len(gt) else ref)
+        ax.plot(gt[:, i], gt[:, j], "k--", label="ground truth")
+        for label in ("nfvo (default)", "cheirality on GT normal flow", "OpenCV KLT (unit steps)",
+                      "OpenCV ORB (unit steps)"):
+            if label in ms:
+                P = np.array(ms[label]["aligned"])
+                ax.plot(P[:, i], P[:, j], label=f"{label} ({ms[label]['ate']:.3f} m)")
+        ax.set_title(name)
+        ax.set_aspect("equal", "datalim")
+        ax.legend(fontsize=7)
+    fig.suptitle("Sim(3)-aligned estimates against ground truth (top view)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    main()
