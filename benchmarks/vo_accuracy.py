@@ -65,11 +65,15 @@ def pair_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dict:
+    from nfvo.errors import TrajectoryError
     from nfvo.io.trajectory import from_poses
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
     gt = seq.ground_truth
-    res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions())
+    try:
+        res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions())
+    except TrajectoryError:  # an estimate that does not move (static sequence): no Sim(3) scale to fit
+        res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions(align="se3"))
     ang, rot = pair_errors(poses, gt.poses) if len(gt) == len(poses) else (np.array([np.nan]), np.array([np.nan]))
     moving = np.isfinite(ang)
     return {"ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,

@@ -155,3 +155,21 @@ def test_resume_gives_the_same_trajectory(tmp_path):
     assert killed.read_bytes() == full.read_bytes()
     assert not (tmp_path / "killed.txt.partial").exists()
     assert len(read_trajectory(full, "tum")) == 20
+
+
+def test_rotation_trust_region_rejects_far_solutions(estimator):
+    from types import SimpleNamespace
+
+    import torch
+
+    est = estimator
+    ref = (np.array([0.0, 0.0, 1.0]), np.radians([0.0, 2.0, 0.0]), "posenet")
+    # start 1 has the lowest loss but 11 deg/frame of yaw (the spurious KITTI minimum); start 0 is near the prior
+    res = SimpleNamespace(Omega=torch.tensor(np.radians([[0.0, 2.5, 0.0], [0.0, 11.0, 0.0]])),
+                          loss=torch.tensor([1e-2, 1e-5]))
+    assert est._select(res, 1, ref) == (0, False)
+    res.Omega[0, 1] = np.radians(5.0)
+    assert est._select(res, 1, ref) == (1, True)
+    assert est._select(res, 1, None) == (1, False)  # --init search: no prior, no trust region
+    V, s, Om, p = est._policy(np.array([0.0, 0, 1]), 0.4, ref[1], ["rotation_jump"], False)
+    assert p == "prior" and s == 0.4 and np.allclose(Om, ref[1])

@@ -8,6 +8,8 @@ Degenerate pairs (the layer's flags) never give a NaN pose:
 
 - ``no_motion`` (static pair): identity motion.
 - ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined).
+- ``rotation_jump`` (every solution of the layer left the rotation trust region around the prior): the prior
+  (PoseNet's pose, or the previous pair's for ``constant-velocity``), policy ``prior``.
 - ``too_few_pixels``, ``bad_start``, ``solver_error`` (a numerical failure inside the layer), non-finite output,
   or a solve the layer calls unreliable while the previous pair was reliable: the previous pair's motion is repeated (constant velocity); identity for the first pair.
 
@@ -38,7 +40,8 @@ from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
 
 SCALES = ("posenet", "gt", "none")
 FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
-FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")
+FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's; the pipeline adds
+# "solver_error" (numerical failure inside the layer) and "rotation_jump" (every solution left the trust region)
 STAGES = ("read", "flow", "sample", "init", "solve", "write")
 
 
@@ -56,7 +59,10 @@ class TrackConfig:
         work_width: frames wider than this are shrunk (area) for flow and pose (intrinsics scaled).
         max_pixels, keep, score, weighting: pixel selection (:func:`nfvo.pose.sampling.sample_pixels`).
         search_directions, search_best: the coarse search grid and how many of its starts the layer refines.
-        max_iter: cheirality LM iteration limit. threads: torch threads (1 is fastest for this batch size).
+        max_rotation_change: trust region (deg/frame) of the layer's Omega around PoseNet's (or the previous pair's
+            for ``constant-velocity``); None disables it. See :meth:`PairEstimator._select`.
+        max_iter: cheirality LM iteration limit. penalty: the layer's penalty (robust ones for outlier flow).
+        threads: torch threads (1 is fastest for this batch size).
         device: ``cpu`` or ``cuda`` (networks only; the layer's small solves stay on the CPU).
     """
 
@@ -73,6 +79,8 @@ class TrackConfig:
     search_directions: int = 48
     search_best: int = 2
     max_iter: int = 40
+    penalty: str = "hinge2"
+    max_rotation_change: float | None = 2.0
     threads: int = 1
     device: str = "cpu"
 
@@ -96,7 +104,7 @@ class PairResult:
         loss, violation_rate, iterations, converged, reliable: the cheirality layer's diagnostics.
         flags: the layer's degeneracy flags that were set.
         init: which start won (``posenet``, ``previous``, ``search``); policy: what the chain used
-            (``solved``, ``static``, ``pure-rotation``, ``repeat-previous``).
+            (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
         valid_pixels: pixels the layer used. ms: per-stage milliseconds.
     """
 
@@ -244,6 +252,10 @@ class PairEstimator:
                                  directions=cfg.search_directions, best=cfg.search_best,
                                  omega_prior=None if self.prev is None else self.prev[1])
             starts_V.extend(V), starts_O.extend(O), names.extend(["search"] * len(V))
+        # the reference rotation of the trust region: PoseNet's, else the previous pair's (none for search)
+        ref = None
+        if cfg.init != "search" and names and names[0] in ("posenet", "previous"):
+            ref = (np.asarray(starts_V[0], np.float64), np.asarray(starts_O[0], np.float64), names[0])
         lap("init")
         flags: list[str] = []
         if len(sample) < MIN_PIXELS or not names:
@@ -254,7 +266,7 @@ class PairEstimator:
             start = Start(np.asarray(starts_V, np.float64), np.asarray(starts_O, np.float64), names)
             try:
                 with torch.no_grad():
-                    res, k = solve_multistart(sample, start, max_iter=cfg.max_iter)
+                    res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
             except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
                 res = None
             if res is None:
@@ -262,11 +274,15 @@ class PairEstimator:
                 V, Om, loss, viol, iters, conv, reliable, won = np.full(3, np.nan), np.full(3, np.nan), \
                     float("nan"), float("nan"), 0, False, False, "none"
             else:
+                k, jumped = self._select(res, k, ref)
                 row = res[k]
                 V, Om = np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64)
                 loss, viol, iters = float(row["loss"]), float(row["violation_rate"]), int(row["iterations"])
                 conv, reliable, won = bool(row["converged"]), bool(row["reliable"]), names[k]
                 flags = [f for f in FLAGS if row[f]]
+                if jumped:  # every solution left the trust region: keep the reference start
+                    flags.append("rotation_jump")
+                    V, Om, reliable, won = ref[0] / max(np.linalg.norm(ref[0]), 1e-12), ref[1].copy(), False, ref[2]
         lap("solve")
         scale = self._scale(f0, f1, prior)
         V, scale, Om, policy = self._policy(V, scale, Om, flags, reliable)
@@ -276,6 +292,25 @@ class PairEstimator:
         self.prev_reliable = policy == "solved" and reliable
         return PairResult(int(f0.index), int(f1.index), float(f0.timestamp), float(f1.timestamp), V, float(scale),
                           Om, T_rel, loss, viol, iters, conv, reliable, flags, won, policy, len(sample), ms)
+
+    def _select(self, res, k: int, ref) -> tuple[int, bool]:
+        """The lowest-loss start whose Omega is within ``max_rotation_change`` of the reference; (index, jumped).
+
+        The cheirality objective alone has spurious near-zero minima at large rotations traded against a lateral
+        translation (the two fields look alike in a narrow field of view: on KITTI it prefers ~11 deg/frame of
+        yaw with a sideways V to the true forward motion), so a solution may not move far from a good prior.
+        """
+        limit = self.config.max_rotation_change
+        if ref is None or limit is None:
+            return k, False
+        import torch
+
+        dist = torch.linalg.norm(res.Omega.double() - torch.from_numpy(ref[1])[None], dim=1)
+        loss = torch.where(torch.isfinite(res.loss), res.loss.double(), torch.full_like(dist, float("inf")))
+        loss = torch.where(dist <= np.radians(limit), loss, torch.full_like(loss, float("inf")))
+        if not bool(torch.isfinite(loss).any()):
+            return k, True
+        return int(torch.argmin(loss)), False
 
     def _scale(self, f0, f1, prior) -> float:
         cfg = self.config
@@ -295,6 +330,8 @@ class PairEstimator:
             return np.zeros(3), 0.0, np.zeros(3), "static"
         if finite and "pure_rotation" in flags:
             return np.zeros(3), 0.0, Om, "pure-rotation"
+        if finite and "rotation_jump" in flags:
+            return V, scale, Om, "prior"
         repeat = (not finite or "too_few_pixels" in flags or "bad_start" in flags
                   or (not reliable and self.prev_reliable))
         if repeat:
