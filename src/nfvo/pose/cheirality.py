@@ -369,8 +369,9 @@ def _lbfgs_block(m, V, Om, var, iters: int, clip: float) -> int:
 
 def solve_paper(model, V0, Om0, max_iter: int = 300, inner_iter: int = 100, clip: float = 100.0):
     """The paper's solver, pair by pair: L-BFGS (strong Wolfe) alternating V and Omega blocks of up to
-    ``inner_iter`` iterations, gradients clipped at ``clip``, stopping when the loss is below 1e-20, when a
-    round moves neither block, or after ``max_iter`` iterations in all.
+    ``inner_iter`` iterations, gradients clipped at ``clip``, stopping when the loss is in [0, 1e-20), when a
+    round moves neither block, or after ``max_iter`` iterations in all (the negative-GELU loss is negative, so
+    "below 1e-20" taken literally would stop it after the first block).
 
     V is optimised unconstrained and normalised inside the objective. Same returns as :func:`solve_lm`.
     """
@@ -389,7 +390,7 @@ def solve_paper(model, V0, Om0, max_iter: int = 300, inner_iter: int = 100, clip
                     k = _lbfgs_block(m, V, Om, var, min(inner_iter, max_iter - total), clip)
                     total, moved = total + k, moved + k
                     f = m.objective(torch.nn.functional.normalize(V, dim=1), Om).detach()
-                    conv = float(f) < 1e-20 or moved == 0
+                    conv = 0 <= float(f) < 1e-20 or moved == 0  # GELU losses are negative: run on
                     if conv or total >= max_iter:
                         break
         out.append((torch.nn.functional.normalize(V.detach(), dim=1), Om.detach(), f.reshape(1), total, conv))
