@@ -70,10 +70,13 @@ def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dic
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
     gt = seq.ground_truth
-    try:
-        res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions())
-    except TrajectoryError:  # an estimate that does not move (static sequence): no Sim(3) scale to fit
-        res = evaluate(from_poses(seq.timestamps, poses), gt, EvalOptions(align="se3"))
+    est = from_poses(seq.timestamps, poses)
+    for options in (EvalOptions(), EvalOptions(align="none", align_origin=True)):
+        try:
+            res = evaluate(est, gt, options)
+            break
+        except TrajectoryError:  # a static sequence: nothing to fit a Sim(3) to; compare from the first pose
+            continue
     ang, rot = pair_errors(poses, gt.poses) if len(gt) == len(poses) else (np.array([np.nan]), np.array([np.nan]))
     moving = np.isfinite(ang)
     return {"ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
@@ -87,18 +90,16 @@ def run_nfvo(seq, name, config):
     from nfvo.track import track
 
     out = OUT / "traj" / f"{name}.txt"
-    t = time.perf_counter()
-    summary = track(seq, out, config)
-    wall = time.perf_counter() - t
+    summary = track(seq, out, config)  # its wall time: reading to written trajectory, networks already loaded
     poses = read_trajectory(out, "tum").poses
-    return poses, wall, {"stage_ms": summary.stage_ms, "policies": summary.policies, "inits": summary.inits}
+    return poses, summary.wall_s, {"stage_ms": summary.stage_ms, "policies": summary.policies, "inits": summary.inits}
 
 
 def run_posenet_alone(seq, config):
     from nfvo.geometry.motion import discrete_from_velocity
     from nfvo.track import PairEstimator
 
-    est = PairEstimator(seq.camera, config)
+    est = PairEstimator(seq.camera, config)  # loading the networks is not timed, as in run_nfvo
     poses, prev = [np.eye(4)], None
     t = time.perf_counter()
     for frame in seq.frames(depth=False):
