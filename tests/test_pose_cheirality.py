@@ -78,8 +78,9 @@ def test_noisy_normal_flow_accuracy():
     assert re.median() <= 0.2, re.median()
 
 
+@pytest.mark.slow  # the literal layer runs its 300 L-BFGS iterations (~25 s a pair here)
 def test_refines_a_poor_start_and_beats_the_literal_paper_layer():
-    (n, g, xy, V0, Om0), V, Om = scene(3, 4000, start_deg=5.0, seed=2)
+    (n, g, xy, V0, Om0), V, Om = scene(2, 3000, start_deg=5.0, seed=2)
     ours, _ = errors(cheirality_pose(n, g, xy, V0, Om0), V, Om)
     paper, _ = errors(cheirality_pose(n, g, xy, V0, Om0, penalty="gelu", method="paper"), V, Om)
     assert ours.max() < 1.5
@@ -149,9 +150,9 @@ def test_gradient_matches_finite_differences_per_pixel():
     idx = grad[0].abs().argsort(descending=True)[:5]
     for i in idx.tolist():
         e = torch.zeros_like(n)
-        e[0, i] = 1e-6
+        e[0, i] = 1e-5  # the solver is converged to ~1e-11: a smaller step would measure its tolerance
         hi, lo = cheirality_pose(n + e, g, xy, V0, Om0, **kw), cheirality_pose(n - e, g, xy, V0, Om0, **kw)
-        fd = ((hi.V[0, 0] - lo.V[0, 0]) + 2 * (hi.Omega[0, 1] - lo.Omega[0, 1])) / 2e-6
+        fd = ((hi.V[0, 0] - lo.V[0, 0]) + 2 * (hi.Omega[0, 1] - lo.Omega[0, 1])) / 2e-5
         assert abs(fd - grad[0, i]) <= 1e-4 * abs(fd) + 1e-8
 
 

@@ -134,11 +134,6 @@ def gA_gB(g: torch.Tensor, xy: torch.Tensor):
     return a, b
 
 
-def dot3(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Per-pixel dot product of planar rows p (B, 3, N) with vectors v (B, 3): (B, N)."""
-    return p[:, 0] * v[:, 0:1] + p[:, 1] * v[:, 1:2] + p[:, 2] * v[:, 2:3]
-
-
 def tangent_basis(V: torch.Tensor) -> torch.Tensor:
     """Orthonormal tangent basis E (B, 3, 2) of the unit sphere at unit vectors V (B, 3)."""
     helper = torch.zeros_like(V)
@@ -199,66 +194,66 @@ def prepare(n, g, xy, weights, valid, scale_of) -> _Data:
 
 # ----------------------------------------------------------------------------------------------- models
 class CheiralityModel:
-    """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward."""
+    """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward.
+
+    The solver's interface (shared with the epipolar model): ``z(V, Om)`` for K candidates at once,
+    ``jac(cache)`` the ambient Jacobian (B, 6, N) in (V, Omega), ``second(cache, coef)`` the ambient
+    second-derivative term sum_n coef_n d^2 z_n / d(V, Omega)^2 (B, 6, 6), ``terms(z)`` the penalty.
+    """
 
     sign_free = False
 
     def __init__(self, d: _Data, penalty: str, tau: float):
         self.d, self.penalty, self.tau = d, penalty, tau
         self.positive = penalty != "gelu"  # log f exists
-        self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))
+        self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))  # (B, 1)
 
     def terms(self, z):
         return penalty_terms(z, self.penalty, self.tau)
+
+    def z(self, V, Om):
+        """z (B, K, N) at K candidates V, Om (B, K, 3), and intermediates (t = a.V, r = n - b.Omega)."""
+        t = _dotk(self.d.a, V)
+        r = self.d.n[:, None] - _dotk(self.d.b, Om)
+        s = self.s[:, :, None]
+        return -t * r / s, (t, r)
+
+    def jac(self, cache):
+        t, r = cache  # (B, N) at the current point
+        return torch.cat([self.d.a * (-r / self.s)[:, None], self.d.b * (t / self.s)[:, None]], 1)
+
+    def second(self, cache, coef):
+        """z is bilinear: d^2 z / dV dOmega = a b^T / s (the V-V and Omega-Omega blocks vanish)."""
+        cross = (self.d.a * (coef / self.s)[:, None]) @ self.d.b.transpose(1, 2)
+        S = torch.zeros(coef.shape[0], 6, 6, dtype=coef.dtype, device=coef.device)
+        S[:, :3, 3:] = cross
+        S[:, 3:, :3] = cross.transpose(1, 2)
+        return S
+
+    def objective(self, V, Om):
+        """Weighted mean penalty (B,) at V, Om (B, 3); differentiable."""
+        z, _ = self.z(V[:, None], Om[:, None])
+        return (self.d.w * penalty_value(z[:, 0], self.penalty, self.tau)).sum(1)
 
     def orient(self, V, Om):
         """The sign of V is fixed by the objective itself."""
         return V
 
-    def z(self, V, Om):
-        """(z, t, r): z (B, N), t = a.V, r = n - b.Omega (intermediates reused by :meth:`jac`)."""
-        t = dot3(self.d.a, V)
-        r = self.d.n - dot3(self.d.b, Om)
-        return -t * r / self.s, (t, r)
-
-    def jac(self, V, Om, E, cache):
-        """Jacobian (B, 5, N) of z in (tangent coordinates of V in basis E (B, 3, 2), Omega)."""
-        t, r = cache
-        ru, tu = r / self.s, t / self.s
-        aE = [dot3(self.d.a, E[:, :, j]) for j in range(2)]
-        return torch.stack([-aE[0] * ru, -aE[1] * ru, *(self.d.b[:, k] * tu for k in range(3))], 1)
-
-    def second(self, V, Om, E, cache, coef):
-        """sum_n coef_n d^2 z_n / dP^2 (B, 5, 5): the part of the Hessian that Gauss-Newton leaves out.
-
-        z is bilinear in (V, Omega), and the retraction V(theta) = (V + E theta)/|V + E theta| curves.
-        """
-        t, r = cache
-        aE = torch.stack([dot3(self.d.a, E[:, :, j]) for j in range(2)], 1)  # (B, 2, N)
-        cross = (aE * (coef / self.s[:, :1]).unsqueeze(1)) @ self.d.b.transpose(1, 2)  # (B, 2, 3)
-        z = -t * r / self.s
-        curve = -(coef * z).sum(1)  # d^2 V / d theta^2 = -V at theta = 0
-        S = torch.zeros(V.shape[0], 5, 5, dtype=V.dtype, device=V.device)
-        S[:, :2, 2:] = cross
-        S[:, 2:, :2] = cross.transpose(1, 2)
-        S[:, 0, 0] = S[:, 1, 1] = curve
-        return S
-
-    def objective(self, V, Om):
-        """Weighted mean penalty (B,), differentiable."""
-        z, _ = self.z(V, Om)
-        return (self.d.w * penalty_value(z, self.penalty, self.tau)).sum(1)
-
     def violations(self, V, Om):
-        z, _ = self.z(V, Om)
-        return (self.d.w * (z > 0).to(z.dtype)).sum(1)
+        z, _ = self.z(V[:, None], Om[:, None])
+        return (self.d.w * (z[:, 0] > 0).to(z.dtype)).sum(1)
 
     def translational_ratio(self, V, Om):
         """Weighted mean |n - b.Omega| / weighted mean |n|: ~0 under pure rotation."""
-        _, (t, r) = self.z(V, Om)
-        num = (self.d.w * r.abs()).sum(1)
+        _, (t, r) = self.z(V[:, None], Om[:, None])
+        num = (self.d.w * r[:, 0].abs()).sum(1)
         den = (self.d.w * self.d.n.abs()).sum(1).clamp(min=torch.finfo(r.dtype).tiny)
         return num / den
+
+
+def _dotk(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Dot products of planar rows p (B, 3, N) with K vectors v (B, K, 3): (B, K, N)."""
+    return p[:, None, 0] * v[..., 0:1] + p[:, None, 1] * v[..., 1:2] + p[:, None, 2] * v[..., 2:3]
 
 
 # ----------------------------------------------------------------------------------------------- LM solver
@@ -274,67 +269,81 @@ def _damped_step(H, grad, lam, d):
     return torch.where(torch.isfinite(step).all(1, keepdim=True), step, 0 * step)
 
 
-def solve_lm(model, V0, Om0, max_iter: int, tol: float):
+def _reduce(M, E):
+    """Ambient (V, Omega) matrix M (B, 6, 6) or vector (B, 6) in tangent coordinates (theta, Omega)."""
+    if M.ndim == 2:
+        return torch.cat([(E.transpose(1, 2) @ M[:, :3, None])[..., 0], M[:, 3:]], 1)
+    top = torch.cat([E.transpose(1, 2) @ M[:, :3, :3] @ E, E.transpose(1, 2) @ M[:, :3, 3:]], 2)
+    bottom = torch.cat([M[:, 3:, :3] @ E, M[:, 3:, 3:]], 2)
+    return torch.cat([top, bottom], 1)
+
+
+def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
     """Batched Levenberg-Marquardt on (tangent V, Omega) of ``model`` from (V0, Om0) (B, 3) each.
 
-    Each iteration tries two damped steps and keeps the better: Gauss-Newton on f (fast far from the
-    solution, where many pixels violate) and Newton on log f (near it, where f falls over many decades and
-    log f behaves like a convex log-sum-exp; this step keeps moving into the feasible region instead of
-    stopping on its boundary). Returns V (B, 3) unit, Omega (B, 3), loss (B,), iterations (B,), converged.
+    Each iteration builds the exact Hessian (Gauss-Newton term, the bilinear cross term, the sphere's
+    curvature) and tries two damped steps, evaluated together, keeping the better: Newton on f (fast far
+    from the solution, where many pixels violate) and Newton on log f (near it, where f falls over many
+    decades and log f behaves like a convex log-sum-exp; this step keeps moving into the feasible region
+    instead of stopping on its boundary). Stops on a relative loss change <= ``tol``, a step (radians of V,
+    rad/frame of Omega) <= ``xtol``, or a zero loss. Returns V (B, 3) unit, Omega (B, 3), loss (B,),
+    iterations (B,), converged (B,) bool.
     """
     B = V0.shape[0]
     dtype, dev = V0.dtype, V0.device
     V, Om = V0.clone(), Om0.clone()
-    lams = [torch.full((B,), 1e-3, dtype=dtype, device=dev) for _ in range(2)]
+    lam = torch.full((B, 2), 1e-3, dtype=dtype, device=dev)
     w = model.d.w
-    z, cache = model.z(V, Om)
+    z, cache = model.z(V[:, None], Om[:, None])
+    z, cache = z[:, 0], tuple(c[:, 0] for c in cache)
     phi, dphi, curv = model.terms(z)
     f = (w * phi).sum(1)
     active = torch.ones(B, dtype=torch.bool, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     f_floor = 1e-30 if dtype == torch.float64 else 1e-20
-    kinds = (0, 1) if model.positive else (0,)  # log f needs f > 0
+    use_log = model.positive  # log f needs f > 0
     for _ in range(max_iter):
         E = tangent_basis(V)
-        J = model.jac(V, Om, E, cache)  # (B, 5, N)
-        grad = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
-        H_gn = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
-        H = H_gn + model.second(V, Om, E, cache, w * dphi)
-        d = torch.diagonal(H_gn, dim1=1, dim2=2).sqrt()
+        J = model.jac(cache)  # (B, 6, N)
+        g6 = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
+        H6 = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
+        H_gn = _reduce(H6, E)
+        H = _reduce(H6 + model.second(cache, w * dphi), E)
+        curve = (g6[:, :3] * V).sum(1)  # d^2 V / d theta^2 = -V
+        H[:, 0, 0] -= curve
+        H[:, 1, 1] -= curve
+        grad = _reduce(g6, E)
+        d = torch.diagonal(H_gn, dim1=1, dim2=2).clamp(min=0).sqrt()
         dmax = d.amax(1, keepdim=True)
         d = torch.where(dmax > 0, torch.maximum(d, 1e-6 * dmax), torch.ones_like(d))
-        best = None
-        for k in kinds:
-            if k == 0:
-                step = _damped_step(H, grad, lams[0], d)
-            else:
-                fe = (f + f_floor)[:, None]
-                gl = grad / fe
-                Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
-                step = _damped_step(Hl, gl, lams[1], d / fe.sqrt())
-            V_k, Om_k = retract(V, E, step[:, :2]), Om + step[:, 2:]
-            z_k, cache_k = model.z(V_k, Om_k)
-            terms_k = model.terms(z_k)
-            f_k = (w * terms_k[0]).sum(1)
-            ok_k = f_k < f
-            lams[k] = torch.where(ok_k, (lams[k] / 3).clamp(min=1e-9), (lams[k] * 4).clamp(max=1e12))
-            if best is None:
-                best = [step, V_k, Om_k, cache_k, terms_k, f_k]
-            else:
-                sel = f_k < best[5]
-                best = [_where(sel, new, old) for new, old in zip([step, V_k, Om_k, cache_k, terms_k, f_k], best,
-                                                                   strict=True)]
-        step, V_new, Om_new, cache_new, terms_new, f_new = best
+        steps = [_damped_step(H, grad, lam[:, 0], d)]
+        if use_log:
+            fe = (f + f_floor)[:, None]
+            gl = grad / fe
+            Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
+            steps.append(_damped_step(Hl, gl, lam[:, 1], d / fe.sqrt()))
+        steps = torch.stack(steps, 1)  # (B, K, 5)
+        K = steps.shape[1]
+        Vk = torch.nn.functional.normalize(V[:, None] + (E[:, None] @ steps[..., :2, None])[..., 0], dim=-1)
+        Omk = Om[:, None] + steps[..., 2:]
+        zk, cachek = model.z(Vk, Omk)  # (B, K, N)
+        fk = (w[:, None] * model.terms(zk)[0]).sum(-1)  # (B, K)
+        okk = fk < f[:, None]
+        lam[:, :K] = torch.where(okk, (lam[:, :K] / 3).clamp(min=1e-9), (lam[:, :K] * 4).clamp(max=1e12))
+        rows, k = torch.arange(B, device=dev), fk.argmin(1)
+        pick = lambda t, rows=rows, k=k: t[rows, k]  # noqa: E731
+        f_new, step = pick(fk), pick(steps)
         ok = active & (f_new < f)
-        V, Om = _where(ok, V_new, V), _where(ok, Om_new, Om)
-        cache = _where(ok, cache_new, cache)
-        phi, dphi, curv = _where(ok, terms_new, (phi, dphi, curv))
+        V, Om = _where(ok, pick(Vk), V), _where(ok, pick(Omk), Om)
+        z = _where(ok, pick(zk), z)
+        cache = _where(ok, tuple(pick(c) for c in cachek), cache)
+        phi, dphi, curv = model.terms(z)
         small_gain = (f - f_new).abs() <= tol * f.abs() + f_floor
-        small_step = step.norm(dim=1) <= tol
+        small_step = step.norm(dim=1) <= xtol
         f = torch.where(ok, f_new, f)
         iters += active.long()
-        stuck = torch.stack(lams).min(0).values > 1e8
+        stuck = lam[:, :K].min(1).values > 1e8
         done = active & ((ok & (small_gain | small_step)) | (f <= f_floor) | stuck)
         converged |= done
         active &= ~done
@@ -438,6 +447,11 @@ class _ImplicitPose(torch.autograd.Function):
 
 
 # ----------------------------------------------------------------------------------------------- entry
+def _tolerances(dtype, tol, xtol):
+    double = dtype == torch.float64
+    return (1e-10 if double else 1e-6) if tol is None else tol, (1e-12 if double else 1e-4) if xtol is None else xtol
+
+
 def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
     if n.ndim != 2 or field.shape != (*n.shape, 2) or xy.shape != (*n.shape, 2):
         raise ValueError(f"expected n (B, N), {field_name} (B, N, 2), xy (B, N, 2); got "
@@ -449,7 +463,7 @@ def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
             raise ValueError(f"expected {name} (B, N) like n; got {tuple(t.shape)}")
 
 
-def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, damping, min_pixels,
+def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol, damping, min_pixels,
                max_violation, pure_rotation_tol, no_motion_tol, sign_ratio=0.5) -> PoseResult:
     """Shared forward of the cheirality and epipolar layers (see :func:`cheirality_pose`).
 
@@ -476,7 +490,7 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, dampi
         valid = valid & trust[:, None]  # degenerate pairs: no pixels, so the solver leaves them at once
         model = build(*inputs, valid)
         if method == "lm":
-            solver = lambda m, v, o: solve_lm(m, v, o, max_iter, tol)  # noqa: E731
+            solver = lambda m, v, o: solve_lm(m, v, o, max_iter, tol, xtol)  # noqa: E731
         elif method == "paper":
             solver = solve_paper
         else:
@@ -539,6 +553,7 @@ def cheirality_pose(
     method: str = "lm",
     max_iter: int = 40,
     tol: float | None = None,
+    xtol: float | None = None,
     damping: float = 1e-7,
     min_pixels: int = MIN_PIXELS,
     max_violation: float = 0.1,
@@ -561,8 +576,9 @@ def cheirality_pose(
         tau: softness of the smooth penalties, in units of s = median |n|.
         method: ``lm`` (default: batched Levenberg-Marquardt on the sphere x R^3) or ``paper`` (alternating
             L-BFGS with strong Wolfe, 100 iterations a block, 300 in all, gradients clipped at 100).
-        max_iter: LM iteration limit. tol: relative loss change / step size at which LM stops
-            (default 1e-10 in float64, 1e-6 in float32).
+        max_iter: LM iteration limit. tol: relative loss change at which LM stops (default 1e-10 in
+            float64, 1e-6 in float32); xtol: step (rad of V, rad/frame of Omega) at which it stops (default
+            1e-12 in float64, 1e-4 in float32 - far below the accuracy the data allow).
         damping: relative damping of the Hessian in the implicit backward (its condition number is ~1e7).
         min_pixels: fewer valid pixels than this flags ``too_few_pixels`` and returns the start.
         max_violation: ``reliable`` requires a violation rate at the solution at most this.
@@ -591,15 +607,14 @@ def cheirality_pose(
     if penalty not in PENALTIES:
         raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
     _check_shapes(n, g, xy, V0, Omega0, mask, weights, "g")
-    if tol is None:
-        tol = 1e-10 if n.dtype == torch.float64 else 1e-6
+    tol, xtol = _tolerances(n.dtype, tol, xtol)
 
     def build(n_, g_, xy_, w_, valid_):
         return CheiralityModel(prepare(n_, g_, xy_, w_, valid_, _abs_n), penalty, tau)
 
     valid = valid_mask(n, g, xy, mask, weights)
     return solve_pose(
-        build, (n, g, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol,
+        build, (n, g, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol, xtol=xtol,
         damping=damping, min_pixels=min_pixels, max_violation=max_violation,
         pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
     )

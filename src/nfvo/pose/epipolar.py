@@ -21,7 +21,8 @@ from nfvo.pose.cheirality import (
     PoseResult,
     _check_shapes,
     _Data,
-    dot3,
+    _dotk,
+    _tolerances,
     solve_pose,
     valid_mask,
 )
@@ -75,44 +76,40 @@ class EpipolarModel:
         return epipolar_terms(z, self.penalty, self.tau)
 
     def _parts(self, V, Om):
+        """m = A V and d = u - B Omega, components (B, K, N) each, for K candidates V, Om (B, K, 3)."""
         a, b, u = self.d.a, self.d.b, self.d.n
-        mx, my = dot3(a[:, :3], V), dot3(a[:, 3:], V)
-        dx, dy = u[:, 0] - dot3(b[:, :3], Om), u[:, 1] - dot3(b[:, 3:], Om)
+        mx, my = _dotk(a[:, :3], V), _dotk(a[:, 3:], V)
+        dx, dy = u[:, None, 0] - _dotk(b[:, :3], Om), u[:, None, 1] - _dotk(b[:, 3:], Om)
         return mx, my, dx, dy
 
     def z(self, V, Om):
         mx, my, dx, dy = self._parts(V, Om)
-        return (dx * my - dy * mx) / self.s, (mx, my, dx, dy)
+        return (dx * my - dy * mx) / self.s[:, :, None], (mx, my, dx, dy)
 
-    def jac(self, V, Om, E, cache):
-        mx, my, dx, dy = cache
+    def jac(self, cache):
+        mx, my, dx, dy = (c / self.s for c in cache)
         a, b = self.d.a, self.d.b
-        rows = []
-        for j in range(2):
-            rows.append((dx * dot3(a[:, 3:], E[:, :, j]) - dy * dot3(a[:, :3], E[:, :, j])) / self.s)
-        for k in range(3):
-            rows.append((-b[:, k] * my + b[:, 3 + k] * mx) / self.s)
-        return torch.stack(rows, 1)
+        dV = a[:, 3:] * dx[:, None] - a[:, :3] * dy[:, None]
+        dO = b[:, 3:] * mx[:, None] - b[:, :3] * my[:, None]
+        return torch.cat([dV, dO], 1)
 
-    def second(self, V, Om, E, cache, coef):
+    def second(self, cache, coef):
+        """d^2 e / dV dOmega = -a_y b_x^T + a_x b_y^T (e is bilinear)."""
         a, b = self.d.a, self.d.b
-        c = coef / self.s
-        S = torch.zeros(V.shape[0], 5, 5, dtype=V.dtype, device=V.device)
-        for j in range(2):
-            axE, ayE = dot3(a[:, :3], E[:, :, j]), dot3(a[:, 3:], E[:, :, j])
-            for k in range(3):
-                S[:, j, 2 + k] = S[:, 2 + k, j] = (c * (-b[:, k] * ayE + b[:, 3 + k] * axE)).sum(1)
-        z, _ = self.z(V, Om)
-        S[:, 0, 0] = S[:, 1, 1] = -(coef * z).sum(1)
+        c = (coef / self.s)[:, None]
+        cross = (a[:, :3] * c) @ b[:, 3:].transpose(1, 2) - (a[:, 3:] * c) @ b[:, :3].transpose(1, 2)
+        S = torch.zeros(coef.shape[0], 6, 6, dtype=coef.dtype, device=coef.device)
+        S[:, :3, 3:] = cross
+        S[:, 3:, :3] = cross.transpose(1, 2)
         return S
 
     def objective(self, V, Om):
-        z, _ = self.z(V, Om)
-        return (self.d.w * epipolar_terms(z, self.penalty, self.tau)[0]).sum(1)
+        z, _ = self.z(V[:, None], Om[:, None])
+        return (self.d.w * epipolar_terms(z[:, 0], self.penalty, self.tau)[0]).sum(1)
 
     def _cheirality(self, V, Om):
-        mx, my, dx, dy = self._parts(V, Om)
-        return mx * dx + my * dy
+        mx, my, dx, dy = self._parts(V[:, None], Om[:, None])
+        return (mx * dx + my * dy)[:, 0]
 
     def orient(self, V, Om):
         """Flip V where the weighted majority of pixels would see negative depth."""
@@ -123,9 +120,9 @@ class EpipolarModel:
         return (self.d.w * (self._cheirality(V, Om) < 0).to(V.dtype)).sum(1)
 
     def translational_ratio(self, V, Om):
-        _, _, dx, dy = self._parts(V, Om)
+        _, _, dx, dy = self._parts(V[:, None], Om[:, None])
         u = self.d.n
-        num = (self.d.w * torch.sqrt(dx * dx + dy * dy)).sum(1)
+        num = (self.d.w * torch.sqrt(dx * dx + dy * dy)[:, 0]).sum(1)
         den = (self.d.w * torch.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2)).sum(1).clamp(min=torch.finfo(V.dtype).tiny)
         return num / den
 
@@ -143,6 +140,7 @@ def epipolar_pose(
     method: str = "lm",
     max_iter: int = 40,
     tol: float | None = None,
+    xtol: float | None = None,
     damping: float = 1e-7,
     min_pixels: int = MIN_PIXELS,
     max_violation: float = 0.1,
@@ -165,15 +163,14 @@ def epipolar_pose(
     if penalty not in EPIPOLAR_PENALTIES:
         raise ValueError(f"unknown penalty {penalty!r}; choose one of {EPIPOLAR_PENALTIES}")
     _check_shapes(flow[..., 0], flow, xy, V0, Omega0, mask, weights, "flow")
-    if tol is None:
-        tol = 1e-10 if flow.dtype == torch.float64 else 1e-6
+    tol, xtol = _tolerances(flow.dtype, tol, xtol)
 
     def build(flow_, xy_, w_, valid_):
         return EpipolarModel(_prepare_flow(flow_, xy_, w_, valid_), penalty, tau)
 
     valid = valid_mask(flow[..., 0] + flow[..., 1], flow, xy, mask, weights)
     return solve_pose(
-        build, (flow, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol,
+        build, (flow, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol, xtol=xtol,
         damping=damping, min_pixels=min_pixels, max_violation=max_violation,
         pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
     )
