@@ -327,6 +327,7 @@ class ConfidenceTrainConfig:
     synth_pairs: int = 64  # rendered pairs (320x240, exact ground truth)
     sources: tuple[str, ...] = ("dis-medium", "dis-fast", "farneback", "classical")
     crops_per_item: int = 6
+    outlier_copies: bool = True  # also train on a copy of each flow with injected outliers (see corrupt_flow)
     crop: int = 96
     steps: int = 3000
     max_minutes: float | None = 12.0
@@ -388,25 +389,54 @@ def _loss_mask(gt) -> np.ndarray:
     return gt.valid & (mag >= DEFAULT_MIN_GRADIENT)
 
 
+def corrupt_flow(flow: np.ndarray, rng: np.random.Generator, spike_fraction: float = 0.02, blobs: int = 6,
+                 max_px: float = 10.0) -> np.ndarray:
+    """A copy of ``flow`` (H, W, 2) px with outliers: isolated pixels (``spike_fraction`` of them) and ``blobs``
+    discs of 2-10 px radius, each moved by 1-``max_px`` px in a random direction. Real methods err in blobs
+    (DIS patches, occlusions) and in single pixels (matching noise); the scorer should see both."""
+    h, w = flow.shape[:2]
+    out = flow.copy()
+    k = int(spike_fraction * h * w)
+    idx = rng.choice(h * w, k, replace=False)
+    ang = rng.uniform(0, 2 * np.pi, k)
+    mag = rng.uniform(1, max_px, k)
+    out.reshape(-1, 2)[idx] += np.stack([np.cos(ang), np.sin(ang)], -1) * mag[:, None]
+    v, u = np.mgrid[0:h, 0:w]
+    for _ in range(blobs):
+        cy, cx, r = rng.uniform(0, h), rng.uniform(0, w), rng.uniform(2, 10)
+        a, m = rng.uniform(0, 2 * np.pi), rng.uniform(1, max_px)
+        disc = (v - cy) ** 2 + (u - cx) ** 2 <= r * r
+        out[disc] += np.float32([np.cos(a) * m, np.sin(a) * m])
+    return out
+
+
 def _training_crops(cfg: ConfidenceTrainConfig, rng: np.random.Generator):
     """Random crops of (features, error, loss mask) of every training pair x flow source, as torch tensors."""
     import torch
 
     X, E, M = [], [], []
-    c = cfg.crop
+    crops = _crop_sampler(X, E, M, cfg.crop, cfg.crops_per_item, rng)
     for g1, g2, gt in _items(cfg, cfg.train_frames, cfg.synth_pairs):
         mask = _loss_mask(gt)
         for src in cfg.sources:
-            flow = flow_of(src, g1, g2)
-            feats = flow_features(g1, g2, flow, flow_of(src, g2, g1))
-            err = normal_flow_error(flow, gt.flow, gt.grad)
-            h, w = err.shape
-            for _ in range(cfg.crops_per_item):
-                y, x = int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
-                X.append(feats[:, y:y + c, x:x + c].astype(np.float16))
-                E.append(err[y:y + c, x:x + c].astype(np.float16))
-                M.append(mask[y:y + c, x:x + c])
+            flow, back = flow_of(src, g1, g2), flow_of(src, g2, g1)
+            for f in (flow, corrupt_flow(flow, rng)) if cfg.outlier_copies else (flow,):
+                crops(flow_features(g1, g2, f, back), normal_flow_error(f, gt.flow, gt.grad), mask)
     return torch.from_numpy(np.stack(X)), torch.from_numpy(np.stack(E)), torch.from_numpy(np.stack(M))
+
+
+def _crop_sampler(X, E, M, c, n, rng):
+    """A function appending ``n`` random c x c crops of (features, error, mask) to the lists X, E, M."""
+
+    def crops(feats, err, mask):
+        h, w = err.shape
+        for _ in range(n):
+            y, x = int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
+            X.append(feats[:, y:y + c, x:x + c].astype(np.float16))
+            E.append(err[y:y + c, x:x + c].astype(np.float16))
+            M.append(mask[y:y + c, x:x + c])
+
+    return crops
 
 
 def laplace_nll(log_b, err, mask):
@@ -477,7 +507,7 @@ def train_confidence(cfg: ConfidenceTrainConfig, out_path, log_path=None, on_pro
             group["lr"] = lr
         idx = torch.randint(0, len(X), (cfg.batch,), generator=gen)
         x, e, m = X[idx].float(), E[idx].float(), M[idx]
-        if torch.rand((), generator=gen) < 0.5:  # left-right flip: the u components change sign
+        if torch.rand((), generator=gen) < 0.5:  # left-right flip (every feature is a mirror-invariant scalar)
             x, e, m = x.flip(-1), e.flip(-1), m.flip(-1)
         loss = laplace_nll(net(x), e, m)
         opt.zero_grad()
