@@ -111,19 +111,34 @@ def run_posenet_alone(seq, config):
 
 
 def run_opencv(seq, features):
+    """opencv_vo.run's chaining, with an OpenCV exception (findEssentialMat on a static pair) counted as a failed
+    pair that repeats the previous motion, as the peer's protocol says."""
+    import cv2
+
     import opencv_vo
 
     t = time.perf_counter()
-    frames = (np.clip(f.gray, 0, 255).astype(np.uint8) for f in seq.frames(depth=False))
-    poses, results = opencv_vo.run(frames, seq.camera.K, features)
-    return poses, time.perf_counter() - t, {"failed": sum(not r.ok for r in results)}
+    poses, prev, last, failed = [np.eye(4)], None, np.eye(4), 0
+    for f in seq.frames(depth=False):
+        gray = np.clip(f.gray, 0, 255).astype(np.uint8)
+        if prev is not None:
+            try:
+                res = opencv_vo.relative_pose(prev, gray, seq.camera.K, features)
+                ok = res.ok
+            except cv2.error:
+                ok = False
+            last = res.T_rel if ok else last
+            failed += not ok
+            poses.append(poses[-1] @ last)
+        prev = gray
+    return np.stack(poses), time.perf_counter() - t, {"failed": failed}
 
 
 def methods(has_depth: bool, posenet: bool):
     from nfvo.track import TrackConfig
 
-    m = {"nfvo (default)": ("nfvo", TrackConfig())}
-    for init in ("search", "constant-velocity") + (("posenet",) if posenet else ()):
+    m = {"nfvo (default: --init posenet)": ("nfvo", TrackConfig())}
+    for init in ("search", "constant-velocity"):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
     m["nfvo --scale none"] = ("nfvo", TrackConfig(scale="none"))
@@ -176,6 +191,8 @@ def main() -> None:
                 poses, wall, extra = run_opencv(seq, kind)
             r = score(poses, seq, wall, extra)
             results[name]["methods"][label] = r
+            OUT.mkdir(parents=True, exist_ok=True)
+            (OUT / "vo_accuracy.json").write_text(json.dumps(results, indent=1, default=float))
             print(f"{name:24s} {label:30s} ATE {r['ate']:.4f}  dir {r['dir_med']:.2f}  rot {r['rot_med']:.3f}"
                   f"  {r['fps']:.1f} fps", file=sys.stderr, flush=True)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -198,7 +215,7 @@ def print_table(results: dict) -> None:
                   f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
                   f"{v['ate'] / best:.2f} |")
     for name, r in results.items():
-        d = r["methods"].get("nfvo (default)")
+        d = r["methods"].get("nfvo (default: --init posenet)")
         if d and "stage_ms" in d:
             stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items())
             print(f"\n{name}: nfvo default ms/pair: {stages}; pairs {d['policies']}; winning starts {d['inits']}")
@@ -220,7 +237,7 @@ def plot(results: dict, path: Path) -> None:
         gt = np.array(next(iter(ms.values()))["gt"])
         i, j = _plane(gt if len(gt) else ref)
         ax.plot(gt[:, i], gt[:, j], "k--", label="ground truth")
-        for label in ("nfvo (default)", "cheirality on GT normal flow", "OpenCV KLT (unit steps)",
+        for label in ("nfvo (default: --init posenet)", "cheirality on GT normal flow", "OpenCV KLT (unit steps)",
                       "OpenCV ORB (unit steps)"):
             if label in ms:
                 P = np.array(ms[label]["aligned"])
