@@ -3,11 +3,13 @@
 Sources: ground truth (depth + pose), OpenCV DIS-medium, nfvo classical, NFlowNet. Rankings of a pair's pixels
 (best first): none (a seeded random order: the same pixel count, no information), gradient magnitude,
 forward-backward consistency of the same method, learned confidence (NFlowNet: its own error head; DIS and
-classical: the scorer of nfvo.flow.confidence, weights/confidence.pt), oracle (the true |n.g error|).
+classical: the scorer of nfvo.flow.confidence, weights/confidence.pt), "learned+w" (the same kept pixels, each
+also weighted by 1 / (0.1 px + expected error)), "scorer" (NFlowNet's flow ranked by the external-flow scorer
+instead of its own head), oracle (the true |n.g error|).
 
 Protocol (issue 9): per pair the 20 000 strongest-gradient pixels of the EVALUATION.md top-30 % mask (valid
 ground truth, |grad I| in the pair's top 30 %); the ranking keeps its best 100 / 50 / 25 %; the cheirality layer
-(LM, Cauchy hinge penalty unless --penalty) starts from the ground-truth relative motion perturbed by 5 deg in
+(LM, squared hinge unless --penalty; the benchmark compares penalties) starts from the ground-truth relative motion perturbed by 5 deg in
 translation direction (random axis) and 0.5 deg/frame in rotation (random axis), seeded per pair, the same start
 for every row. Per-pair errors: translation-direction angle (pairs moving > 1 cm) and rotation angle of
 R_est^-1 R_gt, medians. Sparsification: mean |n.g error| of the kept pixels against the fraction kept, pixel-
@@ -38,7 +40,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 OUT = ROOT / "benchmarks" / "out"
 SOURCES = ("groundtruth", "dis-medium", "classical", "nflownet")
-RANKINGS = ("none", "gradient", "forward-backward", "learned", "oracle")
+RANKINGS = ("none", "gradient", "forward-backward", "learned", "learned+w", "scorer", "oracle")
+WEIGHT_FLOOR = 0.1  # px: "learned+w" also weights each kept pixel by 1 / (WEIGHT_FLOOR + expected error)
 PIXELS = 20_000
 START_DIR_DEG, START_ROT_DEG = 5.0, 0.5
 
@@ -80,17 +83,19 @@ class Sources:
                     "dis-medium": "cf" + stamp(DEFAULT_WEIGHTS), "classical": "cf" + stamp(DEFAULT_WEIGHTS)}
 
     def __call__(self, source, g1, g2, gt):
-        """(flow, expected_error or None, backward flow or None), each (H, W, 2) / (H, W) px."""
+        """(flow, backward flow or None, {ranking: expected error}), each (H, W, 2) / (H, W) px."""
         from nfvo.flow.confidence import flow_of
 
         if source == "groundtruth":
-            return gt.flow, None, None
+            return gt.flow, None, {}
         if source == "nflownet":
             nf = self.nflownet(g1, g2)
-            return nf.flow, nf.expected_error, self.nflownet(g2, g1).flow
+            flow, back, scores = nf.flow, self.nflownet(g2, g1).flow, {"learned": nf.expected_error}
+            if self.scorer is not None:  # the external-flow scorer applied to NFlowNet's flow, for comparison
+                scores["scorer"] = self.scorer(g1, g2, flow, back)[0]
+            return flow, back, scores
         flow, back = flow_of(source, g1, g2), flow_of(source, g2, g1)
-        expected = None if self.scorer is None else self.scorer(g1, g2, flow, back)[0]
-        return flow, expected, back
+        return flow, back, {} if self.scorer is None else {"learned": self.scorer(g1, g2, flow, back)[0]}
 
 
 def pair_data(name, seq, i, sources: Sources, cache: Path):
@@ -124,11 +129,10 @@ def pair_data(name, seq, i, sources: Sources, cache: Path):
             z = np.load(files[s])
             out.update({k: z[k] for k in z.files})
             continue
-        flow, expected, back = sources(s, g1, g2, gt)
+        flow, back, scores = sources(s, g1, g2, gt)
         m = (flow[rows, cols] * gp).sum(-1)
         part = {f"{s}:n": m, f"{s}:err": np.abs(m - truth)}
-        if expected is not None:
-            part[f"{s}:learned"] = expected[rows, cols]
+        part.update({f"{s}:{k}": v[rows, cols] for k, v in scores.items()})
         if back is not None:
             part[f"{s}:forward-backward"] = forward_backward_error(flow, back)[rows, cols]
         np.savez(files[s], **part)
@@ -144,7 +148,7 @@ def badness(d, source, ranking, pair_seed):
         return -d["grad"]
     if ranking == "oracle":
         return d[f"{source}:err"]
-    return d.get(f"{source}:{ranking}")
+    return d.get(f"{source}:{ranking.removesuffix('+w')}")
 
 
 def start(T_rel, rng):
@@ -170,11 +174,12 @@ def solve(pairs, source, ranking, keep, penalty):
     from nfvo.pose.cheirality import cheirality_pose
     from nfvo.pose.sampling import to_calibrated
 
-    ns, gs, xys, V0s, O0s = [], [], [], [], []
+    ns, gs, xys, ws, V0s, O0s = [], [], [], [], [], []
     for seed, d in pairs:
         bad = badness(d, source, ranking, seed)
         k = max(1, int(round(keep * len(bad))))
         sel = np.argsort(bad, kind="stable")[:k]
+        ws.append(1.0 / (WEIGHT_FLOOR + bad[sel]) if ranking.endswith("+w") else np.ones(k))
         fx, fy, cx, cy = d["K"]
         cam = Camera(fx, fy, cx, cy, 1, 1)  # sizes unused by the conversions
         n, g = to_calibrated(d[f"{source}:n"][sel], d["g"][sel], cam)
@@ -189,13 +194,15 @@ def solve(pairs, source, ranking, keep, penalty):
     nt, gt_, xyt = torch.zeros(B, N, dtype=torch.float64), torch.zeros(B, N, 2, dtype=torch.float64), \
         torch.zeros(B, N, 2, dtype=torch.float64)
     mask = torch.zeros(B, N, dtype=torch.bool)
-    for b, (n, g, xy) in enumerate(zip(ns, gs, xys, strict=True)):
+    wt = torch.zeros(B, N, dtype=torch.float64)
+    for b, (n, g, xy, w) in enumerate(zip(ns, gs, xys, ws, strict=True)):
         nt[b, :len(n)] = torch.from_numpy(n)
+        wt[b, :len(n)] = torch.from_numpy(w)
         gt_[b, :len(n)] = torch.from_numpy(g)
         xyt[b, :len(n)] = torch.from_numpy(xy)
         mask[b, :len(n)] = True
     res = cheirality_pose(nt, gt_, xyt, torch.from_numpy(np.array(V0s)), torch.from_numpy(np.array(O0s)),
-                          mask=mask, penalty=penalty)
+                          mask=mask, weights=wt, penalty=penalty)
     V, Om = res.V.numpy(), res.Omega.numpy()
     out = []
     for b, (_, d) in enumerate(pairs):
@@ -212,7 +219,10 @@ def main() -> int:
     ap.add_argument("--frames", type=int, nargs=2, default=(80, 100), help="P000 frames [A, B) (default 80 100)")
     ap.add_argument("--synth-pairs", type=int, default=10, help="pairs of each synthetic drive (0: none)")
     ap.add_argument("--keep", type=float, nargs="+", default=(1.0, 0.5, 0.25))
-    ap.add_argument("--penalty", default="cauchy_hinge")
+    ap.add_argument("--penalty", default="hinge2", help="penalty of every row (default hinge2: see the comparison)")
+    ap.add_argument("--compare-penalties", nargs="*", default=["hinge2", "cauchy_hinge", "l1_hinge"],
+                    help="penalties compared on the learned ranking at --compare-keep")
+    ap.add_argument("--compare-keep", type=float, default=0.5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -243,15 +253,22 @@ def main() -> int:
                 row = {"source": s, "ranking": r}
                 if s != "groundtruth":
                     bad = np.concatenate([badness(d, s, r, seed) for seed, d in pairs])
-                    curves[(s, r)] = sparsification(err, bad)
-                    row["ause"] = ause(err, bad)
+                    if not r.endswith("+w"):  # the same ranking as "learned"
+                        curves[(s, r)] = sparsification(err, bad)
+                        row["ause"] = ause(err, bad)
                 for keep in args.keep:
                     if r == "none" and keep != 1.0 and s == "groundtruth":
                         continue
                     e = solve(pairs, s, r, keep, args.penalty)
                     row[f"{keep:g}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
                 rows.append(row)
-        report["sets"][name] = {"pairs": idx, "rows": rows,
+        penalties = {}
+        for s in SOURCES[1:]:
+            if all(badness(d, s, "learned", seed) is not None for seed, d in pairs):
+                for pen in args.compare_penalties:
+                    e = solve(pairs, s, "learned", args.compare_keep, pen)
+                    penalties[f"{s}|{pen}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
+        report["sets"][name] = {"pairs": idx, "rows": rows, "penalties": penalties,
                                 "curves": {f"{s}|{r}": c.round(4).tolist() for (s, r), c in curves.items()}}
         _plot(name, curves, KEEP_FRACTIONS)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -273,6 +290,9 @@ def main() -> int:
             a = f"{row['ause']:7.3f}" if "ause" in row else f"{'-':>7}"
             print(f"| {row['source']:<11} | {row['ranking']:<16} | {a} | " + " | ".join(f"{c:>16}" for c in cells)
                   + " |")
+        if rep["penalties"]:
+            print(f"penalty, learned ranking, keep {args.compare_keep:g}: " + "; ".join(
+                f"{k.replace('|', ' ')} {v['dir']:.2f} / {v['rot']:.3f}" for k, v in rep["penalties"].items()))
     print(f"\nplots: {OUT / 'pose_from_flow.png'} (last set) and per set pose_from_flow_<set>.png")
     return 0
 
