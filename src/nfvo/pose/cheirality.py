@@ -107,7 +107,7 @@ def penalty_terms(z: torch.Tensor, penalty: str, tau: float):
 def penalty_value(z: torch.Tensor, penalty: str, tau: float) -> torch.Tensor:
     """phi(z) alone, built from differentiable torch ops (used for the implicit backward and L-BFGS)."""
     if penalty == "hinge2":
-        return z.clamp(min=0) ** 2
+        return z.clamp(min=0).square()
     if penalty == "gelu":
         return torch.nn.functional.gelu(z)
     h = tau * torch.nn.functional.softplus(z / tau)
@@ -211,6 +211,9 @@ class CheiralityModel:
     def terms(self, z):
         return penalty_terms(z, self.penalty, self.tau)
 
+    def value(self, z):
+        return penalty_value(z, self.penalty, self.tau)
+
     def z(self, V, Om):
         """z (B, K, N) at K candidates V, Om (B, K, 3), and intermediates (t = a.V, r = n - b.Omega)."""
         t = _dotk(self.d.a, V)
@@ -269,13 +272,12 @@ def _damped_step(H, grad, lam, d):
     return torch.where(torch.isfinite(step).all(1, keepdim=True), step, 0 * step)
 
 
-def _reduce(M, E):
-    """Ambient (V, Omega) matrix M (B, 6, 6) or vector (B, 6) in tangent coordinates (theta, Omega)."""
-    if M.ndim == 2:
-        return torch.cat([(E.transpose(1, 2) @ M[:, :3, None])[..., 0], M[:, 3:]], 1)
-    top = torch.cat([E.transpose(1, 2) @ M[:, :3, :3] @ E, E.transpose(1, 2) @ M[:, :3, 3:]], 2)
-    bottom = torch.cat([M[:, 3:, :3] @ E, M[:, 3:, 3:]], 2)
-    return torch.cat([top, bottom], 1)
+def _projector(E):
+    """P (B, 6, 5) = blockdiag(E, I3): ambient (V, Omega) from tangent coordinates (theta, Omega)."""
+    P = torch.zeros(E.shape[0], 6, 5, dtype=E.dtype, device=E.device)
+    P[:, :3, :2] = E
+    P[:, 3:, 2:] = torch.eye(3, dtype=E.dtype, device=E.device)
+    return P
 
 
 def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
@@ -292,7 +294,7 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
     B = V0.shape[0]
     dtype, dev = V0.dtype, V0.device
     V, Om = V0.clone(), Om0.clone()
-    lam = torch.full((B, 2), 1e-3, dtype=dtype, device=dev)
+    lam = torch.full((B, 2), 1.0, dtype=dtype, device=dev)
     w = model.d.w
     z, cache = model.z(V[:, None], Om[:, None])
     z, cache = z[:, 0], tuple(c[:, 0] for c in cache)
@@ -305,16 +307,18 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
     use_log = model.positive  # log f needs f > 0
     for _ in range(max_iter):
         E = tangent_basis(V)
+        P = _projector(E)
+        Pt = P.transpose(1, 2)
         J = model.jac(cache)  # (B, 6, N)
-        g6 = (J @ (w * dphi).unsqueeze(-1)).squeeze(-1)
+        wd = w * dphi
+        g6 = (J @ wd.unsqueeze(-1)).squeeze(-1)
         H6 = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
-        H_gn = _reduce(H6, E)
-        H = _reduce(H6 + model.second(cache, w * dphi), E)
+        d = torch.diagonal(Pt @ H6 @ P, dim1=1, dim2=2).clamp(min=0).sqrt()  # of the Gauss-Newton part
+        H = Pt @ (H6 + model.second(cache, wd)) @ P
         curve = (g6[:, :3] * V).sum(1)  # d^2 V / d theta^2 = -V
         H[:, 0, 0] -= curve
         H[:, 1, 1] -= curve
-        grad = _reduce(g6, E)
-        d = torch.diagonal(H_gn, dim1=1, dim2=2).clamp(min=0).sqrt()
+        grad = (Pt @ g6.unsqueeze(-1)).squeeze(-1)
         dmax = d.amax(1, keepdim=True)
         d = torch.where(dmax > 0, torch.maximum(d, 1e-6 * dmax), torch.ones_like(d))
         steps = [_damped_step(H, grad, lam[:, 0], d)]
@@ -328,13 +332,16 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
         Vk = torch.nn.functional.normalize(V[:, None] + (E[:, None] @ steps[..., :2, None])[..., 0], dim=-1)
         Omk = Om[:, None] + steps[..., 2:]
         zk, cachek = model.z(Vk, Omk)  # (B, K, N)
-        fk = (w[:, None] * model.terms(zk)[0]).sum(-1)  # (B, K)
-        okk = fk < f[:, None]
-        lam[:, :K] = torch.where(okk, (lam[:, :K] / 3).clamp(min=1e-9), (lam[:, :K] * 4).clamp(max=1e12))
+        fk = (w[:, None] * model.value(zk)).sum(-1)  # (B, K)
+        # a step that leaves f unchanged to rounding is still taken: f resolves the minimiser only to
+        # ~sqrt(eps), the steps (and the implicit gradient) need better
+        f_ok = f + 4 * torch.finfo(dtype).eps * f.abs()
+        okk = fk <= f_ok[:, None]
+        lam[:, :K] = torch.where(okk, (lam[:, :K] / 3).clamp(min=1e-9), (lam[:, :K] * 10.0).clamp(max=1e12))
         rows, k = torch.arange(B, device=dev), fk.argmin(1)
         pick = lambda t, rows=rows, k=k: t[rows, k]  # noqa: E731
         f_new, step = pick(fk), pick(steps)
-        ok = active & (f_new < f)
+        ok = active & (f_new <= f_ok)
         V, Om = _where(ok, pick(Vk), V), _where(ok, pick(Omk), Om)
         z = _where(ok, pick(zk), z)
         cache = _where(ok, tuple(pick(c) for c in cachek), cache)
@@ -344,7 +351,10 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
         f = torch.where(ok, f_new, f)
         iters += active.long()
         stuck = lam[:, :K].min(1).values > 1e8
-        done = active & ((ok & (small_gain | small_step)) | (f <= f_floor) | stuck)
+        # near a minimum the gain is quadratic in the error: a small gain alone stops too early, and a
+        # damped step's small gain says nothing at all
+        newton = (lam[rows, k] <= 1e-2) & (step.norm(dim=1) <= 100 * xtol)
+        done = active & ((small_gain & newton) | small_step | (f <= f_floor) | stuck)
         converged |= done
         active &= ~done
         if not bool(active.any()):
@@ -473,10 +483,9 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol,
     ref = inputs[0]
     dtype, dev = ref.dtype, ref.device
     B = ref.shape[0]
-    cat2 = lambda xs: [None if x is None else torch.cat([x, x]) for x in xs]  # noqa: E731
     with torch.no_grad():
-        probe = build(*inputs, valid)
-        count, scale = probe.d.count, probe.d.s[:, 0]
+        model = build(*inputs, valid)
+        count, scale = model.d.count, model.d.s[:, 0]
         V0 = V0.detach().to(dtype)
         Om0 = Omega0.detach().to(dtype)
         v0norm = V0.norm(dim=1, keepdim=True)
@@ -487,8 +496,9 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol,
         too_few = count < min_pixels
         no_motion = ~too_few & (scale <= no_motion_tol)
         trust = ~(too_few | no_motion)
-        valid = valid & trust[:, None]  # degenerate pairs: no pixels, so the solver leaves them at once
-        model = build(*inputs, valid)
+        if not bool(trust.all()):
+            valid = valid & trust[:, None]  # degenerate pairs: no pixels, so the solver leaves them at once
+            model = build(*inputs, valid)
         if method == "lm":
             solver = lambda m, v, o: solve_lm(m, v, o, max_iter, tol, xtol)  # noqa: E731
         elif method == "paper":
@@ -496,8 +506,8 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol,
         else:
             raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
         # rho is odd in V: pick the sign at the start; solve both only where the start cannot tell
-        f_pm = build(*cat2(inputs), torch.cat([valid, valid])).objective(
-            torch.cat([V0, -V0]), torch.cat([Om0, Om0])).view(2, B)
+        z_pm, _ = model.z(torch.stack([V0, -V0], 1), torch.stack([Om0, Om0], 1))
+        f_pm = (model.d.w[:, None] * model.value(z_pm)).sum(-1).T  # (2, B)
         minus = (f_pm[1] < f_pm[0]) & (not model.sign_free)
         f_start = f_pm.min(0).values
         V, Om, f, iters, conv = solver(model, torch.where(minus[:, None], -V0, V0), Om0)

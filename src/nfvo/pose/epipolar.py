@@ -75,6 +75,9 @@ class EpipolarModel:
     def terms(self, z):
         return epipolar_terms(z, self.penalty, self.tau)
 
+    def value(self, z):
+        return epipolar_terms(z, self.penalty, self.tau)[0]
+
     def _parts(self, V, Om):
         """m = A V and d = u - B Omega, components (B, K, N) each, for K candidates V, Om (B, K, 3)."""
         a, b, u = self.d.a, self.d.b, self.d.n
