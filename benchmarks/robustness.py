@@ -74,7 +74,8 @@ def starts(pairs, start_deg: float, seed: int):
     V0, Om0 = [], []
     a = math.radians(start_deg)
     for p in pairs:
-        V = p["V"] / max(np.linalg.norm(p["V"]), 1e-12)
+        speed = np.linalg.norm(p["V"])
+        V = p["V"] / speed if speed > 1e-9 else np.array([0.0, 0.0, 1.0])  # pure rotation: any direction
         axis = np.cross(V, rng.normal(size=3))
         axis /= np.linalg.norm(axis)
         V0.append(V * math.cos(a) + np.cross(axis, V) * math.sin(a))
