@@ -106,7 +106,8 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
 
 
 def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
-    """Direction as hue, magnitude as brightness (saturation = confidence when asked); black = undefined."""
+    """Direction as hue, sqrt(magnitude / max) as brightness, saturation = confidence when asked; black =
+    undefined."""
     import cv2
     import numpy as np
 
@@ -116,7 +117,7 @@ def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
     scale = max_flow or (float(np.percentile(mag[nf.mask], 99)) if nf.mask.any() else 1.0) or 1.0
     hue = (np.degrees(np.arctan2(nf.n[..., 1], nf.n[..., 0])) % 360.0) / 2.0  # OpenCV hue 0-180
     sat = nf.confidence if with_confidence and nf.confidence is not None else np.ones_like(mag)
-    val = np.clip(mag / scale, 0.0, 1.0)
+    val = np.sqrt(np.clip(mag / scale, 0.0, 1.0))  # square root: small motions stay visible
     hsv = np.stack([hue, sat * 255.0, val * 255.0], axis=-1)
     hsv = np.where(nf.mask[..., None], hsv, 0.0).astype(np.uint8)
     with atomic_path(path) as tmp:
