@@ -102,7 +102,9 @@ class NormalFlowEstimator:
         mask = mag >= self.min_gradient
         n = np.where(mask[..., None], (flow * g).sum(-1, keepdims=True) * g, 0.0).astype(np.float32)
         confidence = None if expected is None else (1.0 / (1.0 + expected)).astype(np.float32)
-        return NormalFlow(n, g, mag, mask, confidence, expected, self.method, flow)
+        # the derivative method yields normal flow directly: there is no optical flow to hand on
+        return NormalFlow(n, g, mag, mask, confidence, expected, self.method,
+                          None if self.method == "derivative" else flow)
 
 
 def nflownet_flow(model, gray1: np.ndarray, gray2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
