@@ -96,8 +96,9 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         offset=o["offset"],
     )
     result = evaluate(est_traj, gt_traj, options)
-    untimed = [t.path for t in (est_traj, gt_traj) if not t.timed]
-    if len(untimed) == 1:
+    # TartanAir files never carry time (frame / fps is their documented clock); a KITTI file may have a times file.
+    untimed = [t.path for t in (est_traj, gt_traj) if not t.timed and t.format != "tartanair"]
+    if len(untimed) == 1 and (est_traj.timed or gt_traj.timed):
         warn(
             f"{untimed[0]} has no timestamps: its frame index / {o['fps']:g} Hz stands in for time "
             "(pass --fps, or --est-times/--gt-times)"
