@@ -55,10 +55,13 @@ def relative_pose(gray0: np.ndarray, gray1: np.ndarray, K: np.ndarray, features:
     p0, p1 = (_klt if features == "klt" else _orb_matches)(gray0, gray1)
     if p0 is None or len(p0) < 8:
         return PairResult(np.eye(4), False, 0)
-    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
-    if E is None or E.shape != (3, 3):
+    try:  # static frames (all matches at zero parallax) make OpenCV raise rather than fail
+        E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+        if E is None or E.shape != (3, 3):
+            return PairResult(np.eye(4), False, 0)
+        inliers, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
+    except cv2.error:
         return PairResult(np.eye(4), False, 0)
-    inliers, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
     if inliers < 8:
         return PairResult(np.eye(4), False, int(inliers))
     # recoverPose gives X1 = R X0 + t; camera 1 in camera 0's frame is (R^T, -R^T t).
