@@ -242,7 +242,15 @@ def main() -> int:
                                  "keep": list(args.keep)}, "sets": {}}
     for name, seq, idx in datasets(args.frames, args.synth_pairs):
         pairs = [(zlib.crc32(name.encode()) + i, pair_data(name, seq, i, sources, cache)) for i in idx]
-        rows, curves = [], {}
+        rows, curves, memo = [], {}, {}
+
+        def row_errors(s, r, keep, pen, pairs=pairs, memo=memo):
+            if keep == 1.0 and not r.endswith("+w"):
+                r = "none"  # keep 100 %: the same pixels for every ranking
+            if (s, r, keep, pen) not in memo:
+                memo[s, r, keep, pen] = solve(pairs, s, r, keep, pen)
+            return memo[s, r, keep, pen]
+
         for s in SOURCES:
             err = np.concatenate([d[f"{s}:err"] for _, d in pairs])
             for r in RANKINGS:
@@ -259,14 +267,14 @@ def main() -> int:
                 for keep in args.keep:
                     if r == "none" and keep != 1.0 and s == "groundtruth":
                         continue
-                    e = solve(pairs, s, r, keep, args.penalty)
+                    e = row_errors(s, r, keep, args.penalty)
                     row[f"{keep:g}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
                 rows.append(row)
         penalties = {}
         for s in SOURCES[1:]:
             if all(badness(d, s, "learned", seed) is not None for seed, d in pairs):
                 for pen in args.compare_penalties:
-                    e = solve(pairs, s, "learned", args.compare_keep, pen)
+                    e = row_errors(s, "learned", args.compare_keep, pen)
                     penalties[f"{s}|{pen}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
         report["sets"][name] = {"pairs": idx, "rows": rows, "penalties": penalties,
                                 "curves": {f"{s}|{r}": c.round(4).tolist() for (s, r), c in curves.items()}}
@@ -310,7 +318,8 @@ def _plot(name, curves, keep) -> None:
     for ax, s in zip(axes[0], srcs, strict=True):
         for (s2, r), c in curves.items():
             if s2 == s:
-                ax.plot(100 * np.asarray(keep), c, label=r, ls="--" if r == "oracle" else "-")
+                ax.plot(100 * np.asarray(keep), c, label=r, ls="--" if r == "oracle" else "-",
+                        color=f"C{RANKINGS.index(r)}")
         ax.set_title(f"{s}")
         ax.set_xlabel("pixels kept (%)")
         ax.set_ylabel("mean |n.g error| of kept (px)")
