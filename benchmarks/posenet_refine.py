@@ -1,12 +1,12 @@
 """Held-out pose error of PoseNet checkpoints (before / after `nfvo train pose --stage refine`).
 
 Held-out data (never in any training set): 150 synthetic pairs (``SynthPairs(seed=1000)``; training uses seed 0)
-and TartanAir P000 frames 80-99 (19 pairs, stride 1), both through DIS-medium normal flow at 320x240, 1000 pixels
+and TartanAir P000 frames 80-99 (19 pairs, stride 1), both through DIS-medium (or --flow) normal flow at 320x240, 1000 pixels
 a pair. For each checkpoint: median translation-direction error (deg) and rotation error (deg/frame) of PoseNet
 alone and of the cheirality layer started from it (2 deg/frame trust region, PoseNet's pose where the layer
 fails); then the full pipeline (`nfvo track` defaults, and --flow dis-medium) on P000 80-99.
 
-    .venv/bin/python benchmarks/posenet_refine.py [CKPT ...]     (default: the shipped posenet.pt)
+    .venv/bin/python benchmarks/posenet_refine.py [--flow nflownet] [CKPT ...]   (default: the shipped posenet.pt)
 """
 
 from __future__ import annotations
@@ -23,16 +23,16 @@ OUT = ROOT / "benchmarks" / "out"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
-def heldout_sets():
+def heldout_sets(flow: str = "dis-medium"):
     from nfvo.pose.train import PairSet, build_pairset, iter_pairs
 
     sets = {}
     for name, args in (("synth", (150, 1000, None, (0, 0), ())), ("P000-80-99", (0, 0, str(P000), (80, 100), (1,)))):
-        path = OUT / f"posenet_heldout_{name}.npz"
+        path = OUT / f"posenet_heldout_{name}_{flow}.npz"
         if path.is_file():
             sets[name] = PairSet.load(path)
             continue
-        sets[name] = build_pairset(iter_pairs(*args, flip=False), "dis-medium", 1000)
+        sets[name] = build_pairset(iter_pairs(*args, flip=False), flow, 1000)
         OUT.mkdir(parents=True, exist_ok=True)
         sets[name].save(path)
     return sets
@@ -58,8 +58,14 @@ def main() -> None:
     from nfvo.pose.train import heldout_errors
 
     torch.set_num_threads(1)
-    ckpts = sys.argv[1:] or [str(SHIPPED)]
-    sets = heldout_sets()
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("ckpts", nargs="*")
+    p.add_argument("--flow", default="dis-medium", help="normal flow of the held-out pairs (PoseNet input, layer)")
+    a = p.parse_args()
+    ckpts = a.ckpts or [str(SHIPPED)]
+    sets = heldout_sets(a.flow)
     results = {}
     for ck in ckpts:
         pred = load_posenet(ck)
@@ -67,7 +73,7 @@ def main() -> None:
         r["pipeline P000-80-99"] = {f: pipeline(ck, f) for f in ("auto", "dis-medium")}
         results[ck] = r
         print(ck, json.dumps(r), flush=True)
-    (OUT / "posenet_refine.json").write_text(json.dumps(results, indent=1))
+    (OUT / f"posenet_refine_{a.flow}.json").write_text(json.dumps(results, indent=1))
     print("| checkpoint | set | PoseNet dir / rot | layer from PoseNet dir / rot | layer ok |")
     print("|---|---|---|---|---|")
     for ck, r in results.items():

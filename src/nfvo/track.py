@@ -42,7 +42,7 @@ SCALES = ("posenet", "gt", "none")
 FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
 FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's; the pipeline adds
 # "solver_error" (numerical failure inside the layer) and "rotation_jump" (every solution left the trust region)
-STAGES = ("read", "flow", "sample", "init", "solve", "write")
+STAGES = ("read", "flow", "flow_wait", "sample", "init", "solve", "write")
 
 
 @dataclass
@@ -61,8 +61,12 @@ class TrackConfig:
         search_directions, search_best: the coarse search grid and how many of its starts the layer refines.
         max_rotation_change: trust region (deg/frame) of the layer's Omega around PoseNet's (or the previous pair's
             for ``constant-velocity``); None disables it. See :meth:`PairEstimator._select`.
-        max_iter: cheirality LM iteration limit. penalty: the layer's penalty (robust ones for outlier flow).
+        max_iter: cheirality LM iteration limit. previous_start: with ``init=posenet``, the previous pair's
+            solution is a second start of the layer (one more solve in the batch). penalty: the layer's penalty (robust ones for outlier flow).
         threads: torch threads (1 is fastest for this batch size).
+        prefetch: the next pair's normal flow is computed in a second thread while this pair is solved (the
+            output is the same bytes either way; stage ``flow`` is then the worker's time, ``flow_wait`` what the
+            chain waited for it).
         device: ``cpu`` or ``cuda`` (networks only; the layer's small solves stay on the CPU).
     """
 
@@ -74,20 +78,23 @@ class TrackConfig:
     work_width: int = 320
     max_pixels: int = 4000
     keep: float = 0.5
-    score: str = "gradient"
+    score: str = "confidence"
     weighting: str = "uniform"
     search_directions: int = 48
     search_best: int = 2
-    max_iter: int = 40
+    max_iter: int = 15
+    previous_start: bool = True
     penalty: str = "hinge2"
     max_rotation_change: float | None = 2.0
     threads: int = 1
+    prefetch: bool = True
     device: str = "cpu"
 
     def fingerprint(self) -> str:
         """Hash of the settings that change the output (a resumed run must use the same)."""
         d = asdict(self)
         d.pop("device")
+        d.pop("prefetch")  # the same bytes either way
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -193,6 +200,11 @@ class PairEstimator:
             from nfvo.pose.posenet import load_posenet
 
             self.posenet = load_posenet(config.posenet_weights, device=config.device)
+        self.scorer = None  # the learned confidence scorer, for external flows ranked or weighted by confidence
+        if "confidence" in (config.score, config.weighting) and self.flow_method not in ("nflownet", "groundtruth"):
+            from nfvo.flow.confidence import load_confidence
+
+            self.scorer = load_confidence()
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
         self.prev_reliable = False
 
@@ -212,11 +224,23 @@ class PairEstimator:
         g0 = _resize(f0.gray, self.camera, self.work)
         g1 = _resize(f1.gray, self.camera, self.work)
         if self.flow_method != "groundtruth":
-            return self.flow(g0, g1)
+            nf = self.flow(g0, g1)
+            if self.scorer is not None:
+                from nfvo.pose.sampling import with_scorer_confidence
+
+                nf = with_scorer_confidence(nf, g0, g1, self.scorer)
+            return nf
         return groundtruth_normal_flow(f0, f1, g0, self.camera, self.work)
 
-    def __call__(self, f0, f1, ms: dict | None = None) -> PairResult:
-        """Motion of the pair (f0 -> f1), two :class:`~nfvo.io.sequences.Frame` objects of one camera."""
+    def timed_normal_flow(self, f0, f1):
+        """(NormalFlow, milliseconds) of the pair, for the prefetching thread."""
+        t = time.perf_counter()
+        nf = self.normal_flow(f0, f1)
+        return nf, 1e3 * (time.perf_counter() - t)
+
+    def __call__(self, f0, f1, ms: dict | None = None, nf=None) -> PairResult:
+        """Motion of the pair (f0 -> f1), two :class:`~nfvo.io.sequences.Frame` objects of one camera; ``nf``:
+        their normal flow when already computed (prefetched)."""
         import torch
 
         from nfvo.pose.cheirality import MIN_PIXELS
@@ -233,8 +257,9 @@ class PairEstimator:
             ms[name] = ms.get(name, 0.0) + 1e3 * (now - clock)
             clock = now
 
-        nf = self.normal_flow(f0, f1)
-        lap("flow")
+        if nf is None:
+            nf = self.normal_flow(f0, f1)
+            lap("flow")
         sample = sample_pixels(nf, self.work, max_pixels=cfg.max_pixels, keep=cfg.keep, score=cfg.score,
                                weighting=cfg.weighting, seed=int(f0.index))
         lap("sample")
@@ -244,7 +269,8 @@ class PairEstimator:
         starts_V, starts_O, names = [], [], []
         if cfg.init == "posenet" and prior is not None:
             starts_V.append(prior[0]), starts_O.append(prior[1]), names.append("posenet")
-        if cfg.init in ("posenet", "constant-velocity") and self.prev is not None and np.linalg.norm(self.prev[0]) > 0:
+        if ((cfg.init == "constant-velocity" or (cfg.init == "posenet" and cfg.previous_start))
+                and self.prev is not None and np.linalg.norm(self.prev[0]) > 0):
             starts_V.append(self.prev[0]), starts_O.append(self.prev[1]), names.append("previous")
         if (cfg.init == "search" or not names) and len(sample) >= MIN_PIXELS:
             sub = slice(None, None, max(1, len(sample) // 800))  # the search needs no more pixels than this
@@ -488,11 +514,47 @@ def track(
     t_start = time.perf_counter()
     prev = None
     pairs_now = 0
+    pool = None
+    if config.prefetch:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(1, thread_name_prefix="nfvo-flow")
+
+    def finish(f0, f1, read_ms, future) -> None:
+        """Everything after the flow for pair (f0 -> f1): solve, chain, write, bookkeeping."""
+        nonlocal T, done, last_index, pairs_now
+        ms = {"read": read_ms}
+        nf = None
+        if future is not None:
+            t = time.perf_counter()
+            nf, ms["flow"] = future.result()
+            ms["flow_wait"] = 1e3 * (time.perf_counter() - t)
+        pair = est(f0, f1, ms, nf=nf)
+        T = T @ pair.T_rel
+        t0 = time.perf_counter()
+        fh.write(tum_line(f1.timestamp, T))
+        fh.flush()
+        done += 1
+        last_index = f1.index
+        flags.update(pair.flags), policies.update([pair.policy]), inits.update([pair.init])
+        _write_state(state_path, {"fingerprint": fingerprint, "T": T.tolist(), "done": done,
+                                  "last_index": last_index, "estimator": est.state(),
+                                  "flags": flags, "policies": policies, "inits": inits})
+        if pairs_out is not None:
+            pairs_out(pair)
+        ms["write"] = 1e3 * (time.perf_counter() - t0)
+        for k, v in ms.items():
+            stage_ms[k] = stage_ms.get(k, 0.0) + v
+        pairs_now += 1
+        if on_pair is not None:
+            on_pair(pair, done)
+
     try:
         with open(partial, "a" if state is not None else "w") as fh:
             if state is None:
                 fh.write(TUM_HEADER)
             frames: Iterator = seq.frames(depth=est.flow_method == "groundtruth")
+            pending = None  # (f0, f1, read_ms, future) of the pair whose flow is being computed
             clock = time.perf_counter()
             for frame in frames:
                 read_ms = 1e3 * (time.perf_counter() - clock)
@@ -511,35 +573,28 @@ def track(
                     prev = frame
                     clock = time.perf_counter()
                     continue
-                ms = {"read": read_ms}
-                pair = est(prev, frame, ms)
-                T = T @ pair.T_rel
-                t0 = time.perf_counter()
-                fh.write(tum_line(frame.timestamp, T))
-                fh.flush()
-                done += 1
-                last_index = frame.index
-                flags.update(pair.flags), policies.update([pair.policy]), inits.update([pair.init])
-                _write_state(state_path, {"fingerprint": fingerprint, "T": T.tolist(), "done": done,
-                                          "last_index": last_index, "estimator": est.state(),
-                                          "flags": flags, "policies": policies, "inits": inits})
-                if pairs_out is not None:
-                    pairs_out(pair)
-                ms["write"] = 1e3 * (time.perf_counter() - t0)
-                for k, v in ms.items():
-                    stage_ms[k] = stage_ms.get(k, 0.0) + v
-                pairs_now += 1
-                if on_pair is not None:
-                    on_pair(pair, done)
+                future = pool.submit(est.timed_normal_flow, prev, frame) if pool is not None else None
+                if pending is not None:
+                    finish(*pending)
+                pending = (prev, frame, read_ms, future)
+                if pool is None:
+                    finish(*pending)
+                    pending = None
                 prev = frame
                 clock = time.perf_counter()
+            if pending is not None:
+                finish(*pending)
     except BaseException as exc:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         # bad input cannot be resumed: leave nothing behind; an interrupted run keeps OUT.partial for --resume
         if isinstance(exc, NfvoError) or (done <= 1 and state is None):
             for p in (partial, state_path):
                 with contextlib.suppress(FileNotFoundError):
                     p.unlink()
         raise
+    if pool is not None:
+        pool.shutdown(wait=True)
     os.replace(partial, out)
     with contextlib.suppress(FileNotFoundError):
         state_path.unlink()

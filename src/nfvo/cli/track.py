@@ -33,12 +33,17 @@ _PIPELINE = [
                  help="Pixels the cheirality layer sees per pair."),
     click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
                  help="Fraction of valid pixels kept by --score before sampling --max-pixels."),
-    click.option("--score", type=click.Choice(["gradient", "confidence"]), default="gradient", show_default=True,
-                 help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet)."),
+    click.option("--score", type=click.Choice(["gradient", "confidence"]), default="confidence", show_default=True,
+                 help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet's error head; "
+                      "for an external flow such as dis-medium the learned scorer nfvo.flow.confidence, which "
+                      "costs one backward flow and a small network per pair)."),
     click.option("--weighting", type=click.Choice(["uniform", "confidence", "gradient"]), default="uniform",
                  show_default=True, help="Per-pixel weights in the cheirality loss."),
     click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
                  help="Where the networks run."),
+    click.option("--prefetch/--no-prefetch", default=True, show_default=True,
+                 help="Compute the next pair's normal flow in a second thread while this pair is solved (same "
+                      "output; faster with a free core, slower on a saturated CPU)."),
 ]
 
 
@@ -60,7 +65,8 @@ def config_from(o: dict):
     return TrackConfig(flow=flow, flow_weights=weights, init=o.pop("init"), scale=o.pop("scale"),
                        posenet_weights=o.pop("posenet_weights"), work_width=o.pop("work_width"),
                        max_pixels=o.pop("max_pixels"), keep=o.pop("keep"), score=o.pop("score"),
-                       weighting=o.pop("weighting"), device=o.pop("device"))
+                       weighting=o.pop("weighting"), device=o.pop("device"),
+                       prefetch=o.pop("prefetch"))
 
 
 def open_checked(path: str, seq_kwargs: dict, config):

@@ -62,6 +62,18 @@ def to_calibrated(magnitude_px: np.ndarray, g_px: np.ndarray, camera: Camera) ->
     return magnitude_px / k, np.stack([gx / k, gy / k], axis=-1)
 
 
+def with_scorer_confidence(nf, gray0: np.ndarray, gray1: np.ndarray, scorer=None):
+    """``nf`` itself when its method supplies a confidence (NFlowNet's error head), else a copy scored by the learned
+    confidence scorer for external flows (:mod:`nfvo.flow.confidence`; ``scorer`` loaded once by the caller, the
+    shipped one when None). Flows without an optical flow to score (``groundtruth`` is exact) are returned as they
+    are. gray0, gray1: the (H, W) frames ``nf`` came from."""
+    if nf.confidence is not None or nf.flow is None or nf.method == "groundtruth":
+        return nf
+    from nfvo.flow.confidence import load_confidence, with_confidence
+
+    return with_confidence(nf, gray0, gray1, scorer if scorer is not None else load_confidence())
+
+
 def sample_pixels(
     nf,
     camera: Camera,
@@ -76,8 +88,8 @@ def sample_pixels(
     """The pixels the cheirality layer sees, from a dense :class:`~nfvo.flow.infer.NormalFlow`.
 
     Valid pixels (mask, finite, ``border`` px away from the edges) are ranked by ``score``: ``gradient``
-    (|grad I|, the default) or ``confidence`` (NormalFlow.confidence; falls back to gradient when the method has
-    no error model). The best ``keep`` fraction is kept, then at most ``max_pixels`` of those are drawn evenly
+    (|grad I|, the default) or ``confidence`` (NormalFlow.confidence; falls back to gradient when the flow has
+    none: give an external flow one first with :func:`with_scorer_confidence`). The best ``keep`` fraction is kept, then at most ``max_pixels`` of those are drawn evenly
     at random (deterministic for ``seed``) so the sample covers the image rather than one strong edge.
 
     Args:
