@@ -157,7 +157,8 @@ def start(T_rel, rng):
     from nfvo.geometry.motion import velocity_from_discrete
 
     V, Om = (x[0] for x in velocity_from_discrete(T_rel))
-    V = V / max(np.linalg.norm(V), 1e-12)
+    V = V / np.linalg.norm(V) if np.linalg.norm(V) > 1e-9 else rng.normal(size=3)  # static pair: any direction
+    V /= np.linalg.norm(V)
     axis = np.cross(V, rng.normal(size=3))
     axis /= np.linalg.norm(axis)
     V0 = so3_exp(np.radians(START_DIR_DEG) * axis[None])[0] @ V
