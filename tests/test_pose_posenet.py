@@ -93,3 +93,46 @@ def test_shipped_checkpoint_predicts_forward_motion():
     V, Om = load_posenet().predict(nf, cam)
     assert np.isfinite(V).all() and np.isfinite(Om).all()
     assert V[2] > 0 and V[2] > 2 * np.abs(V[:2]).max()
+
+
+def _exact_pairs(B=3, N=800, seed=0):
+    from nfvo.geometry.motion import normal_flow_magnitude
+
+    gen = torch.Generator().manual_seed(seed)
+    xy = torch.rand(B, N, 2, generator=gen, dtype=torch.float64) * 1.2 - 0.6
+    g = torch.nn.functional.normalize(torch.randn(B, N, 2, generator=gen, dtype=torch.float64), dim=-1)
+    inv_z = 1 / (1 + 9 * torch.rand(B, N, generator=gen, dtype=torch.float64))
+    V = torch.nn.functional.normalize(torch.tensor([[0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.3, 0.0, 1.0]])[:B], dim=1)
+    Om = torch.tensor([[0.0, 0.01, 0.0], [0.005, 0.0, 0.0], [0.0, -0.01, 0.002]])[:B]
+    n = torch.stack([normal_flow_magnitude(g[b], xy[b], inv_z[b], V[b].double(), Om[b].double()) for b in range(B)])
+    return n.float(), g.float(), xy.float(), V.float(), Om.float()
+
+
+def test_refine_loss_vanishes_at_the_layer_solution_and_reaches_posenet():
+    from nfvo.pose.train import refine_loss
+
+    n, g, xy, V, Om = _exact_pairs()
+    w = torch.ones_like(n)
+    e, frac = refine_loss(V * 0.7, Om, V, Om, n, g, xy, w)  # |V_c| does not matter: only its direction
+    assert float(e.max()) < 1e-8 and float(frac.min()) > 0.5
+    Vc = (V + torch.tensor([0.1, -0.05, 0.0])).requires_grad_(True)
+    Oc = (Om + 0.002).requires_grad_(True)
+    e, _ = refine_loss(Vc, Oc, V, Om, n, g, xy, w)
+    e.sum().backward()
+    assert float(e.detach().min()) > 1e-4
+    assert Vc.grad.abs().sum() > 0 and Oc.grad.abs().sum() > 0 and torch.isfinite(Vc.grad).all()
+
+
+def test_refine_stage_runs_and_writes_a_posenet(tmp_path):
+    from nfvo.pose.train import PairSet, RefineConfig, heldout_errors, refine_posenet
+
+    n, g, xy, V, Om = _exact_pairs()
+    B, N = n.shape
+    data = PairSet(np.random.default_rng(0).normal(size=(B, 5, *GRID)).astype(np.float32), n.numpy(), g.numpy(),
+                   xy.numpy(), np.ones((B, N), np.float32), np.concatenate([V.numpy(), Om.numpy()], 1).astype(float),
+                   np.array(["synth"] * B))
+    res = refine_posenet(RefineConfig(epochs=1, batch=3, max_iter=5, max_rotation_change=None), tmp_path, data=data)
+    pred = load_posenet(res.checkpoint)
+    assert pred.meta["stage"] == "refine" and pred.meta["refine_examples"]["synth"] == B
+    r = heldout_errors(pred, data, max_iter=5)
+    assert set(r) == {"all", "synth"} and r["all"]["posenet"]["pairs"] == B

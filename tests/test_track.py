@@ -173,3 +173,35 @@ def test_rotation_trust_region_rejects_far_solutions(estimator):
     assert est._select(res, 1, None) == (1, False)  # --init search: no prior, no trust region
     V, s, Om, p = est._policy(np.array([0.0, 0, 1]), 0.4, ref[1], ["rotation_jump"], False)
     assert p == "prior" and s == 0.4 and np.allclose(Om, ref[1])
+
+
+def test_prefetch_gives_the_same_bytes(tmp_path):
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75, stop=8)
+    outs = []
+    for prefetch in (True, False):
+        cfg = TrackConfig(flow="dis-fast", init="constant-velocity", scale="none", max_pixels=600, score="gradient",
+                          prefetch=prefetch)
+        out = tmp_path / f"{prefetch}.txt"
+        summary = track(seq, out, cfg)
+        assert ("flow_wait" in summary.stage_ms) == prefetch
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    assert TrackConfig(prefetch=True).fingerprint() == TrackConfig(prefetch=False).fingerprint()
+
+
+def test_confidence_ranking_scores_external_flows():
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75, stop=2)
+    f0, f1 = list(seq.frames(depth=False))
+    est = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="confidence"))
+    assert est.scorer is not None
+    nf = est.normal_flow(f0, f1)
+    assert nf.confidence is not None and nf.confidence.shape == nf.mask.shape
+    assert 0 < float(nf.confidence.min()) <= float(nf.confidence.max()) <= 1
+    pair = est(f0, f1)
+    assert np.isfinite(pair.T_rel).all()
+    plain = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="gradient"))
+    assert plain.scorer is None and plain.normal_flow(f0, f1).confidence is None
