@@ -21,6 +21,9 @@ synthetic 200-frame drives of benchmarks/vo_accuracy.py (seeds 7 and 8, made whe
     .venv/bin/python benchmarks/pose_from_flow.py [--frames 80 100] [--synth-pairs 10] [--json]
     .venv/bin/python benchmarks/pose_from_flow.py --frames 64 80 --synth-pairs 0 --keep 1 0.5 0.25 0.1  # selection
 
+The kept fraction of the learned ranking (25 %) and the penalty (squared hinge) were chosen on held-out training
+frames 64-79 (the second command); the P000 80-98 figures are held out.
+
 Prints the table and writes benchmarks/out/pose_from_flow.png (sparsification curves) and pose_from_flow.json.
 Flows (and their scores) are cached per pair under benchmarks/out/pose_from_flow_cache/.
 """
