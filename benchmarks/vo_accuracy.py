@@ -141,6 +141,9 @@ def methods(has_depth: bool, posenet: bool):
     for init in ("search", "constant-velocity"):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
+    m["nfvo --score gradient"] = ("nfvo", TrackConfig(score="gradient"))
+    m["nfvo old default (gradient ranking, 40 it.)"] = ("nfvo", TrackConfig(score="gradient", max_iter=40,
+                                                                              prefetch=False))
     m["nfvo --scale none"] = ("nfvo", TrackConfig(scale="none"))
     if posenet:
         m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
