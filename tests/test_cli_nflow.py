@@ -72,9 +72,15 @@ def test_nflownet_with_confidence(folder, tmp_path):
     assert (out / "000000.png").is_file() and not (out / "000001.npy").exists()
 
 
+def test_external_flow_confidence_comes_from_the_learned_scorer(folder, tmp_path):
+    out = tmp_path / "nf"
+    r = run("nflow", folder, "--out", out, "--method", "dis-fast", "--confidence", "--stop", 2, "--fov", "60")
+    assert r.exit_code == 0, r.output
+    conf = np.load(out / "000000_conf.npy")
+    assert conf.shape == (48, 64) and (conf > 0).all() and (conf <= 1).all() and conf.std() > 0
+
+
 def test_user_errors_are_one_line_exit_2(folder, tmp_path):
-    r = run("nflow", folder, "--out", tmp_path / "a", "--method", "classical", "--confidence", "--fov", "60")
-    assert r.exit_code == 2 and "--confidence needs --method nflownet" in r.output
     bad = tmp_path / "bad.pt"
     bad.write_text("junk")
     r = run("nflow", folder, "--out", tmp_path / "b", "--weights", bad, "--fov", "60")

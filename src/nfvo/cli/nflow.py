@@ -22,7 +22,8 @@ METHOD_CHOICES = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium
 @click.option("--png", is_flag=True, help="Also write DIR/%06d.png: direction as hue, magnitude as brightness.")
 @click.option("--confidence", is_flag=True,
               help="Also write DIR/%06d_conf.npy (float32 H x W in (0, 1], higher = more reliable; "
-                   "1/(1 + predicted |error| in px)); shown as saturation in the png. nflownet only.")
+                   "1/(1 + predicted |error| in px)); shown as saturation in the png. NFlowNet's own error head, "
+                   "the learned scorer (weights/confidence.pt) for the other methods.")
 @click.option("--min-gradient", type=click.FloatRange(min=0.0), default=4.0, show_default=True,
               help="|grad I| (grey levels/px) below which normal flow is undefined (written as 0).")
 @click.option("--max-flow", type=click.FloatRange(min=0.0, min_open=True), default=None,
@@ -45,8 +46,6 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
     from nfvo.io.files import atomic_path
     from nfvo.io.sequences import open_sequence
 
-    if confidence and method != "nflownet":
-        raise NfvoError(f"--confidence needs --method nflownet (method {method} has no error model yet)")
     if threads is not None:
         import cv2
         import torch
@@ -64,6 +63,11 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
     if len(seq) < 2:
         raise NfvoError(f"{path}: need at least 2 frames for a pair, the selection has {len(seq)}")
     estimator = NormalFlowEstimator(method, weights, min_gradient)
+    scorer = None
+    if confidence and method != "nflownet":
+        from nfvo.flow.confidence import load_confidence, with_confidence
+
+        scorer = load_confidence()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = 0
@@ -74,6 +78,8 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
         for pos, frame in enumerate(seq):
             if prev is not None:
                 nf = estimator(prev.gray, frame.gray)
+                if scorer is not None:
+                    nf = with_confidence(nf, prev.gray, frame.gray, scorer)
                 i = pos - 1
                 with atomic_path(out / f"{i:06d}.npy") as tmp:
                     np.save(tmp, nf.n)
