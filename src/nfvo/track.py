@@ -57,7 +57,11 @@ class TrackConfig:
         scale: ``posenet`` (|V| of PoseNet), ``gt`` (step length from ground truth: evaluation protocol), ``none``.
         posenet_weights: PoseNet checkpoint (None: shipped).
         work_width: frames wider than this are shrunk (area) for flow and pose (intrinsics scaled).
-        max_pixels, keep, score, weighting: pixel selection (:func:`nfvo.pose.sampling.sample_pixels`).
+        max_pixels, keep, score, weighting: pixel selection (:func:`nfvo.pose.sampling.sample_pixels`). With
+            ``score`` or ``weighting`` ``confidence``, NFlowNet's own error head is used; an external flow
+            (dis-*, classical) is scored by the learned scorer :mod:`nfvo.flow.confidence` (one backward flow and a
+            44k-parameter U-Net per pair). Default: confidence ranking, best 50 % kept (benchmarks/vo_accuracy.py:
+            KITTI s1 rotation 0.61 -> 0.15 deg/frame, synthetic drives direction 3.4 -> 1.6 deg).
         search_directions, search_best: the coarse search grid and how many of its starts the layer refines.
         max_rotation_change: trust region (deg/frame) of the layer's Omega around PoseNet's (or the previous pair's
             for ``constant-velocity``); None disables it. See :meth:`PairEstimator._select`.
