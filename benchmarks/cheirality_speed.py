@@ -14,31 +14,16 @@ strong Wolfe, 300 iterations), measured on --peer-pairs pairs in the same run.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
 
 
 def scene(B, N, start_deg, noise, seed, device):
-    import torch
+    from nfvo.synth.points import random_motion_problem
 
-    from nfvo.geometry.motion import normal_flow_magnitude
-
-    gen = torch.Generator().manual_seed(seed)
-    f64 = dict(generator=gen, dtype=torch.float64)
-    xy = torch.rand(B, N, 2, **f64) * 2 - 1
-    g = torch.nn.functional.normalize(torch.randn(B, N, 2, **f64), dim=-1)
-    inv_z = 1 / (1 + 19 * torch.rand(B, N, **f64))
-    V = torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1)
-    Om = 0.02 * torch.randn(B, 3, **f64)
-    n = torch.stack([normal_flow_magnitude(g[i], xy[i], inv_z[i], 0.5 * V[i], Om[i]) for i in range(B)])
-    n = n + noise * (2 * torch.rand(B, N, **f64) - 1) * n.abs()
-    axis = torch.nn.functional.normalize(torch.linalg.cross(V, torch.randn(B, 3, **f64)), dim=1)
-    a = math.radians(start_deg)
-    V0 = V * math.cos(a) + torch.linalg.cross(axis, V) * math.sin(a)
-    Om0 = Om + torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1) * 0.02 * a
-    return [t.float().to(device) for t in (n, g, xy, V0, Om0)], V, Om
+    p = random_motion_problem(B, N, start_deg=start_deg, noise=noise, seed=seed)
+    return [t.float().to(device) for t in (p.n, p.g, p.xy, p.V0, p.Omega0)], p.V, p.Omega
 
 
 def timed(fn, repeats):

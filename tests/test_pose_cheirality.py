@@ -3,42 +3,26 @@ the geometry ground floor."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nfvo.geometry.motion import A_matrix, B_matrix, normal_flow_magnitude
+from nfvo.geometry.motion import A_matrix, B_matrix
 from nfvo.pose import cheirality_pose
 from nfvo.pose.cheirality import PENALTIES, gA_gB
+from nfvo.synth.points import random_motion_problem
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
 def scene(B, N, start_deg=5.0, noise=0.0, seed=0, dtype=torch.float32, device="cpu", rot_only=False):
-    """Random pixels in a 90 degree field of view, depths 1-20 m, random unit gradients, a random pose per
-    pair (|V| = 0.5 m/frame, Omega ~ 0.02 rad/frame per axis); normal flow from the formula, plus uniform
-    noise of ``noise`` x |n| per pixel. The start is V rotated by ``start_deg`` and Omega off by
-    0.02 x start_deg (deg -> rad) in a random direction."""
-    gen = torch.Generator().manual_seed(seed)
-    f64 = dict(generator=gen, dtype=torch.float64)
-    xy = torch.rand(B, N, 2, **f64) * 2 - 1
-    g = torch.nn.functional.normalize(torch.randn(B, N, 2, **f64), dim=-1)
-    inv_z = 1 / (1 + 19 * torch.rand(B, N, **f64))
-    V = torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1)
-    Om = 0.02 * torch.randn(B, 3, **f64)
-    speed = 0.0 if rot_only else 0.5
-    n = torch.stack([normal_flow_magnitude(g[i], xy[i], inv_z[i], speed * V[i], Om[i]) for i in range(B)])
-    n = n + noise * (2 * torch.rand(B, N, **f64) - 1) * n.abs()
-    axis = torch.nn.functional.normalize(torch.linalg.cross(V, torch.randn(B, 3, **f64)), dim=1)
-    a = math.radians(start_deg)
-    V0 = V * math.cos(a) + torch.linalg.cross(axis, V) * math.sin(a)
-    Om0 = Om + torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1) * 0.02 * a
+    """Exact normal flow of random pixels (nfvo.synth.points) plus uniform noise of ``noise`` x |n|; the start
+    is V rotated by ``start_deg`` and Omega off by 0.02 x start_deg (deg -> rad)."""
+    p = random_motion_problem(B, N, start_deg=start_deg, noise=noise, speed=0.0 if rot_only else 0.5, seed=seed)
     cast = lambda t: t.to(dtype=dtype, device=device)  # noqa: E731
-    return [cast(t) for t in (n, g, xy, V0, Om0)], V, Om
+    return [cast(t) for t in (p.n, p.g, p.xy, p.V0, p.Omega0)], p.V, p.Omega
 
 
 def errors(res, V, Om):

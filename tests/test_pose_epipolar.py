@@ -2,31 +2,17 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from nfvo.geometry.motion import motion_field
 from nfvo.pose import epipolar_pose
+from nfvo.synth.points import random_motion_problem
 
 
 def flow_scene(B, N, start_deg=5.0, noise=0.0, seed=0, dtype=torch.float32, speed=0.5):
-    """Random pixels in a 90 degree field of view, depths 1-20 m, a random pose per pair; optical flow from
-    the motion field plus uniform noise of ``noise`` x |u| along a random unit direction g per pixel."""
-    gen = torch.Generator().manual_seed(seed)
-    f64 = dict(generator=gen, dtype=torch.float64)
-    xy = torch.rand(B, N, 2, **f64) * 2 - 1
-    g = torch.nn.functional.normalize(torch.randn(B, N, 2, **f64), dim=-1)
-    inv_z = 1 / (1 + 19 * torch.rand(B, N, **f64))
-    V = torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1)
-    Om = 0.02 * torch.randn(B, 3, **f64)
-    u = torch.stack([motion_field(xy[i], inv_z[i], speed * V[i], Om[i]) for i in range(B)])
-    u = u + (noise * (2 * torch.rand(B, N, **f64) - 1) * u.norm(dim=-1))[..., None] * g
-    axis = torch.nn.functional.normalize(torch.linalg.cross(V, torch.randn(B, 3, **f64)), dim=1)
-    a = math.radians(start_deg)
-    V0 = V * math.cos(a) + torch.linalg.cross(axis, V) * math.sin(a)
-    Om0 = Om + torch.nn.functional.normalize(torch.randn(B, 3, **f64), dim=1) * 0.02 * a
-    return [t.to(dtype) for t in (u, xy, V0, Om0)], V, Om
+    """Exact optical flow of random pixels (nfvo.synth.points) plus uniform noise of ``noise`` x |u| along the
+    pixel's random unit direction g."""
+    p = random_motion_problem(B, N, start_deg=start_deg, noise=noise, noise_on="flow", speed=speed, seed=seed)
+    return [t.to(dtype) for t in (p.flow, p.xy, p.V0, p.Omega0)], p.V, p.Omega
 
 
 def errors(res, V, Om):
