@@ -30,7 +30,7 @@ from nfvo.geometry.warp import (
     normal_flow_from_flow,
 )
 from nfvo.synth.scenes import Scene
-from nfvo.synth.textures import LEVELS, TILE, TextureBank
+from nfvo.synth.textures import LEVELS, MIP_GAP, TILE, TextureBank
 
 NEAR = 1e-3  # metres: hits closer than this are ignored
 PSF_SIGMA = 0.5  # pixels: the lens blur applied to every render (anti-aliases face borders)
@@ -182,15 +182,24 @@ def render(scene: Scene, bank: TextureBank, camera: Camera, T_wc: np.ndarray, ps
     tu = tu - np.floor(tu * inv_tile) * TILE + table[8]
     tv = tv - np.floor(tv * inv_tile) * TILE + table[9]
     level = np.clip(1.5 * (log_len + np.log2(z)) + table[11], 0.0, LEVELS - 1.0)
-    img = np.zeros(face.shape, np.float32)  # trilinear mip-mapping
-    first, last = int(np.floor(level.min())), int(np.ceil(level.max()))
-    s = np.float32(2.0**-first)  # texel centres of level L: (t + 0.5) / 2^L - 0.5
-    mx, my = tu * s + (0.5 * s - 0.5), tv * s + (0.5 * s - 0.5)
-    for L in range(first, last + 1):
-        if L > first:
-            mx, my = mx * np.float32(0.5) - np.float32(0.25), my * np.float32(0.5) - np.float32(0.25)
-        weight = np.maximum(1.0 - np.abs(level - L), 0.0)
-        img += cv2.remap(bank.pyramid[L], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) * weight
+    # trilinear mip-mapping: levels L0 = floor(level) and L0 + 1 of the side-by-side atlas, two remaps in all
+    L0 = np.minimum(np.floor(level), np.float32(LEVELS - 2))
+    frac = level - L0
+    idx = L0.astype(np.intp)
+    s = np.exp2(-L0)  # texel centres of level L: (t + 0.5) / 2^L - 0.5
+    mx = tu * s + (s * np.float32(0.5) - np.float32(0.5))
+    my = tv * s + (s * np.float32(0.5) - np.float32(0.5))
+    x0 = bank.mip_x0
+    gap = np.float32(MIP_GAP)
+    img = cv2.remap(bank.mip, mx + x0.take(idx), my + gap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mx *= np.float32(0.5)
+    mx += x0.take(idx + 1) - np.float32(0.25)
+    my *= np.float32(0.5)
+    my += gap - np.float32(0.25)
+    img1 = cv2.remap(bank.mip, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    img1 -= img
+    img1 *= frac
+    img += img1
     img *= table[10]
     img[~hit] = 0.0
     if psf > 0:

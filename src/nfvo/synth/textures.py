@@ -164,6 +164,12 @@ class TextureBank:
     real_images: bool = False
     pyramid: list[np.ndarray] = field(default_factory=list, repr=False)
     origins: np.ndarray = field(default=None, repr=False)  # (n, 2) atlas (x, y) of each tile's texel (0, 0)
+    mip: np.ndarray = field(default=None, repr=False)  # every pyramid level side by side (see mip_atlas)
+    mip_x0: np.ndarray = field(default=None, repr=False)  # (LEVELS,) float32 x of level L's column 0 in ``mip``
+
+    def __post_init__(self):
+        if self.mip is None and self.pyramid:
+            self.mip, self.mip_x0 = mip_atlas(self.pyramid)
 
     def __len__(self) -> int:
         return len(self.tiles)
@@ -192,6 +198,29 @@ def _build_atlas(tiles: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         pyramid.append(cv2.resize(pyramid[-1], (pyramid[-1].shape[1] // 2, pyramid[-1].shape[0] // 2),
                                   interpolation=cv2.INTER_AREA))
     return pyramid, origins
+
+
+MIP_GAP = 8  # replicated border between the levels of the side-by-side mip atlas
+
+
+def mip_atlas(pyramid: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """All levels of ``pyramid`` in one image, left to right, each framed by ``MIP_GAP`` replicated pixels.
+
+    Trilinear sampling then takes two ``cv2.remap`` calls over the whole image (levels floor(L) and
+    floor(L) + 1 per pixel) instead of one per level; a bilinear tap never crosses into a neighbouring level,
+    so sampling level L at x equals sampling ``pyramid[L]`` with replicated borders.
+    """
+    import cv2
+
+    h = pyramid[0].shape[0] + 2 * MIP_GAP
+    parts, x0, x = [], [], 0
+    for level in pyramid:
+        lh, lw = level.shape
+        part = cv2.copyMakeBorder(level, MIP_GAP, h - lh - MIP_GAP, MIP_GAP, MIP_GAP, cv2.BORDER_REPLICATE)
+        parts.append(part)
+        x0.append(x + MIP_GAP)
+        x += lw + 2 * MIP_GAP
+    return np.ascontiguousarray(np.concatenate(parts, axis=1)), np.asarray(x0, np.float32)
 
 
 def make_bank(seed: int, n: int = 24, data_dir: str | Path | None = None, real_fraction: float = 0.35) -> TextureBank:
