@@ -92,9 +92,21 @@ def image_gradient(gray255: np.ndarray) -> np.ndarray:
 
 def gradient_direction(grad: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Unit directions g (H, W, 2) and magnitudes |grad I| (H, W) of a gradient field (H, W, 2)."""
-    mag = np.linalg.norm(grad, axis=-1)
-    g = grad / np.maximum(mag, eps)[..., None]
-    return g.astype(np.float32), mag.astype(np.float32)
+    gx, gy, mag = _direction_components(grad, eps)
+    g = np.empty(gx.shape + (2,), gx.dtype)
+    g[..., 0], g[..., 1] = gx, gy
+    return g.astype(np.float32, copy=False), mag.astype(np.float32, copy=False)
+
+
+def _direction_components(grad: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """gx, gy of the unit direction and |grad| (each (H, W)), as ``np.linalg.norm`` and a division give them."""
+    grad = np.asarray(grad)
+    x, y = grad[..., 0], grad[..., 1]
+    mag = x * x
+    mag += y * y
+    np.sqrt(mag, out=mag)
+    den = np.maximum(mag, eps)
+    return x / den, y / den, mag
 
 
 def normal_flow_from_flow(flow: np.ndarray, grad: np.ndarray, min_gradient: float = 1e-3) -> np.ndarray:
@@ -102,9 +114,16 @@ def normal_flow_from_flow(flow: np.ndarray, grad: np.ndarray, min_gradient: floa
 
     Zero where |grad I| < ``min_gradient`` grey levels/px (the direction is undefined there).
     """
-    g, mag = gradient_direction(grad)
-    n = (flow * g).sum(-1, keepdims=True) * g
-    return np.where((mag >= min_gradient)[..., None], n, 0.0).astype(np.float32)
+    gx, gy, mag = _direction_components(grad, 1e-6)
+    gx, gy = gx.astype(np.float32, copy=False), gy.astype(np.float32, copy=False)
+    flow = np.asarray(flow)
+    d = flow[..., 0] * gx
+    d += flow[..., 1] * gy
+    n = np.empty(d.shape + (2,), np.float32)
+    np.multiply(d, gx, out=n[..., 0])
+    np.multiply(d, gy, out=n[..., 1])
+    n[~(mag.astype(np.float32, copy=False) >= min_gradient)] = 0.0
+    return n
 
 
 def evaluation_mask(valid: np.ndarray, grad_mag: np.ndarray, top_fraction: float = 0.3) -> np.ndarray:
