@@ -120,17 +120,19 @@ def cast(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple[np.ndarray, np
     alpha = (e1 - ka[:, None] * nrm) / half[:, :1]
     beta = (e2 - kb[:, None] * nrm) / half[:, 1:]
     coef = np.stack([n_over_d, alpha, beta], 1).astype(np.float32)  # (F, 3, 3)
-    for k in order:
-        u0, u1, v0, v1 = boxes[k]
+    # the affine forms' column terms c0 x + c2 (F, 3, W) and row terms c1 y (F, 3, H), for every face at once
+    cols = coef[:, :, :1] * xs + coef[:, :, 2:]
+    rows = coef[:, :, 1:2] * ys
+    wmin = np.where(zmin > 0, 1.0 / np.where(zmin > 0, zmin, 1.0), np.inf).tolist()  # nearest possible hit
+    for k, (u0, u1, v0, v1) in zip(order.tolist(), boxes[order].tolist(), strict=True):
         wv = wbuf[v0:v1, u0:u1]
-        if zmin[k] > 0 and 1.0 / zmin[k] < wv.min():
+        if wmin[k] < wv.min():
             continue  # hidden behind nearer faces everywhere in its box
-        x, y = xs[u0:u1], ys[v0:v1]
-        cw, ca, cb = coef[k]
-        w = (cw[0] * x + cw[2])[None, :] + (cw[1] * y)[:, None]
+        cx, ry = cols[k, :, u0:u1], rows[k, :, v0:v1, None]
+        w = cx[0] + ry[0]
         hit = w > wv
-        hit &= np.abs((ca[0] * x + ca[2])[None, :] + (ca[1] * y)[:, None]) <= w
-        hit &= np.abs((cb[0] * x + cb[2])[None, :] + (cb[1] * y)[:, None]) <= w
+        hit &= np.abs(cx[1] + ry[1]) <= w
+        hit &= np.abs(cx[2] + ry[2]) <= w
         np.copyto(wv, w, where=hit)
         np.copyto(face[v0:v1, u0:u1], k, where=hit)
     return wbuf, face
