@@ -240,16 +240,19 @@ class Nuisance:
     def apply(self, image: np.ndarray, rng: np.random.Generator, second: bool) -> np.ndarray:
         import cv2
 
-        img = image.astype(np.float32)
+        img = image.astype(np.float32)  # a copy: the operations below work in place
         if self.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         if self.vignette > 0:
-            img = img * (1.0 - self.vignette * _radius2(*img.shape))
+            img *= 1.0 - self.vignette * _radius2(*img.shape)
         if second:
-            img = img * self.gain + self.bias
+            img *= self.gain
+            img += self.bias
         if self.noise > 0:
-            img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise)
-        return np.clip(img, 0.0, 255.0)
+            noise = rng.standard_normal(img.shape, dtype=np.float32)
+            noise *= np.float32(self.noise)
+            img += noise
+        return np.clip(img, 0.0, 255.0, out=img)
 
 
 @dataclass
@@ -318,9 +321,12 @@ def pair_flow(view0: View, view1: View, T_rel: np.ndarray, camera: Camera) -> tu
     """Exact flow (H, W, 2) float32 pixels of frame i and its validity (in view, in front, same face seen)."""
     flow, valid = flow_from_depth(view0.depth, T_rel, camera)
     u, v = _pixel_axes(camera)
-    ui = np.clip(np.rint(u + flow[..., 0]), 0, camera.width - 1).astype(np.intp)
+    W = camera.width
+    ui = np.clip(np.rint(u + flow[..., 0]), 0, W - 1).astype(np.intp)
     vi = np.clip(np.rint(v + flow[..., 1]), 0, camera.height - 1).astype(np.intp)
-    valid &= view1.face[vi, ui] == view0.face
+    vi *= W
+    vi += ui
+    valid &= view1.face.ravel().take(vi) == view0.face
     flow[~valid] = 0.0
     return flow, valid
 
