@@ -217,6 +217,22 @@ def _radius2(h: int, w: int) -> np.ndarray:
     return r2.astype(np.float32)
 
 
+def _gaussian(rng: np.random.Generator, shape: tuple[int, ...], std: float) -> np.ndarray:
+    """float32 Gaussian noise of ``std`` by Box-Muller on float32 uniforms (3x faster than numpy's float32
+    ziggurat here; tails are cut near 5.8 std by the uniforms' 2^-24 resolution)."""
+    n = int(np.prod(shape))
+    m = (n + 1) // 2
+    u = rng.random(2 * m, dtype=np.float32)
+    r = np.log1p(-u[:m])  # 1 - u in (0, 1]: finite
+    r *= np.float32(-2.0 * std * std)
+    np.sqrt(r, out=r)
+    t = u[m:] * np.float32(2.0 * np.pi)
+    out = np.empty(2 * m, np.float32)
+    np.multiply(r, np.cos(t), out=out[:m])
+    np.multiply(r, np.sin(t), out=out[m:])
+    return out[:n].reshape(shape)
+
+
 @dataclass
 class Nuisance:
     """Photometric nuisances applied after rendering; zeros mean none.
@@ -249,9 +265,7 @@ class Nuisance:
             img *= self.gain
             img += self.bias
         if self.noise > 0:
-            noise = rng.standard_normal(img.shape, dtype=np.float32)
-            noise *= np.float32(self.noise)
-            img += noise
+            img += _gaussian(rng, img.shape, self.noise)
         return np.clip(img, 0.0, 255.0, out=img)
 
 
