@@ -6,7 +6,7 @@ nuisances - everything ``SynthPairs.__getitem__`` returns. Peer for scale: decod
 (two PNGs + two depth .npy) and computing its ground truth from depth + pose with nfvo.flow.groundtruth,
 when ../shared/data is present.
 
-    .venv/bin/python benchmarks/synth_speed.py [--pairs 200] [--size 320x240] [--threads 1]
+    .venv/bin/python benchmarks/synth_speed.py [--pairs 200] [--size 320x240] [--threads 1] [--repeat 1]
 """
 
 from __future__ import annotations
@@ -18,19 +18,24 @@ import time
 from pathlib import Path
 
 
-def _rate(fn, n: int) -> tuple[float, float]:
+def _rate(fn, n: int, repeat: int = 1) -> tuple[float, float]:
+    """Items per second (wall, CPU) over items 1..n, the best of ``repeat`` passes (a shared machine's load
+    only ever slows a pass down)."""
     fn(0)  # warm-up: texture bank, caches
-    t, c = time.perf_counter(), time.process_time()
-    for i in range(1, n + 1):
-        fn(i)
-    wall, cpu = time.perf_counter() - t, time.process_time() - c
-    return n / wall, n / cpu
+    best_wall = best_cpu = float("inf")
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        for i in range(1, n + 1):
+            fn(i)
+        best_wall, best_cpu = min(best_wall, time.perf_counter() - t), min(best_cpu, time.process_time() - c)
+    return n / best_wall, n / best_cpu
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=200)
     ap.add_argument("--size", default="320x240")
+    ap.add_argument("--repeat", type=int, default=1, help="passes over the same pairs; the best is reported")
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (a DataLoader worker uses 1)")
     args = ap.parse_args()
     import cv2
@@ -47,7 +52,7 @@ def main() -> int:
     for profiles in [(p,) for p in PROFILES] + [PROFILES]:
         ds = SynthPairs(10 * args.pairs, (w, h), profiles=profiles, seed=1)
         rows.append(("+".join(profiles) if len(profiles) == 1 else "mixed (training default)",
-                     *_rate(lambda i, ds=ds: ds[i], args.pairs)))
+                     *_rate(lambda i, ds=ds: ds[i], args.pairs, args.repeat)))
     data = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tartanair" / "P000"
     peer = None
     if data.is_dir():
@@ -60,9 +65,9 @@ def main() -> int:
             gt = seq.pair(j)
             return gt, seq.gray(j + 1)
 
-        peer = _rate(real, min(args.pairs, 60))
+        peer = _rate(real, min(args.pairs, 60), args.repeat)
     table = Table(title=f"synthetic pairs with all ground truth, {w}x{h}, OpenCV threads {args.threads}, "
-                        f"{os.cpu_count()} CPUs", title_justify="left")
+                        f"{os.cpu_count()} CPUs, best of {args.repeat}", title_justify="left")
     for col in ("source", "pairs/s (wall)", "pairs/s (CPU)", "ms/pair", "vs real P000 decode+GT"):
         table.add_column(col, justify="right")
     for name, wall, cpu in rows:
