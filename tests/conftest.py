@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,3 +22,16 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def shared_data():
     return shared_path
+
+
+def sinusoid_texture(shift=(0.0, 0.0), h=64, w=80, seed=0, waves=10, k_range=(0.03, 0.1), amp_range=(6, 14)):
+    """Grey image (H, W) float64, 128 plus random plane waves sampled at (u - du, v - dv): a smooth texture whose
+    ``shift`` is an exact sub-pixel translation (the image content moves by +shift pixels)."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    u, v = u - shift[0], v - shift[1]
+    img = np.full((h, w), 128.0)
+    for _ in range(waves):
+        k = rng.uniform(*k_range) * np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a)])
+        img += rng.uniform(*amp_range) * np.sin(2 * np.pi * (k[0] * u + k[1] * v) + rng.uniform(0, 2 * np.pi))
+    return img

@@ -9,18 +9,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import sinusoid_texture
 from nfvo.cli import cli
 
 
 def texture(shift, h=48, w=64, seed=0):
-    rng = np.random.default_rng(seed)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    u, v = u - shift[0], v - shift[1]
-    img = np.full((h, w), 128.0)
-    for _ in range(10):
-        k = rng.uniform(0.03, 0.1) * np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a)])
-        img += rng.uniform(8, 16) * np.sin(2 * np.pi * (k[0] * u + k[1] * v) + rng.uniform(0, 2 * np.pi))
-    return np.clip(img, 0, 255).astype(np.uint8)
+    return np.clip(sinusoid_texture(shift, h, w, seed, amp_range=(8, 16)), 0, 255).astype(np.uint8)
 
 
 @pytest.fixture

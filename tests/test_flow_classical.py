@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import sinusoid_texture
 from nfvo.flow.classical import classical_flow, classical_normal_flow, derivative_normal_flow
 from nfvo.flow.pee import PEE, projection_error
 from nfvo.flow.peers import optical_flow
@@ -16,15 +17,8 @@ H, W = 120, 160
 
 
 def smooth_texture(shift=(0.0, 0.0), seed=0, h=H, w=W):
-    """Sum of random low-frequency sinusoids sampled at (u - du, v - dv): an exact sub-pixel translation."""
-    rng = np.random.default_rng(seed)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    u, v = u - shift[0], v - shift[1]
-    img = np.full((h, w), 128.0)
-    for _ in range(12):
-        k = rng.uniform(0.02, 0.06) * np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a)])
-        img += rng.uniform(6, 14) * np.sin(2 * np.pi * (k[0] * u + k[1] * v) + rng.uniform(0, 2 * np.pi))
-    return img.astype(np.float32)
+    """Low-frequency plane waves sampled at (u - du, v - dv): an exact sub-pixel translation."""
+    return sinusoid_texture(shift, h, w, seed, waves=12, k_range=(0.02, 0.06)).astype(np.float32)
 
 
 def interior(a, m=16):

@@ -8,6 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import sinusoid_texture
 from nfvo.errors import ModelError, NfvoError
 from nfvo.flow.infer import NormalFlowEstimator
 from nfvo.flow.nflownet import (
@@ -28,14 +29,7 @@ PAPER_PARAMETERS = 2_720_000
 
 
 def texture(shift=(0.0, 0.0), h=64, w=80, seed=0):
-    rng = np.random.default_rng(seed)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    u, v = u - shift[0], v - shift[1]
-    img = np.full((h, w), 128.0)
-    for _ in range(10):
-        k = rng.uniform(0.03, 0.1) * np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a)])
-        img += rng.uniform(6, 14) * np.sin(2 * np.pi * (k[0] * u + k[1] * v) + rng.uniform(0, 2 * np.pi))
-    return img.astype(np.float32)
+    return sinusoid_texture(shift, h, w, seed).astype(np.float32)
 
 
 @pytest.mark.parametrize("init", ["dis", "zero"])
