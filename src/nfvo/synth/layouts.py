@@ -30,22 +30,28 @@ import numpy as np
 from nfvo.errors import InputError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
+from nfvo.io.sequences import (
+    SYNTH_METADATA,
+    TARTANAIR_INTRINSICS,
+    TARTANAIR_SIZE,
+    TUM_CAMERAS,
+    TUM_DEPTH_FACTOR,
+)
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, render
 from nfvo.synth.scenes import SCENE_KINDS, make_scene
 from nfvo.synth.textures import make_bank
 
 LAYOUTS = ("tartanair", "tum", "kitti")
-TUM_DEPTH_FACTOR = 5000.0
 TUM_T0 = 1300000000.0  # seconds: TUM-like epoch timestamps
-# (fx, fy, cx, cy, width, height) of each layout's real camera
+# (fx, fy, cx, cy, width, height) of each layout's real camera (the readers' defaults; KITTI 00-02's P0)
 LAYOUT_CAMERAS = {
-    "tartanair": (320.0, 320.0, 320.0, 240.0, 640, 480),
-    "tum": (535.4, 539.2, 320.1, 247.6, 640, 480),
+    "tartanair": (*TARTANAIR_INTRINSICS, *TARTANAIR_SIZE),
+    "tum": (*TUM_CAMERAS["freiburg3"][0], 640, 480),
     "kitti": (718.856, 718.856, 607.1928, 185.2157, 1241, 376),
 }
 KITTI_BASELINE = 0.537  # metres, for the P1 row only
-METADATA = "nfvo_synth.json"
+METADATA = SYNTH_METADATA
 
 
 def layout_camera(layout: str, width: int, height: int) -> Camera:
