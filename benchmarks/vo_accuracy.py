@@ -138,13 +138,13 @@ def methods(has_depth: bool, posenet: bool):
     from nfvo.track import TrackConfig
 
     m = {"nfvo (default: --init posenet)": ("nfvo", TrackConfig())}
-    for init in ("search", "constant-velocity"):
+    for init in ("search", "constant-velocity", "essential"):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
+    m["nfvo --work-width 320 (the old working size)"] = ("nfvo", TrackConfig(work_width=320))
+    m["essential start alone (no layer)"] = ("nfvo", TrackConfig(init="essential", max_iter=0, previous_start=False))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
     m["nfvo --score gradient"] = ("nfvo", TrackConfig(score="gradient"))
-    m["nfvo old default (gradient ranking, 40 it.)"] = ("nfvo", TrackConfig(score="gradient", max_iter=40,
-                                                                              prefetch=False))
-    m["nfvo --scale none"] = ("nfvo", TrackConfig(scale="none"))
+    m["nfvo --scale none (the peer's unit steps)"] = ("nfvo", TrackConfig(scale="none"))
     if posenet:
         m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
     if has_depth:

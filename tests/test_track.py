@@ -205,3 +205,38 @@ def test_confidence_ranking_scores_external_flows():
     assert np.isfinite(pair.T_rel).all()
     plain = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="gradient"))
     assert plain.scorer is None and plain.normal_flow(f0, f1).confidence is None
+
+
+@pytest.mark.parametrize(("size", "work"), [((640, 480), (320, 240)), ((1241, 376), (640, 194)),
+                                            ((752, 480), (376, 240)), ((320, 200), (320, 200))])
+def test_working_size_fits_the_box_and_keeps_the_aspect(size, work):
+    from nfvo.track import working_camera
+
+    cam = Camera(400.0, 400.0, size[0] / 2 - 0.5, size[1] / 2 - 0.5, *size)
+    w = working_camera(cam, 640, 240)
+    assert (w.width, w.height) == work
+    assert w.fx / w.fy == pytest.approx(1.0, abs=0.01)
+
+
+def test_essential_start_recovers_real_tartanair_motion(shared_data):
+    """Exact flow from P000's depth and poses: the five-point start gives the ground-truth T_rel, in nfvo's
+    convention (camera t+1 in camera t's frame), not OpenCV's inverse."""
+    from nfvo.flow.groundtruth import TartanAirSequence
+    from nfvo.pose.init import essential_start
+
+    seq = TartanAirSequence(shared_data("tartanair", "P000"))
+    for i in (20, 85):
+        gt = seq.pair(i)
+        V, Om = essential_start(gt.flow, gt.valid.astype(np.float64), seq.camera.K, seed=i)
+        t = gt.T_rel[:3, 3]
+        assert np.degrees(np.arccos(V @ t / np.linalg.norm(t))) < 1.0
+        R = discrete_from_velocity(np.zeros(3), Om)[0][:3, :3]
+        assert np.degrees(rotation_angle(R.T @ gt.T_rel[:3, :3])) < 0.05
+
+
+def test_essential_start_fails_cleanly_without_parallax():
+    from nfvo.pose.init import essential_start
+
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    assert essential_start(np.zeros((240, 320, 2), np.float32), np.ones((240, 320)), K) is None
+    assert essential_start(np.full((240, 320, 2), np.nan, np.float32), np.ones((240, 320)), K) is None

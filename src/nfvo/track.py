@@ -56,7 +56,9 @@ class TrackConfig:
         init: ``posenet`` | ``search`` | ``constant-velocity`` (:mod:`nfvo.pose.init`).
         scale: ``posenet`` (|V| of PoseNet), ``gt`` (step length from ground truth: evaluation protocol), ``none``.
         posenet_weights: PoseNet checkpoint (None: shipped).
-        work_width: frames wider than this are shrunk (area) for flow and pose (intrinsics scaled).
+        work_width, work_height: flow and pose run on the frames shrunk (area, aspect kept, intrinsics scaled) to
+            fit in this box, never enlarged: 640x480 -> 320x240, KITTI's 1241x376 -> 640x194. A height box keeps
+            wide frames from being starved of rows (KITTI at 320x97 had 3x the direction error of 640x194).
         max_pixels, keep, score, weighting: pixel selection (:func:`nfvo.pose.sampling.sample_pixels`). With
             ``score`` or ``weighting`` ``confidence``, NFlowNet's own error head is used; an external flow
             (dis-*, classical) is scored by the learned scorer :mod:`nfvo.flow.confidence` (one backward flow and a
@@ -79,7 +81,8 @@ class TrackConfig:
     init: str = "posenet"
     scale: str = "posenet"
     posenet_weights: str | None = None
-    work_width: int = 320
+    work_width: int = 640
+    work_height: int = 240
     max_pixels: int = 4000
     keep: float = 0.5
     score: str = "confidence"
@@ -161,6 +164,14 @@ def resolve_flow(method: str) -> str:
     return "nflownet" if (Path(__file__).parent / "weights" / "nflownet.pt").is_file() else "dis-medium"
 
 
+def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
+    """The camera of the frames shrunk to fit in max_width x max_height (aspect kept), or ``camera`` if they fit."""
+    s = min(max_width / camera.width, max_height / camera.height)
+    if s >= 1:
+        return camera
+    return camera.resized(max(1, int(round(camera.width * s))), max(1, int(round(camera.height * s))))
+
+
 def _resize(gray: np.ndarray, camera: Camera, work: Camera) -> np.ndarray:
     if (work.width, work.height) == (camera.width, camera.height):
         return gray
@@ -190,8 +201,7 @@ class PairEstimator:
         torch.set_num_threads(config.threads)
         self.config = config
         self.camera = camera
-        self.work = camera if camera.width <= config.work_width else camera.resized(
-            config.work_width, max(1, int(round(camera.height * config.work_width / camera.width))))
+        self.work = working_camera(camera, config.work_width, config.work_height)
         self.flow_method = resolve_flow(config.flow)
         self.flow = None
         if self.flow_method != "groundtruth":
@@ -248,7 +258,7 @@ class PairEstimator:
         import torch
 
         from nfvo.pose.cheirality import MIN_PIXELS
-        from nfvo.pose.init import Start, search_starts, solve_multistart
+        from nfvo.pose.init import Start, essential_start, search_starts, solve_multistart
         from nfvo.pose.sampling import sample_pixels
 
         cfg = self.config
@@ -271,9 +281,14 @@ class PairEstimator:
         if self.posenet is not None:
             prior = self.posenet.predict(nf, self.work)  # (V metres/frame, Omega rad/frame)
         starts_V, starts_O, names = [], [], []
-        if cfg.init == "posenet" and prior is not None:
+        if cfg.init == "essential" and nf.flow is not None:
+            trust = nf.grad_mag if nf.confidence is None else nf.confidence
+            es = essential_start(nf.flow, np.where(nf.mask, trust, 0.0), self.work.K, seed=int(f0.index))
+            if es is not None:
+                starts_V.append(es[0]), starts_O.append(es[1]), names.append("essential")
+        if prior is not None and (cfg.init == "posenet" or (cfg.init == "essential" and not names)):
             starts_V.append(prior[0]), starts_O.append(prior[1]), names.append("posenet")
-        if ((cfg.init == "constant-velocity" or (cfg.init == "posenet" and cfg.previous_start))
+        if ((cfg.init == "constant-velocity" or (cfg.init in ("posenet", "essential") and cfg.previous_start))
                 and self.prev is not None and np.linalg.norm(self.prev[0]) > 0):
             starts_V.append(self.prev[0]), starts_O.append(self.prev[1]), names.append("previous")
         if (cfg.init == "search" or not names) and len(sample) >= MIN_PIXELS:
@@ -284,7 +299,7 @@ class PairEstimator:
             starts_V.extend(V), starts_O.extend(O), names.extend(["search"] * len(V))
         # the reference rotation of the trust region: PoseNet's, else the previous pair's (none for search)
         ref = None
-        if cfg.init != "search" and names and names[0] in ("posenet", "previous"):
+        if cfg.init != "search" and names and names[0] in ("posenet", "previous", "essential"):
             ref = (np.asarray(starts_V[0], np.float64), np.asarray(starts_O[0], np.float64), names[0])
         lap("init")
         flags: list[str] = []

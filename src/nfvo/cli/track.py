@@ -27,8 +27,11 @@ _PIPELINE = [
     click.option("--scale", type=click.Choice(_SCALES), default="posenet", show_default=True,
                  help="Step length: PoseNet's |V|, the ground truth's step length (evaluation protocol: "
                       "needs ground truth), or unit steps."),
-    click.option("--work-width", type=click.IntRange(min=32), default=320, show_default=True,
-                 help="Frames wider than this are shrunk for flow and pose (intrinsics scaled)."),
+    click.option("--work-width", type=click.IntRange(min=32), default=640, show_default=True,
+                 help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
+                      "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),
+    click.option("--work-height", type=click.IntRange(min=32), default=240, show_default=True,
+                 help="See --work-width."),
     click.option("--max-pixels", type=click.IntRange(min=30), default=4000, show_default=True,
                  help="Pixels the cheirality layer sees per pair."),
     click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
@@ -64,6 +67,7 @@ def config_from(o: dict):
         flow = "nflownet"
     return TrackConfig(flow=flow, flow_weights=weights, init=o.pop("init"), scale=o.pop("scale"),
                        posenet_weights=o.pop("posenet_weights"), work_width=o.pop("work_width"),
+                       work_height=o.pop("work_height"),
                        max_pixels=o.pop("max_pixels"), keep=o.pop("keep"), score=o.pop("score"),
                        weighting=o.pop("weighting"), device=o.pop("device"),
                        prefetch=o.pop("prefetch"))

@@ -9,6 +9,9 @@ Three sources of (V0, Omega0), all in the camera frame at t (x right, y down, z 
   where n = g.B(x).Omega exactly), then the cheirality objective ranks the candidates and the best few go to
   the layer.
 - ``constant-velocity``: the previous pair's solution (the first pair falls back to ``search``).
+- ``essential``: the five-point essential matrix (OpenCV ``findEssentialMat``, RANSAC, + ``recoverPose``) of the
+  normal-flow estimator's own optical flow, taken as correspondences x -> x + u at the most confident pixels on a
+  grid. The layer then refines it on the normal flow alone. A correspondence-based start, unlike the paper's.
 
 :func:`solve_multistart` runs the layer once, batched over all starts, and keeps the lowest final loss.
 """
@@ -19,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-INITS = ("posenet", "search", "constant-velocity")
+INITS = ("posenet", "search", "constant-velocity", "essential")
 
 
 def fibonacci_hemisphere(count: int) -> np.ndarray:
@@ -93,6 +96,54 @@ def search_starts(n, g, xy, weights=None, *, directions: int = 48, best: int = 3
         if len(picked) == best:
             break
     return V[picked], Om[picked]
+
+
+def essential_start(flow: np.ndarray, score: np.ndarray, K: np.ndarray, *, points: int = 1500,
+                    threshold_px: float = 0.5, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """(V0 (3,) unit, Omega0 (3,) rad/frame) of a pair from its dense optical flow, or None where it fails.
+
+    Candidate pixels are those with finite flow and ``score`` > 0 (higher = more trusted, e.g. the normal flow's
+    confidence, 0 off its mask), on a grid of at most ~4 x ``points`` cells so that the points spread over the
+    image; the ``points`` best-scored (ties in a seeded random order) become correspondences x -> x + flow(x) for a five-point RANSAC
+    (``threshold_px`` pixels, deterministic for ``seed``) and ``recoverPose``. Frames: camera at t, x right,
+    y down, z forward; V is the direction of camera t+1's centre, Omega = log R with R camera t+1's orientation.
+
+    Args:
+        flow: (H, W, 2) optical flow frame t -> t+1, pixels.
+        score: (H, W) per-pixel trust, higher = better; pixels with score <= 0 are never used.
+        K: (3, 3) intrinsics of the frames, pixels.
+    """
+    import cv2
+
+    from nfvo.geometry.lie import so3_log
+
+    H, W = score.shape
+    step = max(1, int(np.sqrt(H * W / (4.0 * points))))
+    rows, cols = np.mgrid[step // 2:H:step, step // 2:W:step]
+    rows, cols = rows.ravel(), cols.ravel()
+    s = score[rows, cols]
+    ok = (s > 0) & np.isfinite(flow[rows, cols]).all(-1)
+    rows, cols, s = rows[ok], cols[ok], s[ok]
+    if len(rows) < 16:
+        return None
+    rng = np.random.default_rng(seed)
+    shuffle = rng.permutation(len(s))  # ties (a constant score) must not favour the top rows
+    top = shuffle[np.argsort(-s[shuffle], kind="stable")[:points]]
+    p0 = np.stack([cols[top], rows[top]], -1).astype(np.float64)
+    p1 = p0 + flow[rows[top], cols[top]].astype(np.float64)
+    cv2.setRNGSeed(seed)
+    try:  # a static pair (no parallax) makes OpenCV raise rather than fail
+        E, inl = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px)
+        if E is None or E.shape != (3, 3):
+            return None
+        count, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=inl)
+    except cv2.error:
+        return None
+    if count < 16:
+        return None
+    # recoverPose maps X_t -> X_t+1 = R X_t + t; camera t+1 in camera t's frame is (R^T, -R^T t)
+    V = -(R.T @ t).ravel()
+    return V / max(float(np.linalg.norm(V)), 1e-12), so3_log(R.T[None])[0]
 
 
 @dataclass
