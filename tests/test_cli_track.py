@@ -88,3 +88,22 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path):
     cv2.imwrite(str(mixed / "000005_left.png"), cv2.resize(img, (160, 120)))
     _bad(["track", str(mixed), "--layout", "folder", *CALIB, "--scale", "none", "--out", str(out)], out)
     _bad(["track", str(EXAMPLE), *CALIB, "--scale", "gt", "--layout", "folder", "--out", str(out)], out)
+
+
+def test_cli_choices_are_the_library_s():
+    """The CLI restates the choices so that --help imports no NumPy; they must not drift apart."""
+    from nfvo.cli import track as cli_track
+    from nfvo.pose.init import INITS
+    from nfvo.track import FLOWS, SCALES
+
+    assert (cli_track._FLOWS, cli_track._INITS, cli_track._SCALES) == (FLOWS, INITS, SCALES)
+
+
+def test_track_with_essential_start_on_the_example(tmp_path):
+    out = tmp_path / "traj.txt"
+    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), "--out", str(out), *CALIB, "--init", "essential",
+                                 "--flow", "dis-fast", "--scale", "none", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output)
+    assert summary["inits"].get("essential", 0) > 0
+    assert np.isfinite(read_trajectory(out, "tum").poses).all()

@@ -53,7 +53,9 @@ class TrackConfig:
         flow: normal-flow method; ``auto`` = NFlowNet when its checkpoint is shipped, else ``dis-medium``;
             ``groundtruth`` = from depth and ground-truth poses (an upper bound for evaluation only).
         flow_weights: NFlowNet checkpoint (None: shipped).
-        init: ``posenet`` | ``search`` | ``constant-velocity`` (:mod:`nfvo.pose.init`).
+        init: ``posenet`` | ``search`` | ``constant-velocity`` | ``essential`` (:mod:`nfvo.pose.init`). PoseNet is
+            the default: ``essential`` is better on KITTI (direction 1.70 vs 2.14 deg) and much worse on
+            TartanAir (16 vs 7.6 deg); offering both starts to the layer was worse than either alone on one of them.
         scale: ``posenet`` (|V| of PoseNet), ``gt`` (step length from ground truth: evaluation protocol), ``none``.
         posenet_weights: PoseNet checkpoint (None: shipped).
         work_width, work_height: flow and pose run on the frames shrunk (area, aspect kept, intrinsics scaled) to
@@ -117,7 +119,7 @@ class PairResult:
         T_rel: (4, 4) pose of camera j in camera i's frame as chained.
         loss, violation_rate, iterations, converged, reliable: the cheirality layer's diagnostics.
         flags: the layer's degeneracy flags that were set.
-        init: which start won (``posenet``, ``previous``, ``search``); policy: what the chain used
+        init: which start won (``posenet``, ``previous``, ``search``, ``essential``); policy: what the chain used
             (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
         valid_pixels: pixels the layer used. ms: per-stage milliseconds.
     """

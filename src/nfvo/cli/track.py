@@ -11,7 +11,7 @@ from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 
 # Same as nfvo.track.FLOWS / SCALES and nfvo.pose.init.INITS (not imported: --help reads no NumPy).
 _FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
-_INITS = ("posenet", "search", "constant-velocity")
+_INITS = ("posenet", "search", "constant-velocity", "essential")
 _SCALES = ("posenet", "gt", "none")
 _PIPELINE = [
     click.option("--flow", type=click.Choice(_FLOWS), default="auto", show_default=True,
@@ -23,7 +23,9 @@ _PIPELINE = [
                  help="PoseNet checkpoint [default: shipped]."),
     click.option("--init", type=click.Choice(_INITS), default="posenet", show_default=True,
                  help="Start of the cheirality layer: PoseNet's pose (+ the previous pair's), a coarse search "
-                      "over translation directions, or the previous pair's solution."),
+                      "over translation directions, the previous pair's solution, or the five-point essential "
+                      "matrix of the flow estimator's own optical flow (+ the previous pair's; best on road "
+                      "footage such as KITTI)."),
     click.option("--scale", type=click.Choice(_SCALES), default="posenet", show_default=True,
                  help="Step length: PoseNet's |V|, the ground truth's step length (evaluation protocol: "
                       "needs ground truth), or unit steps."),
