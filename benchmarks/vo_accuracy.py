@@ -110,12 +110,14 @@ def run_posenet_alone(seq, config):
     return np.stack(poses), time.perf_counter() - t, {}
 
 
-def run_opencv(seq, features):
+def run_opencv(seq, features, gt_steps: bool = False):
     """opencv_vo.run's chaining, with an OpenCV exception (findEssentialMat on a static pair) counted as a failed
-    pair that repeats the previous motion, as the peer's protocol says."""
+    pair that repeats the previous motion, as the peer's protocol says. ``gt_steps``: each unit translation
+    scaled to the ground truth's step length (the peer under nfvo's ``--scale gt``)."""
     import cv2
 
     import opencv_vo
+    from nfvo.geometry.lie import inverse
 
     t = time.perf_counter()
     poses, prev, last, failed = [np.eye(4)], None, np.eye(4), 0
@@ -123,14 +125,17 @@ def run_opencv(seq, features):
         gray = np.clip(f.gray, 0, 255).astype(np.uint8)
         if prev is not None:
             try:
-                res = opencv_vo.relative_pose(prev, gray, seq.camera.K, features)
+                res = opencv_vo.relative_pose(prev[0], gray, seq.camera.K, features)
                 ok = res.ok
             except cv2.error:
                 ok = False
-            last = res.T_rel if ok else last
+            last = res.T_rel.copy() if ok else last
+            if gt_steps:
+                last[:3, 3] *= np.linalg.norm((inverse(prev[1]) @ f.gt_pose)[:3, 3]) / max(
+                    np.linalg.norm(last[:3, 3]), 1e-12)
             failed += not ok
             poses.append(poses[-1] @ last)
-        prev = gray
+        prev = (gray, f.gt_pose)
     return np.stack(poses), time.perf_counter() - t, {"failed": failed}
 
 
@@ -151,6 +156,9 @@ def methods(has_depth: bool, posenet: bool):
         m["cheirality on GT normal flow"] = ("nfvo", TrackConfig(flow="groundtruth"))
     m["OpenCV KLT (unit steps)"] = ("klt", None)
     m["OpenCV ORB (unit steps)"] = ("orb", None)
+    m["nfvo --scale gt (ground-truth step lengths)"] = ("nfvo", TrackConfig(scale="gt"))
+    m["OpenCV KLT (gt steps)"] = ("klt-gt", None)
+    m["OpenCV ORB (gt steps)"] = ("orb-gt", None)
     return m
 
 
@@ -191,7 +199,7 @@ def main() -> None:
             elif kind == "posenet":
                 poses, wall, extra = run_posenet_alone(seq, cfg)
             else:
-                poses, wall, extra = run_opencv(seq, kind)
+                poses, wall, extra = run_opencv(seq, kind.removesuffix("-gt"), kind.endswith("-gt"))
             r = score(poses, seq, wall, extra)
             results[name]["methods"][label] = r
             OUT.mkdir(parents=True, exist_ok=True)
@@ -206,14 +214,17 @@ def main() -> None:
 
 def print_table(results: dict) -> None:
     head = ("| sequence | method | ATE m (sim3) | RPE t m | RPE r deg | dir err med deg | rot err med deg/frame "
-            "| frames/s | ATE / best OpenCV |")
+            "| frames/s | ATE / best OpenCV (same scale policy) |")
     print(head)
     print("|" + "---|" * 9)
     for name, r in results.items():
         ms = r["methods"]
-        peers = [v["ate"] for k, v in ms.items() if k.startswith("OpenCV")]
-        best = min(peers) if peers else float("nan")
+        def best_peer(policy, ms=ms):  # like with like: ground-truth step lengths or not
+            peers = [v["ate"] for k, v in ms.items() if k.startswith("OpenCV") and ("gt steps" in k) == policy]
+            return min(peers) if peers else float("nan")
+
         for label, v in ms.items():
+            best = best_peer("scale gt" in label or "gt steps" in label)
             print(f"| {name} ({r['frames']} fr, {r['size']}) | {label} | {v['ate']:.4f} | {v['rpe_t']:.4f} | "
                   f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
                   f"{v['ate'] / best:.2f} |")
