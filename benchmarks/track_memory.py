@@ -1,0 +1,111 @@
+"""Memory and speed of `nfvo track` on a long stream: resident memory against frames processed.
+
+The issue asks that a 10k-frame sequence not grow memory. Input: a video of TartanAir P000's 100 frames at 640x480
+played forwards then backwards (ping-pong, so the motion stays continuous) until --frames frames, MJPG, cached
+under benchmarks/out/memory/. `nfvo track` (the installed CLI, default settings, TartanAir intrinsics) runs in a
+subprocess; its resident set size (VmRSS) is read from /proc every --every seconds beside the number of poses
+written so far (lines of OUT.partial). Prints RSS at checkpoints, the peak, the ratio of the final RSS to the RSS
+at the first checkpoint, and the run's frames/s.
+
+    .venv/bin/python benchmarks/track_memory.py [--frames 10000] [--every 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+P000 = ROOT.parent / "shared" / "data" / "tartanair" / "P000"
+OUT = ROOT / "benchmarks" / "out" / "memory"
+TARTANAIR = ["--fx", "320", "--fy", "320", "--cx", "320", "--cy", "240"]  # TartanAir's published intrinsics
+
+
+def make_video(frames: int) -> Path:
+    import cv2
+
+    path = OUT / f"p000_pingpong_{frames}.avi"
+    if path.is_file():
+        return path
+    images = sorted((P000 / "image_left").glob("*.png"))
+    if not images:
+        raise SystemExit(f"{P000}: no TartanAir P000 frames (see ../shared/data/README.md)")
+    grey = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in images]
+    order = list(range(len(grey))) + list(range(len(grey) - 2, 0, -1))  # ping-pong without repeated end frames
+    OUT.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".partial.avi")
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"MJPG"), 10, grey[0].shape[::-1], False)
+    for i in range(frames):
+        writer.write(grey[order[i % len(order)]])
+    writer.release()
+    tmp.rename(path)
+    return path
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def count_lines(path: Path) -> int:
+    try:
+        with open(path, "rb") as f:
+            return sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 16), b""))
+    except OSError:
+        return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=10_000)
+    ap.add_argument("--every", type=float, default=2.0, help="seconds between readings")
+    a = ap.parse_args()
+    video = make_video(a.frames)
+    out = OUT / "traj.txt"
+    partial = out.with_name(out.name + ".partial")
+    nfvo = Path(sys.executable).with_name("nfvo")
+    cmd = [str(nfvo), "track", str(video), "--out", str(out), *TARTANAIR, "--json"]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    readings = []  # (seconds, poses written, RSS MB)
+    while proc.poll() is None:
+        mb = rss_mb(proc.pid)
+        if mb is not None:  # OUT.partial is renamed at the end: the count never goes back
+            done = max(count_lines(partial), readings[-1][1] if readings else 0)
+            readings.append((time.perf_counter() - t0, done, mb))
+        time.sleep(a.every)
+    stdout = proc.stdout.read()
+    if proc.returncode != 0:
+        raise SystemExit(f"nfvo track failed with exit {proc.returncode}: {' '.join(cmd)}")
+    summary = json.loads(stdout)
+    r = np.array(readings)
+    print(f"nfvo track on {video.name} ({a.frames} frames 640x480, default settings): "
+          f"{summary['fps']:.1f} frames/s over the run, wall {summary['wall_s']:.0f} s")
+    print("| poses written | RSS MB |")
+    print("|---|---|")
+    checkpoints = [c for c in (100, 500, 1000, 2000, 5000, 10_000, 20_000) if c <= a.frames]
+    first = None
+    for c in checkpoints:
+        i = int(np.searchsorted(r[:, 1], c))
+        if i < len(r):
+            first = first or r[i, 2]
+            print(f"| {int(r[i, 1])} | {r[i, 2]:.0f} |")
+    print(f"peak RSS {r[:, 2].max():.0f} MB; last reading {r[-1, 2]:.0f} MB at {int(r[-1, 1])} poses; "
+          f"last / first checkpoint = {r[-1, 2] / first:.3f}")
+    (OUT / "track_memory.json").write_text(json.dumps({"readings": readings, "summary": summary}, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
