@@ -149,6 +149,7 @@ def methods(has_depth: bool, posenet: bool):
     m["essential start alone (no layer)"] = ("nfvo", TrackConfig(init="essential", max_iter=0, previous_start=False))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
     m["nfvo --score gradient"] = ("nfvo", TrackConfig(score="gradient"))
+    m["nfvo --keep 0.25"] = ("nfvo", TrackConfig(keep=0.25))
     m["nfvo --scale none (the peer's unit steps)"] = ("nfvo", TrackConfig(scale="none"))
     if posenet:
         m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
