@@ -9,6 +9,7 @@ rotation error (deg/frame) as medians, frames/s = pairs / wall time of the whole
 trajectory (no process start-up), torch and OpenCV at their settings in nfvo (1 torch thread).
 
     .venv/bin/python benchmarks/vo_accuracy.py [--only tartanair,kitti] [--methods nfvo,klt] [--frames 200]
+        [--posenet-weights runs/pose/posenet.pt]
 
 Writes benchmarks/out/vo_accuracy.json, benchmarks/out/vo_accuracy.png (trajectories) and prints the table.
 """
@@ -175,6 +176,7 @@ def main() -> None:
     p.add_argument("--only", default=None, help="comma-separated substrings of sequence names")
     p.add_argument("--methods", default=None, help="comma-separated substrings of method names")
     p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--posenet-weights", default=None, help="PoseNet checkpoint of every nfvo row (default: shipped)")
     a = p.parse_args()
     torch.set_num_threads(1)
     import cv2
@@ -190,6 +192,8 @@ def main() -> None:
         results[name] = {"frames": len(seq), "size": size, "gt_length_m": seq.ground_truth.length_m,
                          "methods": {}}
         for label, (kind, cfg) in methods(seq.has_depth, posenet).items():
+            if cfg is not None:
+                cfg.posenet_weights = a.posenet_weights
             if a.methods and not any(s in label for s in a.methods.split(",")):
                 continue
             if cfg is not None and cfg.scale == "posenet" and not posenet:
