@@ -152,6 +152,7 @@ def methods(has_depth: bool, posenet: bool):
     m["nfvo --score gradient"] = ("nfvo", TrackConfig(score="gradient"))
     m["nfvo --keep 0.25"] = ("nfvo", TrackConfig(keep=0.25))
     m["nfvo --max-pixels 8000"] = ("nfvo", TrackConfig(max_pixels=8000))
+    m["nfvo --work-height 480 (full 640x480)"] = ("nfvo", TrackConfig(work_height=480))
     m["nfvo --scale none (the peer's unit steps)"] = ("nfvo", TrackConfig(scale="none"))
     if posenet:
         m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
