@@ -104,9 +104,10 @@ def essential_start(flow: np.ndarray, score: np.ndarray, K: np.ndarray, *, point
 
     Candidate pixels are those with finite flow and ``score`` > 0 (higher = more trusted, e.g. the normal flow's
     confidence, 0 off its mask), on a grid of at most ~4 x ``points`` cells so that the points spread over the
-    image; the ``points`` best-scored (ties in a seeded random order) become correspondences x -> x + flow(x) for a five-point RANSAC
-    (``threshold_px`` pixels, deterministic for ``seed``) and ``recoverPose``. Frames: camera at t, x right,
-    y down, z forward; V is the direction of camera t+1's centre, Omega = log R with R camera t+1's orientation.
+    image; the ``points`` best-scored (ties in a seeded random order) become correspondences x -> x + flow(x)
+    for a five-point RANSAC (``threshold_px`` pixels, deterministic for ``seed``) and ``recoverPose``. Frames:
+    camera at t, x right, y down, z forward; V is the direction of camera t+1's centre, Omega = log R with R
+    camera t+1's orientation (T_rel = T_wc(t)^-1 T_wc(t+1), as everywhere in nfvo).
 
     Args:
         flow: (H, W, 2) optical flow frame t -> t+1, pixels.
