@@ -240,3 +240,30 @@ def test_essential_start_fails_cleanly_without_parallax():
     K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
     assert essential_start(np.zeros((240, 320, 2), np.float32), np.ones((240, 320)), K) is None
     assert essential_start(np.full((240, 320, 2), np.nan, np.float32), np.ones((240, 320)), K) is None
+
+
+def test_essential_start_is_deterministic_for_a_seed():
+    """Noisy flow of a known motion: the RANSAC start is repeatable per seed and close to the motion."""
+    from nfvo.pose.init import essential_start
+
+    cam = Camera(300.0, 300.0, 159.5, 119.5, 320, 240)
+    rng = np.random.default_rng(3)
+    v, u = np.mgrid[0:240, 0:320].astype(np.float64)
+    xy = cam.to_calibrated(np.stack([u, v], -1))
+    Z = 2.0 + 3.0 * rng.random((240, 320))
+    T = discrete_from_velocity(np.array([0.05, -0.02, 0.2]), np.radians([0.3, -0.5, 0.2]))[0]
+    X = np.concatenate([xy * Z[..., None], Z[..., None]], -1)  # points in camera t
+    Xn = (X - T[:3, 3]) @ T[:3, :3]  # in camera t+1: R^T (X - t)
+    flow = cam.to_pixels(Xn[..., :2] / Xn[..., 2:]) - np.stack([u, v], -1)
+    flow += 0.2 * rng.normal(size=flow.shape)
+    a = essential_start(flow, np.ones((240, 320)), cam.K, seed=5)
+    b = essential_start(flow, np.ones((240, 320)), cam.K, seed=5)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    t = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert np.degrees(np.arccos(a[0] @ t)) < 5.0  # 0.2 px noise on 1500 points
+    assert np.degrees(rotation_angle(so3_exp_rows(a[1]).T @ T[:3, :3])) < 0.1
+
+
+def so3_exp_rows(omega):
+    return discrete_from_velocity(np.zeros(3), omega)[0][:3, :3]
