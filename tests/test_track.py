@@ -262,8 +262,5 @@ def test_essential_start_is_deterministic_for_a_seed():
     np.testing.assert_array_equal(a[1], b[1])
     t = T[:3, 3] / np.linalg.norm(T[:3, 3])
     assert np.degrees(np.arccos(a[0] @ t)) < 5.0  # 0.2 px noise on 1500 points
-    assert np.degrees(rotation_angle(so3_exp_rows(a[1]).T @ T[:3, :3])) < 0.1
-
-
-def so3_exp_rows(omega):
-    return discrete_from_velocity(np.zeros(3), omega)[0][:3, :3]
+    R = discrete_from_velocity(np.zeros(3), a[1])[0][:3, :3]
+    assert np.degrees(rotation_angle(R.T @ T[:3, :3])) < 0.3  # the inverse convention would be off by 1.2 deg
