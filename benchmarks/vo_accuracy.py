@@ -221,7 +221,7 @@ def main() -> None:
 
 def print_table(results: dict) -> None:
     head = ("| sequence | method | ATE m (sim3) | RPE t m | RPE r deg | dir err med deg | rot err med deg/frame "
-            "| frames/s | ATE / best OpenCV (same scale policy) |")
+            "| frames/s | ATE / best OpenCV (gt-step rows against gt-step peers, the rest against unit steps) |")
     print(head)
     print("|" + "---|" * 9)
     for name, r in results.items():
