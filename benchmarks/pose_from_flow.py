@@ -169,53 +169,88 @@ def start(T_rel, rng):
     return V0, Om + np.radians(START_ROT_DEG) * d / np.linalg.norm(d)
 
 
-def solve(pairs, source, ranking, keep, penalty):
-    """Per-pair (direction error deg or NaN, rotation error deg) of one row, pairs solved in one batch."""
-    import torch
+def selected(d, source, ranking, keep, pair_seed):
+    """Indices of the kept pixels (best first) and their expected error in px (None: the ranking has none)."""
+    bad = badness(d, source, ranking, pair_seed)
+    k = max(1, int(round(keep * len(bad))))
+    sel = np.argsort(bad, kind="stable")[:k]
+    learned = ranking.removesuffix("+w") in ("learned", "scorer")
+    return sel, (bad[sel] if learned else None)
 
+
+def solve(pairs, source, ranking, keep, penalty, solver="cheirality"):
+    """Per-pair (direction error deg or NaN, rotation error deg) of one row.
+
+    solver ``cheirality``: the layer, pairs in one batch; ``patch``: nfvo.pose.patchdepth from the same start,
+    residuals in units of the ranking's expected error (learned rankings) or of 0.1 px (the others).
+    """
     from nfvo.geometry.camera import Camera
     from nfvo.geometry.lie import rotation_angle, so3_exp
-    from nfvo.pose.cheirality import cheirality_pose
     from nfvo.pose.sampling import to_calibrated
 
-    ns, gs, xys, ws, V0s, O0s = [], [], [], [], [], []
+    inputs = []
     for seed, d in pairs:
-        bad = badness(d, source, ranking, seed)
-        k = max(1, int(round(keep * len(bad))))
-        sel = np.argsort(bad, kind="stable")[:k]
-        ws.append(1.0 / (WEIGHT_FLOOR + bad[sel]) if ranking.endswith("+w") else np.ones(k))
+        sel, expected = selected(d, source, ranking, keep, seed)
         fx, fy, cx, cy = d["K"]
         cam = Camera(fx, fy, cx, cy, 1, 1)  # sizes unused by the conversions
         n, g = to_calibrated(d[f"{source}:n"][sel], d["g"][sel], cam)
-        ns.append(n)
-        gs.append(g)
-        xys.append(cam.to_calibrated(d["uv"][sel].astype(np.float64)))
+        xy = cam.to_calibrated(d["uv"][sel].astype(np.float64))
+        if ranking.endswith("+w"):
+            w = 1.0 / (WEIGHT_FLOOR + expected)
+        else:
+            w = np.ones(len(sel))
         V0, O0 = start(d["T_rel"], np.random.default_rng(seed))
-        V0s.append(V0)
-        O0s.append(O0)
-    N = max(len(n) for n in ns)
-    B = len(ns)
-    nt, gt_, xyt = torch.zeros(B, N, dtype=torch.float64), torch.zeros(B, N, 2, dtype=torch.float64), \
-        torch.zeros(B, N, 2, dtype=torch.float64)
-    mask = torch.zeros(B, N, dtype=torch.bool)
-    wt = torch.zeros(B, N, dtype=torch.float64)
-    for b, (n, g, xy, w) in enumerate(zip(ns, gs, xys, ws, strict=True)):
-        nt[b, :len(n)] = torch.from_numpy(n)
-        wt[b, :len(n)] = torch.from_numpy(w)
-        gt_[b, :len(n)] = torch.from_numpy(g)
-        xyt[b, :len(n)] = torch.from_numpy(xy)
-        mask[b, :len(n)] = True
-    res = cheirality_pose(nt, gt_, xyt, torch.from_numpy(np.array(V0s)), torch.from_numpy(np.array(O0s)),
-                          mask=mask, weights=wt, penalty=penalty)
-    V, Om = res.V.numpy(), res.Omega.numpy()
+        inputs.append((d, sel, cam, n, g, xy, w, expected, V0, O0))
+    if solver == "patch":
+        V, Om = _solve_patch(inputs)
+    else:
+        V, Om = _solve_layer(inputs, penalty)
     out = []
-    for b, (_, d) in enumerate(pairs):
+    for b, (d, *_) in enumerate(inputs):
         t = d["T_rel"][:3, 3]
         nt_ = np.linalg.norm(t)
         ang = np.degrees(np.arccos(np.clip(V[b] @ t / max(nt_, 1e-12), -1, 1))) if nt_ > 0.01 else np.nan
         rot = np.degrees(rotation_angle(so3_exp(Om[b][None])[0].T @ d["T_rel"][:3, :3]))
         out.append((ang, float(rot)))
     return np.array(out)
+
+
+def _solve_patch(inputs):
+    from nfvo.pose.patchdepth import ERROR_FLOOR, PATCH_FRACTION, grid_patches, patch_depth_pose
+    from nfvo.pose.sampling import to_calibrated
+
+    V, Om = [], []
+    for d, sel, cam, n, g, xy, _, expected, V0, O0 in inputs:
+        err_px = ERROR_FLOOR + (0.0 if expected is None else expected)
+        sigma = to_calibrated(np.broadcast_to(err_px, sel.shape), d["g"][sel], cam)[0]
+        width = 2 * cam.cx  # the principal point is the image centre in these sets
+        r = patch_depth_pose(n, g, xy, grid_patches(d["uv"][sel], PATCH_FRACTION * width), V0, O0, sigma=sigma)
+        V.append(r.V)
+        Om.append(r.Omega)
+    return np.array(V), np.array(Om)
+
+
+def _solve_layer(inputs, penalty):
+    import torch
+
+    from nfvo.pose.cheirality import cheirality_pose
+
+    N = max(len(x[3]) for x in inputs)
+    B = len(inputs)
+    nt, gt_, xyt = torch.zeros(B, N, dtype=torch.float64), torch.zeros(B, N, 2, dtype=torch.float64), \
+        torch.zeros(B, N, 2, dtype=torch.float64)
+    mask = torch.zeros(B, N, dtype=torch.bool)
+    wt = torch.zeros(B, N, dtype=torch.float64)
+    for b, (_, _, _, n, g, xy, w, _, _, _) in enumerate(inputs):
+        nt[b, :len(n)] = torch.from_numpy(n)
+        wt[b, :len(n)] = torch.from_numpy(w)
+        gt_[b, :len(n)] = torch.from_numpy(g)
+        xyt[b, :len(n)] = torch.from_numpy(xy)
+        mask[b, :len(n)] = True
+    V0 = torch.from_numpy(np.array([x[8] for x in inputs]))
+    O0 = torch.from_numpy(np.array([x[9] for x in inputs]))
+    res = cheirality_pose(nt, gt_, xyt, V0, O0, mask=mask, weights=wt, penalty=penalty)
+    return res.V.numpy(), res.Omega.numpy()
 
 
 def main() -> int:
@@ -227,6 +262,8 @@ def main() -> int:
     ap.add_argument("--compare-penalties", nargs="*", default=["hinge2", "cauchy_hinge", "l1_hinge"],
                     help="penalties compared on the learned ranking at --compare-keep")
     ap.add_argument("--compare-keep", type=float, default=0.5)
+    ap.add_argument("--solvers", nargs="+", default=["cheirality", "patch"], choices=["cheirality", "patch"],
+                    help="pose solvers of every row: the cheirality layer and/or nfvo.pose.patchdepth")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -248,12 +285,12 @@ def main() -> int:
         pairs = [(zlib.crc32(name.encode()) + i, pair_data(name, seq, i, sources, cache)) for i in idx]
         rows, curves, memo = [], {}, {}
 
-        def row_errors(s, r, keep, pen, pairs=pairs, memo=memo):
-            if keep == 1.0 and not r.endswith("+w"):
-                r = "none"  # keep 100 %: the same pixels for every ranking
-            if (s, r, keep, pen) not in memo:
-                memo[s, r, keep, pen] = solve(pairs, s, r, keep, pen)
-            return memo[s, r, keep, pen]
+        def row_errors(s, r, keep, pen, solver, pairs=pairs, memo=memo):
+            if keep == 1.0 and not r.endswith("+w") and (solver == "cheirality" or r not in ("learned", "scorer")):
+                r = "none"  # keep 100 %: the same pixels (and weights) for every ranking
+            if (s, r, keep, pen, solver) not in memo:
+                memo[s, r, keep, pen, solver] = solve(pairs, s, r, keep, pen, solver)
+            return memo[s, r, keep, pen, solver]
 
         for s in SOURCES:
             err = np.concatenate([d[f"{s}:err"] for _, d in pairs])
@@ -262,23 +299,29 @@ def main() -> int:
                     continue
                 if s == "groundtruth" and r not in ("none", "gradient"):
                     continue  # zero error: nothing to rank
-                row = {"source": s, "ranking": r}
+                a = None
                 if s != "groundtruth":
                     bad = np.concatenate([badness(d, s, r, seed) for seed, d in pairs])
                     if not r.endswith("+w"):  # the same ranking as "learned"
                         curves[(s, r)] = sparsification(err, bad)
-                        row["ause"] = ause(err, bad)
-                for keep in args.keep:
-                    if r == "none" and keep != 1.0 and s == "groundtruth":
-                        continue
-                    e = row_errors(s, r, keep, args.penalty)
-                    row[f"{keep:g}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
-                rows.append(row)
+                        a = ause(err, bad)
+                for solver in args.solvers:
+                    if solver == "patch" and r.endswith("+w"):
+                        continue  # the patch solver weights the learned rankings itself
+                    row = {"source": s, "ranking": r, "solver": solver}
+                    if a is not None:
+                        row["ause"] = a
+                    for keep in args.keep:
+                        if r == "none" and keep != 1.0 and s == "groundtruth":
+                            continue
+                        e = row_errors(s, r, keep, args.penalty, solver)
+                        row[f"{keep:g}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
+                    rows.append(row)
         penalties = {}
         for s in SOURCES[1:]:
             if all(badness(d, s, "learned", seed) is not None for seed, d in pairs):
                 for pen in args.compare_penalties:
-                    e = row_errors(s, "learned", args.compare_keep, pen)
+                    e = row_errors(s, "learned", args.compare_keep, pen, "cheirality")
                     penalties[f"{s}|{pen}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
         report["sets"][name] = {"pairs": idx, "rows": rows, "penalties": penalties,
                                 "curves": {f"{s}|{r}": c.round(4).tolist() for (s, r), c in curves.items()}}
@@ -294,14 +337,14 @@ def main() -> int:
     keys = [f"{k:g}" for k in args.keep]
     for name, rep in report["sets"].items():
         print(f"\n{name} ({len(rep['pairs'])} pairs): direction deg / rotation deg per frame, by kept fraction")
-        print(f"| {'source':<11} | {'ranking':<16} | AUSE px | " + " | ".join(f"keep {k:>4} {'':>7}" for k in keys)
-              + " |")
-        print("|" + "|".join("-" * n for n in (13, 18, 9, *[18] * len(keys))) + "|")
+        print(f"| {'source':<11} | {'ranking':<16} | {'solver':<10} | AUSE px | "
+              + " | ".join(f"keep {k:>4} {'':>7}" for k in keys) + " |")
+        print("|" + "|".join("-" * n for n in (13, 18, 12, 9, *[18] * len(keys))) + "|")
         for row in rep["rows"]:
             cells = [f"{row[k]['dir']:6.2f} / {row[k]['rot']:5.3f}" if k in row else f"{'-':>14}" for k in keys]
             a = f"{row['ause']:7.3f}" if "ause" in row else f"{'-':>7}"
-            print(f"| {row['source']:<11} | {row['ranking']:<16} | {a} | " + " | ".join(f"{c:>16}" for c in cells)
-                  + " |")
+            print(f"| {row['source']:<11} | {row['ranking']:<16} | {row['solver']:<10} | {a} | "
+                  + " | ".join(f"{c:>16}" for c in cells) + " |")
         if rep["penalties"]:
             print(f"penalty, learned ranking, keep {args.compare_keep:g}: " + "; ".join(
                 f"{k.replace('|', ' ')} {v['dir']:.2f} / {v['rot']:.3f}" for k, v in rep["penalties"].items()))
