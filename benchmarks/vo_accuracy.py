@@ -146,6 +146,7 @@ def methods(has_depth: bool, posenet: bool):
     m = {"nfvo (default: --init posenet)": ("nfvo", TrackConfig())}
     for init in ("search", "constant-velocity", "essential"):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
+    m["nfvo --refine none (the layer's pose, unrefined)"] = ("nfvo", TrackConfig(refine="none"))
     m["nfvo --work-width 320 (the old working size)"] = ("nfvo", TrackConfig(work_width=320))
     m["essential start alone (no layer)"] = ("nfvo", TrackConfig(init="essential", max_iter=0, previous_start=False))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))

@@ -94,9 +94,10 @@ def test_cli_choices_are_the_library_s():
     """The CLI restates the choices so that --help imports no NumPy; they must not drift apart."""
     from nfvo.cli import track as cli_track
     from nfvo.pose.init import INITS
-    from nfvo.track import FLOWS, SCALES
+    from nfvo.track import FLOWS, REFINES, SCALES
 
-    assert (cli_track._FLOWS, cli_track._INITS, cli_track._SCALES) == (FLOWS, INITS, SCALES)
+    assert (cli_track._FLOWS, cli_track._INITS, cli_track._SCALES, cli_track._REFINES) == (FLOWS, INITS, SCALES,
+                                                                                          REFINES)
 
 
 def test_track_with_essential_start_on_the_example(tmp_path):

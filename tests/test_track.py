@@ -264,3 +264,46 @@ def test_essential_start_is_deterministic_for_a_seed():
     assert np.degrees(np.arccos(a[0] @ t)) < 5.0  # 0.2 px noise on 1500 points
     R = discrete_from_velocity(np.zeros(3), a[1])[0][:3, :3]
     assert np.degrees(rotation_angle(R.T @ T[:3, :3])) < 0.3  # the inverse convention would be off by 1.2 deg
+
+
+def test_patch_refinement_beats_the_layer_alone_on_real_frames(shared_data, tmp_path):
+    """P000 frames 40-51, NFlowNet, unit steps: the refinement (the default) against --refine none, per-pair
+    errors against the ground truth (measured 4.4 deg / 0.049 deg/frame against 17.1 / 0.27)."""
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(shared_data("tartanair", "P000"), start=40, stop=52)
+    gt = relative_poses(seq.ground_truth.poses)
+    med = {}
+    for refine in ("patch", "none"):
+        out = tmp_path / f"{refine}.txt"
+        track(seq, out, TrackConfig(refine=refine, scale="none"))
+        est = relative_poses(read_trajectory(out, "tum").poses)
+        rot = np.degrees(rotation_angle(np.swapaxes(est[:, :3, :3], 1, 2) @ gt[:, :3, :3]))
+        te, tg = est[:, :3, 3], gt[:, :3, 3]
+        cos = (te * tg).sum(1) / np.linalg.norm(te, axis=1) / np.linalg.norm(tg, axis=1)
+        med[refine] = (np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))), np.median(rot))
+    assert med["patch"][0] < 0.5 * med["none"][0] and med["patch"][1] < 0.5 * med["none"][1], med
+    assert med["patch"][1] < 0.1, med
+
+
+def test_refinement_outside_the_trust_region_keeps_the_layer_pose():
+    """A refined rotation more than max_rotation_change from the prior's is not taken."""
+    from nfvo.io.sequences import open_sequence
+
+    seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75, stop=2)
+    f0, f1 = list(seq.frames(depth=False))
+    est = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none"))
+    nf = est.normal_flow(f0, f1)
+    V, Om = np.array([0.0, 0.0, 1.0]), np.zeros(3)
+    far = (V, np.radians([0.0, 20.0, 0.0]), "posenet")
+    V2, Om2, taken = est._refine(nf, V, Om, far, 0)
+    assert not taken and V2 is V and Om2 is Om
+    V3, Om3, taken = est._refine(nf, V, Om, None, 0)
+    assert taken and abs(np.linalg.norm(V3) - 1) < 1e-9 and not np.array_equal(Om3, Om)
+
+
+def test_unknown_refine_is_refused():
+    from nfvo.errors import NfvoError
+
+    with pytest.raises(NfvoError, match="--refine"):
+        PairEstimator(Camera(300.0, 300.0, 159.5, 119.5, 320, 240), TrackConfig(refine="bundle", flow="dis-fast"))

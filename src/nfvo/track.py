@@ -1,4 +1,5 @@
-"""The pipeline: sequence -> normal flow -> init -> cheirality -> scale -> chained trajectory, streamed and resumable.
+"""The pipeline: sequence -> normal flow -> init -> cheirality -> patch-depth refinement -> scale -> chained
+trajectory, streamed and resumable.
 
 Conventions: poses camera-to-world ``T_wc`` (metres; camera x right, y down, z forward). A pair (i -> j) gives
 ``T_rel = T_wc(i)^-1 T_wc(j)`` built from the layer's unit V, the scale s and Omega as
@@ -42,7 +43,8 @@ SCALES = ("posenet", "gt", "none")
 FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
 FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's; the pipeline adds
 # "solver_error" (numerical failure inside the layer) and "rotation_jump" (every solution left the trust region)
-STAGES = ("read", "flow", "flow_wait", "sample", "init", "solve", "write")
+STAGES = ("read", "flow", "flow_wait", "sample", "init", "solve", "refine", "write")
+REFINES = ("patch", "none")
 
 
 @dataclass
@@ -69,6 +71,11 @@ class TrackConfig:
         search_directions, search_best: the coarse search grid and how many of its starts the layer refines.
         max_rotation_change: trust region (deg/frame) of the layer's Omega around PoseNet's (or the previous pair's
             for ``constant-velocity``); None disables it. See :meth:`PairEstimator._select`.
+        refine, refine_keep, refine_pixels: ``patch`` refines the layer's pose with :mod:`nfvo.pose.patchdepth`
+            (one positive inverse depth per patch, residuals in expected errors) on its own sample: the best
+            ``refine_keep`` of the pixels by ``score``, at most ``refine_pixels``. Kept only when its rotation
+            stays inside the trust region. benchmarks/pose_from_flow.py: NFlowNet + its head, best 25 %: 1.98 deg
+            / 0.073 deg/frame against the layer's 5.65 / 0.204 (P000 80-98); ``none`` skips it.
         max_iter: cheirality LM iteration limit. previous_start: with ``init=posenet``, the previous pair's
             solution is a second start of the layer (one more solve in the batch). penalty: the layer's penalty (robust ones for outlier flow).
         threads: torch threads (1 is fastest for this batch size).
@@ -94,6 +101,9 @@ class TrackConfig:
     max_iter: int = 15
     previous_start: bool = True
     penalty: str = "hinge2"
+    refine: str = "patch"
+    refine_keep: float = 0.25
+    refine_pixels: int = 8000
     max_rotation_change: float | None = 2.0
     threads: int = 1
     prefetch: bool = True
@@ -121,7 +131,8 @@ class PairResult:
         flags: the layer's degeneracy flags that were set.
         init: which start won (``posenet``, ``previous``, ``search``, ``essential``); policy: what the chain used
             (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
-        valid_pixels: pixels the layer used. ms: per-stage milliseconds.
+        valid_pixels: pixels the layer used. refined: the patch-depth refinement's pose was taken.
+        ms: per-stage milliseconds.
     """
 
     index0: int
@@ -141,6 +152,7 @@ class PairResult:
     init: str
     policy: str
     valid_pixels: int
+    refined: bool = False
     ms: dict = field(default_factory=dict)
 
     def row(self) -> dict:
@@ -151,7 +163,7 @@ class PairResult:
             "wx": float(self.Omega[0]), "wy": float(self.Omega[1]), "wz": float(self.Omega[2]),
             "loss": self.loss, "violation_rate": self.violation_rate, "iterations": self.iterations,
             "converged": self.converged, "reliable": self.reliable, "flags": "|".join(self.flags),
-            "init": self.init, "policy": self.policy, "valid_pixels": self.valid_pixels,
+            "init": self.init, "policy": self.policy, "valid_pixels": self.valid_pixels, "refined": self.refined,
         }
 
 
@@ -196,6 +208,8 @@ class PairEstimator:
 
         if config.init not in INITS:
             raise NfvoError(f"unknown --init {config.init!r}; choose one of {', '.join(INITS)}")
+        if config.refine not in REFINES:
+            raise NfvoError(f"unknown --refine {config.refine!r}; choose one of {', '.join(REFINES)}")
         if config.scale not in SCALES:
             raise NfvoError(f"unknown --scale {config.scale!r}; choose one of {', '.join(SCALES)}")
         if config.device == "cuda" and not torch.cuda.is_available():
@@ -221,6 +235,8 @@ class PairEstimator:
             from nfvo.flow.confidence import load_confidence
 
             self.scorer = load_confidence()
+        if config.refine == "patch":
+            import scipy.optimize  # noqa: F401  (its import, ~0.4 s, is start-up, not the first pair's time)
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
         self.prev_reliable = False
 
@@ -331,6 +347,10 @@ class PairEstimator:
                     flags.append("rotation_jump")
                     V, Om, reliable, won = ref[0] / max(np.linalg.norm(ref[0]), 1e-12), ref[1].copy(), False, ref[2]
         lap("solve")
+        refined = False
+        if cfg.refine == "patch" and not flags and np.isfinite(V).all() and np.isfinite(Om).all():
+            V, Om, refined = self._refine(nf, V, Om, ref, int(f0.index))
+        lap("refine")
         scale = self._scale(f0, f1, prior)
         V, scale, Om, policy = self._policy(V, scale, Om, flags, reliable)
         T_rel = discrete_from_velocity(scale * V, Om)[0]
@@ -338,7 +358,27 @@ class PairEstimator:
         self.prev = (self.prev[0][0], self.prev[1][0])
         self.prev_reliable = policy == "solved" and reliable
         return PairResult(int(f0.index), int(f1.index), float(f0.timestamp), float(f1.timestamp), V, float(scale),
-                          Om, T_rel, loss, viol, iters, conv, reliable, flags, won, policy, len(sample), ms)
+                          Om, T_rel, loss, viol, iters, conv, reliable, flags, won, policy, len(sample), refined, ms)
+
+    def _refine(self, nf, V, Om, ref, seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(V, Omega, taken) after :func:`nfvo.pose.patchdepth.patch_depth_pose` from the layer's (V, Omega); the
+        layer's pose where there are too few pixels or the refined rotation leaves the trust region."""
+        from nfvo.pose.cheirality import MIN_PIXELS
+        from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches, patch_depth_pose
+        from nfvo.pose.sampling import sample_pixels
+
+        cfg = self.config
+        s = sample_pixels(nf, self.work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score,
+                          seed=seed)
+        if len(s) < MIN_PIXELS:
+            return V, Om, False
+        r = patch_depth_pose(s.n, s.g, s.xy, grid_patches(s.uv, PATCH_FRACTION * self.work.width), V, Om,
+                             sigma=s.sigma)
+        limit = cfg.max_rotation_change
+        if not (np.isfinite(r.V).all() and np.isfinite(r.Omega).all()) or (
+                ref is not None and limit is not None and np.linalg.norm(r.Omega - ref[1]) > np.radians(limit)):
+            return V, Om, False
+        return r.V, r.Omega, True
 
     def _select(self, res, k: int, ref) -> tuple[int, bool]:
         """The lowest-loss start whose Omega is within ``max_rotation_change`` of the reference; (index, jumped).

@@ -9,10 +9,11 @@ import click
 from nfvo.cli._common import console, err_console, print_json, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 
-# Same as nfvo.track.FLOWS / SCALES and nfvo.pose.init.INITS (not imported: --help reads no NumPy).
+# Same as nfvo.track.FLOWS / SCALES / REFINES and nfvo.pose.init.INITS (not imported: --help reads no NumPy).
 _FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
 _INITS = ("posenet", "search", "constant-velocity", "essential")
 _SCALES = ("posenet", "gt", "none")
+_REFINES = ("patch", "none")
 _PIPELINE = [
     click.option("--flow", type=click.Choice(_FLOWS), default="auto", show_default=True,
                  help="Normal flow: auto = NFlowNet when its checkpoint is shipped, else dis-medium; "
@@ -44,6 +45,13 @@ _PIPELINE = [
                       "costs one backward flow and a small network per pair)."),
     click.option("--weighting", type=click.Choice(["uniform", "confidence", "gradient"]), default="uniform",
                  show_default=True, help="Per-pixel weights in the cheirality loss."),
+    click.option("--refine", type=click.Choice(_REFINES), default="patch", show_default=True,
+                 help="Refine the layer's pose with one positive inverse depth per image patch "
+                      "(nfvo.pose.patchdepth), on the best --refine-keep pixels by --score."),
+    click.option("--refine-keep", type=click.FloatRange(0, 1, min_open=True), default=0.25, show_default=True,
+                 help="Fraction of valid pixels the refinement keeps by --score."),
+    click.option("--refine-pixels", type=click.IntRange(min=30), default=8000, show_default=True,
+                 help="Pixels the refinement sees per pair."),
     click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
                  help="Where the networks run."),
     click.option("--prefetch/--no-prefetch", default=True, show_default=True,
@@ -71,7 +79,8 @@ def config_from(o: dict):
                        posenet_weights=o.pop("posenet_weights"), work_width=o.pop("work_width"),
                        work_height=o.pop("work_height"),
                        max_pixels=o.pop("max_pixels"), keep=o.pop("keep"), score=o.pop("score"),
-                       weighting=o.pop("weighting"), device=o.pop("device"),
+                       weighting=o.pop("weighting"), refine=o.pop("refine"), refine_keep=o.pop("refine_keep"),
+                       refine_pixels=o.pop("refine_pixels"), device=o.pop("device"),
                        prefetch=o.pop("prefetch"))
 
 

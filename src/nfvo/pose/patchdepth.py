@@ -10,7 +10,7 @@ normal-flow error. Pixels of one patch with different gradient directions pin th
 problem is solved by the patch, not by correspondences), depth positivity stays a constraint (rho_P >= 0), and a
 pixel's expected error weighs it. Depth edges inside a patch and wrong flow are left to the Cauchy loss.
 
-Not differentiable (scipy's trust-region least squares with a finite-difference Jacobian): it refines the pose
+Not differentiable (scipy's trust-region least squares, with the exact variable-projection Jacobian): it refines the pose
 of the differentiable layer inside the pipeline; its basin is ~15 deg of translation direction around the truth
 on P000 (a 30 deg start fails), so it needs the layer's (or PoseNet's) pose as a start.
 
@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 
 PATCH_FRACTION = 1 / 40  # patch side as a fraction of the image width: 16 px at 640, 8 px at 320
-ERROR_FLOOR = 0.1  # px: no pixel's expected error counts as smaller than this (the head's calibration floor)
 
 
 @dataclass
@@ -129,13 +128,32 @@ def patch_depth_pose(
     B = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
     w = inv * inv
 
-    def residuals(V, Om):
+    tiny = np.finfo(np.float64).tiny
+
+    def depths(V, Om):
+        """a = g.A V, c = n - g.B Omega per pixel; rho (P,) >= 0 per patch; den (P,) = sum w a^2."""
         a = A @ V
         c = n - B @ Om
-        num = np.bincount(label, w * a * c, count)
         den = np.bincount(label, w * a * a, count)
-        rho = np.maximum(num / np.maximum(den, np.finfo(np.float64).tiny), 0.0)  # depth positivity
+        rho = np.maximum(np.bincount(label, w * a * c, count) / np.maximum(den, tiny), 0.0)  # depth positivity
+        return a, c, rho, den
+
+    def residuals(V, Om):
+        a, c, rho, _ = depths(V, Om)
         return inv * (c - rho[label] * a)
+
+    def jacobian(V, Om, dV_dp):
+        """d residuals / d (p, Omega) (N, 5), rho's own dependence included (variable projection, exact)."""
+        a, c, rho, den = depths(V, Om)
+        live = (rho > 0)[label]  # a clipped depth does not move
+        per = lambda v: np.stack([np.bincount(label, w * v[:, k], count) for k in range(3)], 1)  # noqa: E731
+        d = np.maximum(den, tiny)[:, None]
+        drho_dV = (per(c[:, None] * A) - 2 * rho[:, None] * per(a[:, None] * A)) / d  # (P, 3)
+        drho_dO = -per(a[:, None] * B) / d
+        ra = np.where(live, a, 0.0)[:, None]
+        jV = -(rho[label, None] * A + ra * drho_dV[label])
+        jO = -(B + ra * drho_dO[label])
+        return inv[:, None] * np.concatenate([jV @ dV_dp, jO], 1)
 
     def cost(V, Om):
         r = residuals(V, Om) / scale
@@ -145,11 +163,17 @@ def patch_depth_pose(
         E = _tangent(Vs)
 
         def unpack(p):
-            V = Vs + E @ p[:2]
-            return V / np.linalg.norm(V), p[2:]
+            v = Vs + E @ p[:2]
+            return v / np.linalg.norm(v), p[2:]
 
-        res = least_squares(lambda p: residuals(*unpack(p)), np.r_[0.0, 0.0, Omega0], loss="cauchy", f_scale=scale,
-                            x_scale=np.r_[0.05, 0.05, 0.005, 0.005, 0.005], max_nfev=max_evaluations)
+        def jac(p):
+            v = Vs + E @ p[:2]
+            norm = np.linalg.norm(v)
+            V = v / norm
+            return jacobian(V, p[2:], (E - np.outer(V, V @ E)) / norm)
+
+        res = least_squares(lambda p: residuals(*unpack(p)), np.r_[0.0, 0.0, Omega0], jac=jac, loss="cauchy",
+                            f_scale=scale, x_scale=np.r_[0.05, 0.05, 0.005, 0.005, 0.005], max_nfev=max_evaluations)
         V, Om = unpack(res.x)
         return V, Om, cost(V, Om), res.nfev, res.status > 0
 

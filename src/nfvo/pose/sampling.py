@@ -20,6 +20,7 @@ import numpy as np
 from nfvo.geometry.camera import Camera
 
 SCORES = ("gradient", "confidence")
+SIGMA_FLOOR_PX = 0.1  # px: no pixel's expected error counts as smaller (the error head's calibration starts there)
 WEIGHTINGS = ("uniform", "confidence", "gradient")
 
 
@@ -33,6 +34,8 @@ class PixelSample:
         xy: (N, 2) float32 calibrated coordinates ((u - cx) / fx, (v - cy) / fy) in frame t.
         weights: (N,) float32 > 0 per-pixel weights (mean 1).
         uv: (N, 2) int pixel coordinates (column, row) of the pixels.
+        sigma: (N,) float32 expected |error| of n, calibrated units: (SIGMA_FLOOR_PX + the flow's expected error
+            in px) / focal length along g; the floor alone where the flow has no expected error.
     """
 
     n: np.ndarray
@@ -40,6 +43,7 @@ class PixelSample:
     xy: np.ndarray
     weights: np.ndarray
     uv: np.ndarray
+    sigma: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.n)
@@ -124,6 +128,8 @@ def sample_pixels(
         pick = np.sort(np.random.default_rng(seed).choice(len(rows), max_pixels, replace=False))
         rows, cols = rows[pick], cols[pick]
     n_cal, g_cal = to_calibrated(mag_px[rows, cols], nf.g[rows, cols], camera)
+    err_px = SIGMA_FLOOR_PX + (0.0 if nf.expected_error is None else nf.expected_error[rows, cols])
+    sigma = to_calibrated(np.broadcast_to(err_px, rows.shape), nf.g[rows, cols], camera)[0]
     uv = np.stack([cols, rows], axis=-1)
     xy = camera.to_calibrated(uv.astype(np.float64))
     if weighting == "confidence" and conf is not None:
@@ -134,4 +140,4 @@ def sample_pixels(
         w = np.ones(len(rows))
     w = w / max(float(np.mean(w)), 1e-12) if len(w) else w
     return PixelSample(n_cal.astype(np.float32), g_cal.astype(np.float32), xy.astype(np.float32),
-                       w.astype(np.float32), uv)
+                       w.astype(np.float32), uv, sigma.astype(np.float32))
