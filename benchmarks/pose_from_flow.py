@@ -283,13 +283,15 @@ def main() -> int:
                                  "keep": list(args.keep)}, "sets": {}}
     for name, seq, idx in datasets(args.frames, args.synth_pairs):
         pairs = [(zlib.crc32(name.encode()) + i, pair_data(name, seq, i, sources, cache)) for i in idx]
-        rows, curves, memo = [], {}, {}
+        rows, curves, memo, timing = [], {}, {}, {}
 
-        def row_errors(s, r, keep, pen, solver, pairs=pairs, memo=memo):
+        def row_errors(s, r, keep, pen, solver, pairs=pairs, memo=memo, timing=timing):
             if keep == 1.0 and not r.endswith("+w") and (solver == "cheirality" or r not in ("learned", "scorer")):
                 r = "none"  # keep 100 %: the same pixels (and weights) for every ranking
             if (s, r, keep, pen, solver) not in memo:
+                t = time.perf_counter()
                 memo[s, r, keep, pen, solver] = solve(pairs, s, r, keep, pen, solver)
+                timing.setdefault(solver, []).append((time.perf_counter() - t, len(pairs)))
             return memo[s, r, keep, pen, solver]
 
         for s in SOURCES:
@@ -323,7 +325,8 @@ def main() -> int:
                 for pen in args.compare_penalties:
                     e = row_errors(s, "learned", args.compare_keep, pen, "cheirality")
                     penalties[f"{s}|{pen}"] = {"dir": float(np.nanmedian(e[:, 0])), "rot": float(np.median(e[:, 1]))}
-        report["sets"][name] = {"pairs": idx, "rows": rows, "penalties": penalties,
+        ms = {k: round(1e3 * sum(t for t, _ in v) / sum(n for _, n in v), 2) for k, v in timing.items()}
+        report["sets"][name] = {"pairs": idx, "rows": rows, "penalties": penalties, "ms_per_pair": ms,
                                 "curves": {f"{s}|{r}": c.round(4).tolist() for (s, r), c in curves.items()}}
         _plot(name, curves, KEEP_FRACTIONS)
     report["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -345,6 +348,8 @@ def main() -> int:
             a = f"{row['ause']:7.3f}" if "ause" in row else f"{'-':>7}"
             print(f"| {row['source']:<11} | {row['ranking']:<16} | {row['solver']:<10} | {a} | "
                   + " | ".join(f"{c:>16}" for c in cells) + " |")
+        print(f"solve time per pair (mean over rows, --threads {args.threads}): " + ", ".join(
+            f"{k} {v:.1f} ms" for k, v in rep["ms_per_pair"].items()))
         if rep["penalties"]:
             print(f"penalty, learned ranking, keep {args.compare_keep:g}: " + "; ".join(
                 f"{k.replace('|', ' ')} {v['dir']:.2f} / {v['rot']:.3f}" for k, v in rep["penalties"].items()))

@@ -148,7 +148,8 @@ def methods(has_depth: bool, posenet: bool):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
     m["nfvo --refine none (the layer's pose, unrefined)"] = ("nfvo", TrackConfig(refine="none"))
     m["nfvo --work-width 320 (the old working size)"] = ("nfvo", TrackConfig(work_width=320))
-    m["essential start alone (no layer)"] = ("nfvo", TrackConfig(init="essential", max_iter=0, previous_start=False))
+    m["essential start alone (no layer)"] = ("nfvo", TrackConfig(init="essential", max_iter=0, previous_start=False,
+                                                                 refine="none"))
     m["nfvo --flow dis-medium"] = ("nfvo", TrackConfig(flow="dis-medium"))
     m["nfvo --score gradient"] = ("nfvo", TrackConfig(score="gradient"))
     m["nfvo --keep 0.25"] = ("nfvo", TrackConfig(keep=0.25))
@@ -158,7 +159,8 @@ def methods(has_depth: bool, posenet: bool):
     if posenet:
         m["PoseNet alone"] = ("posenet", TrackConfig(init="posenet"))
     if has_depth:
-        m["cheirality on GT normal flow"] = ("nfvo", TrackConfig(flow="groundtruth"))
+        m["nfvo on GT normal flow (bound)"] = ("nfvo", TrackConfig(flow="groundtruth"))
+        m["cheirality on GT normal flow (--refine none)"] = ("nfvo", TrackConfig(flow="groundtruth", refine="none"))
     m["OpenCV KLT (unit steps)"] = ("klt", None)
     m["OpenCV ORB (unit steps)"] = ("orb", None)
     m["nfvo --scale gt (ground-truth step lengths)"] = ("nfvo", TrackConfig(scale="gt"))
@@ -259,8 +261,8 @@ def plot(results: dict, path: Path) -> None:
         gt = np.array(next(iter(ms.values()))["gt"])
         i, j = _plane(gt if len(gt) else ref)
         ax.plot(gt[:, i], gt[:, j], "k--", label="ground truth")
-        for label in ("nfvo (default: --init posenet)", "cheirality on GT normal flow", "OpenCV KLT (unit steps)",
-                      "OpenCV ORB (unit steps)"):
+        for label in ("nfvo (default: --init posenet)", "nfvo --refine none (the layer's pose, unrefined)",
+                      "nfvo on GT normal flow (bound)", "OpenCV KLT (unit steps)", "OpenCV ORB (unit steps)"):
             if label in ms:
                 P = np.array(ms[label]["aligned"])
                 ax.plot(P[:, i], P[:, j], label=f"{label} ({ms[label]['ate']:.3f} m)")

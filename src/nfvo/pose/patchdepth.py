@@ -177,12 +177,17 @@ def patch_depth_pose(
         V, Om = unpack(res.x)
         return V, Om, cost(V, Om), res.nfev, res.status > 0
 
+    def sign(V, Om):
+        """+1 when the depths, weighted by how well each pixel sees V, are positive on the whole; else -1."""
+        return 1.0 if np.sum(w * (A @ V) * (n - B @ Om)) >= 0 else -1.0
+
     Vs = V0 / norm0
     start_cost = cost(Vs, Omega0)
-    if cost(-Vs, Omega0) < start_cost:  # the other sign explains more depths as positive
-        Vs = -Vs
-    V, Om, c, evals, ok = solve(Vs)
-    if cost(-V, Om) < c:
+    # From the wrong sign every patch depth clips to 0 and V gets no gradient: orient the start by the majority
+    # of signed depths (a cost comparison is not safe here: at a start 0.5 deg/frame off in rotation the
+    # rotational residual can make the wrong sign cheaper).
+    V, Om, c, evals, ok = solve(sign(Vs, Omega0) * Vs)
+    if sign(V, Om) < 0:
         V2, Om2, c2, e2, ok2 = solve(-V)
         evals += e2
         if c2 < c:
