@@ -75,7 +75,7 @@ class TrackConfig:
             (one positive inverse depth per patch, residuals in expected errors) on its own sample: the best
             ``refine_keep`` of the pixels by ``score``, at most ``refine_pixels``. Kept only when its rotation
             stays inside the trust region. benchmarks/pose_from_flow.py: NFlowNet + its head, best 25 %: 1.98 deg
-            / 0.073 deg/frame against the layer's 5.65 / 0.204 (P000 80-98); ``none`` skips it.
+            / 0.082 deg/frame against the layer's 5.65 / 0.204 (P000 80-98); ``none`` skips it.
         max_iter: cheirality LM iteration limit. previous_start: with ``init=posenet``, the previous pair's
             solution is a second start of the layer (one more solve in the batch). penalty: the layer's penalty (robust ones for outlier flow).
         threads: torch threads (1 is fastest for this batch size).
