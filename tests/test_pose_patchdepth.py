@@ -139,3 +139,20 @@ def test_real_tartanair_ground_truth_pins_the_convention(shared_data):
         assert angle(r.V, t) < 2.0, i
         assert np.degrees(rotation_angle(so3_exp(r.Omega[None])[0].T @ gt.T_rel[:3, :3])) < 0.05, i
         assert angle(r.V, -t) > 170
+
+
+def test_jacobian_matches_central_differences():
+    """The variable-projection Jacobian (rho's dependence on the motion included) against finite differences of
+    the residuals, on a noisy scene away from the solution."""
+    from nfvo.pose.patchdepth import PatchProblem
+
+    n, g, xy, uv, V, Om, sigma = blocky_scene(seed=5, pixels=800, noise_px=0.5)
+    prob = PatchProblem(n, g, xy, grid_patches(uv, 8), 1.0 / sigma)
+    V1, O1 = start_off(V, Om, 7.0)
+    x0 = np.r_[V1, O1]
+    J = prob.jacobian(V1, O1)
+    h = 1e-7
+    num = np.stack([(prob.residuals(*np.split(x0 + h * e, 2)) - prob.residuals(*np.split(x0 - h * e, 2))) / (2 * h)
+                    for e in np.eye(6)], 1)
+    live = (prob.depths(V1, O1)[2] > 1e-6)[prob.label]  # away from the rho = 0 kink
+    np.testing.assert_allclose(J[live], num[live], rtol=1e-5, atol=1e-6 * np.abs(num).max())

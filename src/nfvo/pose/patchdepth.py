@@ -68,6 +68,64 @@ def _tangent(V: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(V, e1)], 1)
 
 
+class PatchProblem:
+    """The objective of one pair: residuals r_i = (c_i - rho_P a_i) / sigma_i and their exact Jacobian.
+
+    a_i = g_i.A(x_i) V, c_i = n_i - g_i.B(x_i) Omega, and rho_P = max(0, sum_P w a c / sum_P w a^2) with
+    w = 1 / sigma^2 the least-squares inverse depth of pixel i's patch P (variable projection). Inputs as in
+    :func:`patch_depth_pose`, already filtered to usable pixels; ``inv`` = 1 / sigma.
+    """
+
+    def __init__(self, n, g, xy, label, inv):
+        gx, gy = g[:, 0], g[:, 1]
+        x, y = xy[:, 0], xy[:, 1]
+        self.A = np.stack([-gx, -gy, gx * x + gy * y], 1)
+        self.B = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
+        self.n, self.inv, self.w = n, inv, inv * inv
+        self.label = np.unique(label, return_inverse=True)[1].reshape(-1)
+        self.count = int(self.label.max()) + 1
+
+    def _sum(self, v):
+        """Weighted per-patch sums (P,) or (P, k) of per-pixel values (N,) or (N, k)."""
+        if v.ndim == 1:
+            return np.bincount(self.label, self.w * v, self.count)
+        return np.stack([np.bincount(self.label, self.w * v[:, k], self.count) for k in range(v.shape[1])], 1)
+
+    def depths(self, V, Om):
+        """a (N,), c (N,), rho (P,) >= 0 and den = sum_P w a^2 (P,) at motion (V, Omega)."""
+        a = self.A @ V
+        c = self.n - self.B @ Om
+        den = self._sum(a * a)
+        rho = np.maximum(self._sum(a * c) / np.maximum(den, np.finfo(np.float64).tiny), 0.0)  # depth positivity
+        return a, c, rho, den
+
+    def residuals(self, V, Om) -> np.ndarray:
+        """(N,) residuals in units of sigma at V (3,) (the norm is used as given) and Omega (3,)."""
+        a, c, rho, _ = self.depths(V, Om)
+        return self.inv * (c - rho[self.label] * a)
+
+    def jacobian(self, V, Om) -> np.ndarray:
+        """(N, 6) d residuals / d (V, Omega) in ambient coordinates, rho's own dependence included (exact where
+        no patch depth sits at the clip rho = 0)."""
+        a, c, rho, den = self.depths(V, Om)
+        d = np.maximum(den, np.finfo(np.float64).tiny)[:, None]
+        drho_dV = (self._sum(c[:, None] * self.A) - 2 * rho[:, None] * self._sum(a[:, None] * self.A)) / d
+        drho_dO = -self._sum(a[:, None] * self.B) / d
+        ra = np.where((rho > 0)[self.label], a, 0.0)[:, None]  # a clipped depth does not move
+        jV = -(rho[self.label, None] * self.A + ra * drho_dV[self.label])
+        jO = -(self.B + ra * drho_dO[self.label])
+        return self.inv[:, None] * np.concatenate([jV, jO], 1)
+
+    def cost(self, V, Om, scale: float) -> float:
+        """Robust cost sum log(1 + (r / scale)^2)."""
+        r = self.residuals(V, Om) / scale
+        return float(np.sum(np.log1p(r * r)))
+
+    def sign(self, V, Om) -> float:
+        """+1 when the depths, weighted by how well each pixel sees V, are positive on the whole; else -1."""
+        return 1.0 if np.sum(self.w * (self.A @ V) * (self.n - self.B @ Om)) >= 0 else -1.0
+
+
 def patch_depth_pose(
     n: np.ndarray,
     g: np.ndarray,
@@ -87,8 +145,8 @@ def patch_depth_pose(
         g: (N, 2) unit gradient directions, calibrated coordinates, frame t.
         xy: (N, 2) calibrated coordinates of the pixels in frame t.
         patch: (N,) int labels >= 0 of the patch of each pixel (e.g. :func:`grid_patches`).
-        V0: (3,) start translation direction (any norm > 0), camera frame t; its sign is kept unless the
-            opposite one has the lower cost.
+        V0: (3,) start translation direction (any norm > 0), camera frame t; it is oriented first so that the
+            depths are positive on the whole (a start of the wrong sign would leave every patch depth at 0).
         Omega0: (3,) start rotation vector, radians per frame, camera frame t.
         sigma: (N,) > 0 expected |error| of n, calibrated units (None: all equal); residuals are divided by it,
             so a pixel with twice the expected error has a quarter of the weight. Zero or non-finite entries
@@ -119,77 +177,36 @@ def patch_depth_pose(
     if use.sum() < 6 or not norm0 > 0 or not np.isfinite(Omega0).all():
         return PatchDepthResult(V0 / norm0 if norm0 > 0 else V0, Omega0.copy(), float("nan"), float("nan"),
                                 0, 0, False)
-    n, g, xy, inv = n[use], g[use], xy[use], inv[use]
-    label = np.unique(patch[use], return_inverse=True)[1].reshape(-1)
-    count = int(label.max()) + 1
-    gx, gy = g[:, 0], g[:, 1]
-    x, y = xy[:, 0], xy[:, 1]
-    A = np.stack([-gx, -gy, gx * x + gy * y], 1)
-    B = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
-    w = inv * inv
-
-    tiny = np.finfo(np.float64).tiny
-
-    def depths(V, Om):
-        """a = g.A V, c = n - g.B Omega per pixel; rho (P,) >= 0 per patch; den (P,) = sum w a^2."""
-        a = A @ V
-        c = n - B @ Om
-        den = np.bincount(label, w * a * a, count)
-        rho = np.maximum(np.bincount(label, w * a * c, count) / np.maximum(den, tiny), 0.0)  # depth positivity
-        return a, c, rho, den
-
-    def residuals(V, Om):
-        a, c, rho, _ = depths(V, Om)
-        return inv * (c - rho[label] * a)
-
-    def jacobian(V, Om, dV_dp):
-        """d residuals / d (p, Omega) (N, 5), rho's own dependence included (variable projection, exact)."""
-        a, c, rho, den = depths(V, Om)
-        live = (rho > 0)[label]  # a clipped depth does not move
-        per = lambda v: np.stack([np.bincount(label, w * v[:, k], count) for k in range(3)], 1)  # noqa: E731
-        d = np.maximum(den, tiny)[:, None]
-        drho_dV = (per(c[:, None] * A) - 2 * rho[:, None] * per(a[:, None] * A)) / d  # (P, 3)
-        drho_dO = -per(a[:, None] * B) / d
-        ra = np.where(live, a, 0.0)[:, None]
-        jV = -(rho[label, None] * A + ra * drho_dV[label])
-        jO = -(B + ra * drho_dO[label])
-        return inv[:, None] * np.concatenate([jV @ dV_dp, jO], 1)
-
-    def cost(V, Om):
-        r = residuals(V, Om) / scale
-        return float(np.sum(np.log1p(r * r)))
+    prob = PatchProblem(n[use], g[use], xy[use], patch[use], inv[use])
 
     def solve(Vs):
+        """Trust-region least squares in tangent coordinates p of the sphere at Vs, and Omega."""
         E = _tangent(Vs)
 
         def unpack(p):
             v = Vs + E @ p[:2]
-            return v / np.linalg.norm(v), p[2:]
+            norm = np.linalg.norm(v)
+            return v / norm, p[2:], norm
 
         def jac(p):
-            v = Vs + E @ p[:2]
-            norm = np.linalg.norm(v)
-            V = v / norm
-            return jacobian(V, p[2:], (E - np.outer(V, V @ E)) / norm)
+            V, Om, norm = unpack(p)
+            J = prob.jacobian(V, Om)
+            return np.concatenate([J[:, :3] @ ((E - np.outer(V, V @ E)) / norm), J[:, 3:]], 1)
 
-        res = least_squares(lambda p: residuals(*unpack(p)), np.r_[0.0, 0.0, Omega0], jac=jac, loss="cauchy",
-                            f_scale=scale, x_scale=np.r_[0.05, 0.05, 0.005, 0.005, 0.005], max_nfev=max_evaluations)
-        V, Om = unpack(res.x)
-        return V, Om, cost(V, Om), res.nfev, res.status > 0
-
-    def sign(V, Om):
-        """+1 when the depths, weighted by how well each pixel sees V, are positive on the whole; else -1."""
-        return 1.0 if np.sum(w * (A @ V) * (n - B @ Om)) >= 0 else -1.0
+        res = least_squares(lambda p: prob.residuals(*unpack(p)[:2]), np.r_[0.0, 0.0, Omega0], jac=jac,
+                            loss="cauchy", f_scale=scale, x_scale=np.r_[0.05, 0.05, 0.005, 0.005, 0.005],
+                            max_nfev=max_evaluations)
+        V, Om, _ = unpack(res.x)
+        return V, Om, prob.cost(V, Om, scale), res.nfev, res.status > 0
 
     Vs = V0 / norm0
-    start_cost = cost(Vs, Omega0)
-    # From the wrong sign every patch depth clips to 0 and V gets no gradient: orient the start by the majority
-    # of signed depths (a cost comparison is not safe here: at a start 0.5 deg/frame off in rotation the
-    # rotational residual can make the wrong sign cheaper).
-    V, Om, c, evals, ok = solve(sign(Vs, Omega0) * Vs)
-    if sign(V, Om) < 0:
+    start_cost = prob.cost(Vs, Omega0, scale)
+    # Orient by the majority of signed depths, not by comparing costs: at a start 0.5 deg/frame off in rotation
+    # the rotational residual can make the wrong sign the cheaper one.
+    V, Om, c, evals, ok = solve(prob.sign(Vs, Omega0) * Vs)
+    if prob.sign(V, Om) < 0:
         V2, Om2, c2, e2, ok2 = solve(-V)
         evals += e2
         if c2 < c:
             V, Om, c, ok = V2, Om2, c2, ok2
-    return PatchDepthResult(V, Om, c, start_cost, count, int(evals), bool(ok))
+    return PatchDepthResult(V, Om, c, start_cost, prob.count, int(evals), bool(ok))
