@@ -156,3 +156,35 @@ def test_jacobian_matches_central_differences():
                     for e in np.eye(6)], 1)
     live = (prob.depths(V1, O1)[2] > 1e-6)[prob.label]  # away from the rho = 0 kink
     np.testing.assert_allclose(J[live], num[live], rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+@pytest.mark.parametrize("wrt", ["n", "sigma", "g"])
+def test_layer_gradient_matches_finite_differences_of_the_solve(wrt):
+    """patch_depth_layer's implicit gradient against central differences of the whole solve, along a random
+    direction of one input (float64, tight solver tolerance)."""
+    import torch
+
+    from nfvo.pose.patchdepth import patch_depth_layer
+
+    n, g, xy, uv, V, Om, sigma = blocky_scene(seed=6, pixels=200, noise_px=0.5, patch=16)
+    lab = grid_patches(uv, 16)
+    V0, O0 = start_off(V, Om, 3.0)
+    inputs = {"n": n, "sigma": sigma, "g": g}
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=inputs[wrt].shape) * {"n": 1e-3, "sigma": 1e-4, "g": 0.05}[wrt]
+    probe = torch.tensor(np.r_[0.3, -0.2, 0.5, 50.0, 100.0, -50.0])
+
+    def loss(**over):
+        x = {k: torch.tensor(over.get(k, v), dtype=torch.float64) for k, v in inputs.items()}
+        x[wrt].requires_grad_(True)
+        Vo, Oo, _ = patch_depth_layer(x["n"], x["g"], torch.tensor(xy), lab, V0, O0, sigma=x["sigma"], tol=1e-15)
+        return torch.cat([Vo, Oo]) @ probe.double(), x[wrt]
+
+    L, leaf = loss()
+    (grad,) = torch.autograd.grad(L, leaf)
+    analytic = float((grad.numpy() * direction).sum())
+    eps = 1e-2
+    up = loss(**{wrt: inputs[wrt] + eps * direction})[0]
+    down = loss(**{wrt: inputs[wrt] - eps * direction})[0]
+    numeric = float((up - down).detach()) / (2 * eps)
+    assert analytic == pytest.approx(numeric, rel=2e-3), (analytic, numeric)

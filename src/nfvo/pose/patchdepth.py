@@ -10,9 +10,11 @@ normal-flow error. Pixels of one patch with different gradient directions pin th
 problem is solved by the patch, not by correspondences), depth positivity stays a constraint (rho_P >= 0), and a
 pixel's expected error weighs it. Depth edges inside a patch and wrong flow are left to the Cauchy loss.
 
-Not differentiable (scipy's trust-region least squares, with the exact variable-projection Jacobian): it refines the pose
-of the differentiable layer inside the pipeline; its basin is ~15 deg of translation direction around the truth
-on P000 (a 30 deg start fails), so it needs the layer's (or PoseNet's) pose as a start.
+The solve is scipy's trust-region least squares with the exact variable-projection Jacobian
+(:func:`patch_depth_pose`, NumPy); :func:`patch_depth_layer` wraps it as a torch layer whose backward is the
+implicit gradient of the solution (as for the cheirality layer). Its basin is ~15 deg of translation direction
+around the truth on P000 (a 30 deg start fails), so it needs the layer's (or PoseNet's) pose as a start: in the
+pipeline it refines the cheirality layer's pose.
 
 Measured: benchmarks/pose_from_flow.py (solver ``patch``) and benchmarks/vo_accuracy.py.
 """
@@ -68,62 +70,85 @@ def _tangent(V: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(V, e1)], 1)
 
 
+def _is_numpy(x) -> bool:
+    return isinstance(x, np.ndarray)
+
+
 class PatchProblem:
     """The objective of one pair: residuals r_i = (c_i - rho_P a_i) / sigma_i and their exact Jacobian.
 
     a_i = g_i.A(x_i) V, c_i = n_i - g_i.B(x_i) Omega, and rho_P = max(0, sum_P w a c / sum_P w a^2) with
     w = 1 / sigma^2 the least-squares inverse depth of pixel i's patch P (variable projection). Inputs as in
-    :func:`patch_depth_pose`, already filtered to usable pixels; ``inv`` = 1 / sigma.
+    :func:`patch_depth_pose`, already filtered to usable pixels; ``inv`` = 1 / sigma. NumPy arrays (the solver)
+    or torch tensors (the implicit backward of :func:`patch_depth_layer`; ``label`` then a LongTensor) — one
+    formula for both, so the gradient is that of the objective the solver minimised.
     """
 
     def __init__(self, n, g, xy, label, inv):
+        stack = np.stack if _is_numpy(n) else __import__("torch").stack
         gx, gy = g[:, 0], g[:, 1]
         x, y = xy[:, 0], xy[:, 1]
-        self.A = np.stack([-gx, -gy, gx * x + gy * y], 1)
-        self.B = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
+        self.A = stack([-gx, -gy, gx * x + gy * y], 1)
+        self.B = stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
         self.n, self.inv, self.w = n, inv, inv * inv
-        self.label = np.unique(label, return_inverse=True)[1].reshape(-1)
-        self.count = int(self.label.max()) + 1
+        self.label = label
+        self.count = int(label.max()) + 1
 
     def _sum(self, v):
-        """Weighted per-patch sums (P,) or (P, k) of per-pixel values (N,) or (N, k)."""
-        if v.ndim == 1:
+        """Weighted per-patch sums (P,) of per-pixel values (N,)."""
+        if _is_numpy(v):
             return np.bincount(self.label, self.w * v, self.count)
-        return np.stack([np.bincount(self.label, self.w * v[:, k], self.count) for k in range(v.shape[1])], 1)
+        return v.new_zeros(self.count).index_add_(0, self.label, self.w * v)
 
     def depths(self, V, Om):
         """a (N,), c (N,), rho (P,) >= 0 and den = sum_P w a^2 (P,) at motion (V, Omega)."""
         a = self.A @ V
         c = self.n - self.B @ Om
         den = self._sum(a * a)
-        rho = np.maximum(self._sum(a * c) / np.maximum(den, np.finfo(np.float64).tiny), 0.0)  # depth positivity
+        tiny = np.finfo(np.float64).tiny
+        ratio = self._sum(a * c) / (np.maximum(den, tiny) if _is_numpy(den) else den.clamp(min=tiny))
+        rho = np.maximum(ratio, 0.0) if _is_numpy(ratio) else ratio.clamp(min=0.0)  # depth positivity
         return a, c, rho, den
 
-    def residuals(self, V, Om) -> np.ndarray:
+    def residuals(self, V, Om):
         """(N,) residuals in units of sigma at V (3,) (the norm is used as given) and Omega (3,)."""
         a, c, rho, _ = self.depths(V, Om)
         return self.inv * (c - rho[self.label] * a)
 
     def jacobian(self, V, Om) -> np.ndarray:
-        """(N, 6) d residuals / d (V, Omega) in ambient coordinates, rho's own dependence included (exact where
-        no patch depth sits at the clip rho = 0)."""
+        """(N, 6) d residuals / d (V, Omega) in ambient coordinates (NumPy), rho's own dependence included (exact
+        where no patch depth sits at the clip rho = 0)."""
         a, c, rho, den = self.depths(V, Om)
         d = np.maximum(den, np.finfo(np.float64).tiny)[:, None]
-        drho_dV = (self._sum(c[:, None] * self.A) - 2 * rho[:, None] * self._sum(a[:, None] * self.A)) / d
-        drho_dO = -self._sum(a[:, None] * self.B) / d
+        per = lambda v: np.stack([self._sum(v[:, k]) for k in range(3)], 1)  # noqa: E731
+        drho_dV = (per(c[:, None] * self.A) - 2 * rho[:, None] * per(a[:, None] * self.A)) / d
+        drho_dO = -per(a[:, None] * self.B) / d
         ra = np.where((rho > 0)[self.label], a, 0.0)[:, None]  # a clipped depth does not move
         jV = -(rho[self.label, None] * self.A + ra * drho_dV[self.label])
         jO = -(self.B + ra * drho_dO[self.label])
         return self.inv[:, None] * np.concatenate([jV, jO], 1)
 
-    def cost(self, V, Om, scale: float) -> float:
-        """Robust cost sum log(1 + (r / scale)^2)."""
+    def cost(self, V, Om, scale: float):
+        """Robust cost sum log(1 + (r / scale)^2) (a float, or a 0-d tensor for tensors)."""
         r = self.residuals(V, Om) / scale
-        return float(np.sum(np.log1p(r * r)))
+        if _is_numpy(r):
+            return float(np.sum(np.log1p(r * r)))
+        return (r * r).log1p().sum()
 
     def sign(self, V, Om) -> float:
         """+1 when the depths, weighted by how well each pixel sees V, are positive on the whole; else -1."""
         return 1.0 if np.sum(self.w * (self.A @ V) * (self.n - self.B @ Om)) >= 0 else -1.0
+
+
+def _usable(n, g, xy, patch, sigma):
+    """(use (N,) bool, patch labels 0..P-1 of the used pixels, inv = 1 / sigma (N,), 0 where dropped)."""
+    if sigma is None:
+        inv = np.ones(len(n))
+    else:
+        sigma = np.asarray(sigma, np.float64).reshape(-1)
+        inv = np.divide(1.0, sigma, out=np.zeros(len(n)), where=np.isfinite(sigma) & (sigma > 0))
+    use = np.isfinite(n) & np.isfinite(g).all(1) & np.isfinite(xy).all(1) & (inv > 0)
+    return use, np.unique(patch[use], return_inverse=True)[1].reshape(-1), inv
 
 
 def patch_depth_pose(
@@ -137,6 +162,7 @@ def patch_depth_pose(
     sigma: np.ndarray | None = None,
     scale: float = 1.0,
     max_evaluations: int = 200,
+    tol: float = 1e-8,
 ) -> PatchDepthResult:
     """Refine (V, Omega) of one frame pair from normal flow, sharing a positive inverse depth per patch.
 
@@ -153,6 +179,7 @@ def patch_depth_pose(
             drop the pixel.
         scale: Cauchy scale in units of sigma (residuals beyond a few ``scale`` count little).
         max_evaluations: residual evaluations allowed per solve.
+        tol: scipy's ftol = xtol = gtol.
     Returns:
         :class:`PatchDepthResult`; with fewer than 6 usable pixels or a zero V0 it is the start, unchanged.
     """
@@ -167,17 +194,12 @@ def patch_depth_pose(
                          f"got {len(n)}, {len(g)}, {len(xy)}, {len(patch)}")
     V0 = np.asarray(V0, np.float64).reshape(3)
     Omega0 = np.asarray(Omega0, np.float64).reshape(3)
-    if sigma is None:
-        inv = np.ones(len(n))
-    else:
-        sigma = np.asarray(sigma, np.float64).reshape(-1)
-        inv = np.divide(1.0, sigma, out=np.zeros(len(n)), where=np.isfinite(sigma) & (sigma > 0))
-    use = np.isfinite(n) & np.isfinite(g).all(1) & np.isfinite(xy).all(1) & np.isfinite(inv) & (inv > 0)
+    use, label, inv = _usable(n, g, xy, patch, sigma)
     norm0 = float(np.linalg.norm(V0))
     if use.sum() < 6 or not norm0 > 0 or not np.isfinite(Omega0).all():
         return PatchDepthResult(V0 / norm0 if norm0 > 0 else V0, Omega0.copy(), float("nan"), float("nan"),
                                 0, 0, False)
-    prob = PatchProblem(n[use], g[use], xy[use], patch[use], inv[use])
+    prob = PatchProblem(n[use], g[use], xy[use], label, inv[use])
 
     def solve(Vs):
         """Trust-region least squares in tangent coordinates p of the sphere at Vs, and Omega."""
@@ -195,7 +217,7 @@ def patch_depth_pose(
 
         res = least_squares(lambda p: prob.residuals(*unpack(p)[:2]), np.r_[0.0, 0.0, Omega0], jac=jac,
                             loss="cauchy", f_scale=scale, x_scale=np.r_[0.05, 0.05, 0.005, 0.005, 0.005],
-                            max_nfev=max_evaluations)
+                            max_nfev=max_evaluations, ftol=tol, xtol=tol, gtol=tol)
         V, Om, _ = unpack(res.x)
         return V, Om, prob.cost(V, Om, scale), res.nfev, res.status > 0
 
@@ -210,3 +232,50 @@ def patch_depth_pose(
         if c2 < c:
             V, Om, c, ok = V2, Om2, c2, ok2
     return PatchDepthResult(V, Om, c, start_cost, prob.count, int(evals), bool(ok))
+
+
+def patch_depth_layer(n, g, xy, patch, V0, Omega0, *, sigma=None, scale: float = 1.0, max_evaluations: int = 200,
+                      tol: float = 1e-10, damping: float = 1e-9):
+    """:func:`patch_depth_pose` as a differentiable torch layer for one pair.
+
+    The forward pass is the same solve (float64, NumPy); the backward differentiates the solution through the
+    stationarity of the robust cost, grad_(p, Omega) f = 0 (implicit function theorem, the 5x5 Hessian in the
+    sphere's tangent coordinates), exactly as :func:`nfvo.pose.cheirality.cheirality_pose` does.
+
+    Args:
+        n: (N,) tensor, calibrated normal flow per frame; g: (N, 2) tensor, unit calibrated gradients; xy: (N, 2)
+            tensor, calibrated coordinates (frame t); sigma: (N,) tensor of expected errors or None — the inputs
+            that get gradients. patch: (N,) int labels (array or tensor; no gradient). V0, Omega0: (3,) start
+            (no gradient). scale, max_evaluations: as in :func:`patch_depth_pose`; tol: its tolerance (tight, so
+            that the gradient is that of the minimiser); damping: relative Tikhonov damping of the Hessian.
+    Returns:
+        (V (3,), Omega (3,), PatchDepthResult): unit V and Omega (rad/frame, camera frame t) as tensors of n's
+        dtype that carry the gradient, and the solver's diagnostics.
+    """
+    from types import SimpleNamespace
+
+    import torch
+
+    from nfvo.pose.cheirality import _ImplicitPose
+
+    def arr(t):
+        return t.detach().cpu().double().numpy() if torch.is_tensor(t) else np.asarray(t, np.float64)
+
+    labels = patch.cpu().numpy() if torch.is_tensor(patch) else np.asarray(patch)
+    res = patch_depth_pose(arr(n), arr(g), arr(xy), labels, arr(V0), arr(Omega0),
+                           sigma=None if sigma is None else arr(sigma), scale=scale, max_evaluations=max_evaluations,
+                           tol=tol)
+    use, label, _ = _usable(arr(n), arr(g), arr(xy), labels.reshape(-1), None if sigma is None else arr(sigma))
+    idx = torch.from_numpy(np.nonzero(use)[0]).to(n.device)
+    lab = torch.from_numpy(label).to(n.device)
+    s = torch.ones_like(n) if sigma is None else sigma
+
+    def build(n_, g_, xy_, s_):
+        prob = PatchProblem(n_[0, idx], g_[0, idx], xy_[0, idx], lab, 1.0 / s_[0, idx])
+        return SimpleNamespace(objective=lambda V, Om: prob.cost(V[0], Om[0], scale)[None])
+
+    V = torch.as_tensor(res.V, dtype=n.dtype, device=n.device)[None]
+    Om = torch.as_tensor(res.Omega, dtype=n.dtype, device=n.device)[None]
+    keep = torch.tensor([bool(np.isfinite(res.cost))], device=n.device)
+    V, Om = _ImplicitPose.apply(V, Om, build, damping, keep, n[None], g[None], xy[None], s[None])
+    return V[0], Om[0], res
