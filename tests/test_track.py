@@ -140,7 +140,7 @@ def test_resume_gives_the_same_trajectory(tmp_path):
     seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75)
     cfg = TrackConfig(flow="dis-fast", init="constant-velocity", scale="none", max_pixels=600)
     full = tmp_path / "full.txt"
-    track(seq, full, cfg)
+    full_summary = track(seq, full, cfg)
     killed = tmp_path / "killed.txt"
 
     def die(pair, done):
@@ -152,6 +152,7 @@ def test_resume_gives_the_same_trajectory(tmp_path):
     assert not killed.exists() and (tmp_path / "killed.txt.partial").exists()
     summary = track(seq, killed, cfg, resume=True)
     assert summary.resumed_from == 9 and summary.pairs == 11
+    assert summary.refined == full_summary.refined > 0  # the count survives the resume
     assert killed.read_bytes() == full.read_bytes()
     assert not (tmp_path / "killed.txt.partial").exists()
     assert len(read_trajectory(full, "tum")) == 20

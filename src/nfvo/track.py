@@ -472,7 +472,8 @@ TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
 
 @dataclass
 class TrackSummary:
-    """What a run did. stage_ms: mean milliseconds per pair of each stage; counts of flags, policies, inits."""
+    """What a run did. stage_ms: mean milliseconds per pair of each stage; counts of flags, policies, inits;
+    refined: pairs whose patch-depth refinement was taken."""
 
     out: str
     frames: int
@@ -486,6 +487,7 @@ class TrackSummary:
     flow: str
     resumed_from: int = 0
     work_size: tuple[int, int] = (0, 0)
+    refined: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -559,6 +561,7 @@ def track(
         summary.resumed_from = n_frames
         return summary
     flags, policies, inits = Counter(), Counter(), Counter()
+    refined = 0
     stage_ms: dict = {}
     T = np.eye(4)
     done = 0  # poses written
@@ -568,6 +571,7 @@ def track(
         done, last_index = int(state["done"]), int(state["last_index"])
         est.restore(state["estimator"])
         flags.update(state["flags"]), policies.update(state["policies"]), inits.update(state["inits"])
+        refined = int(state.get("refined", 0))
         lines = partial.read_text().splitlines(keepends=True)
         partial.write_text("".join(lines[: 1 + done]))  # drop a line written after the last saved state
         summary.resumed_from = done
@@ -583,7 +587,7 @@ def track(
 
     def finish(f0, f1, read_ms, future) -> None:
         """Everything after the flow for pair (f0 -> f1): solve, chain, write, bookkeeping."""
-        nonlocal T, done, last_index, pairs_now
+        nonlocal T, done, last_index, pairs_now, refined
         ms = {"read": read_ms}
         nf = None
         if future is not None:
@@ -598,9 +602,10 @@ def track(
         done += 1
         last_index = f1.index
         flags.update(pair.flags), policies.update([pair.policy]), inits.update([pair.init])
+        refined += pair.refined
         _write_state(state_path, {"fingerprint": fingerprint, "T": T.tolist(), "done": done,
                                   "last_index": last_index, "estimator": est.state(),
-                                  "flags": flags, "policies": policies, "inits": inits})
+                                  "flags": flags, "policies": policies, "inits": inits, "refined": refined})
         if pairs_out is not None:
             pairs_out(pair)
         ms["write"] = 1e3 * (time.perf_counter() - t0)
@@ -665,4 +670,5 @@ def track(
     summary.fps = pairs_now / wall if wall > 0 else float("nan")
     summary.stage_ms = {k: v / max(pairs_now, 1) for k, v in stage_ms.items()}
     summary.flags, summary.policies, summary.inits = dict(flags), dict(policies), dict(inits)
+    summary.refined = refined
     return summary

@@ -170,7 +170,8 @@ def track_cmd(seq: str, out: str, resume: bool, plot: str | None, as_json: bool,
     console().print(f"{summary.frames} poses -> {out}{resumed}: {summary.fps:.1f} pairs/s at "
                     f"{summary.work_size[0]}x{summary.work_size[1]}, flow {summary.flow}, init {config.init}, "
                     f"scale {config.scale}")
-    console().print(f"  ms/pair: {stages}   pairs: {flags}", style="dim")
+    refined = f", refined {summary.refined}" if config.refine != "none" else ""
+    console().print(f"  ms/pair: {stages}   pairs: {flags}{refined}", style="dim")
     if result is not None:
         console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "
                         f"{result.rpe.trans.rmse:.4f} m   rot {result.rpe.rot.rmse:.4f} deg")
