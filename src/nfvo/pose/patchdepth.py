@@ -85,7 +85,12 @@ class PatchProblem:
     """
 
     def __init__(self, n, g, xy, label, inv):
-        stack = np.stack if _is_numpy(n) else __import__("torch").stack
+        if _is_numpy(n):
+            stack = np.stack
+        else:
+            import torch
+
+            stack = torch.stack
         gx, gy = g[:, 0], g[:, 1]
         x, y = xy[:, 0], xy[:, 1]
         self.A = stack([-gx, -gy, gx * x + gy * y], 1)
