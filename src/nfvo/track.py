@@ -56,8 +56,9 @@ class TrackConfig:
             ``groundtruth`` = from depth and ground-truth poses (an upper bound for evaluation only).
         flow_weights: NFlowNet checkpoint (None: shipped).
         init: ``posenet`` | ``search`` | ``constant-velocity`` | ``essential`` (:mod:`nfvo.pose.init`). PoseNet is
-            the default: ``essential`` is better on KITTI (direction 1.70 vs 2.14 deg) and much worse on
-            TartanAir (16 vs 7.6 deg); offering both starts to the layer was worse than either alone on one of them.
+            the default: with the refinement ``essential`` is a little better on KITTI (direction 0.74 vs 0.84 deg)
+            and worse on TartanAir P000 (6.6 vs 5.5 deg); offering both starts to the layer was worse than either
+            alone on one of them (measured before the refinement).
         scale: ``posenet`` (|V| of PoseNet), ``gt`` (step length from ground truth: evaluation protocol), ``none``.
         posenet_weights: PoseNet checkpoint (None: shipped).
         work_width, work_height: flow and pose run on the frames shrunk (area, aspect kept, intrinsics scaled) to
