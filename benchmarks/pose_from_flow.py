@@ -217,12 +217,11 @@ def solve(pairs, source, ranking, keep, penalty, solver="cheirality"):
 
 def _solve_patch(inputs):
     from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches, patch_depth_pose
-    from nfvo.pose.sampling import SIGMA_FLOOR_PX, to_calibrated
+    from nfvo.pose.sampling import sigma_calibrated
 
     V, Om = [], []
     for d, sel, cam, n, g, xy, _, expected, V0, O0 in inputs:
-        err_px = SIGMA_FLOOR_PX + (0.0 if expected is None else expected)
-        sigma = to_calibrated(np.broadcast_to(err_px, sel.shape), d["g"][sel], cam)[0]
+        sigma = sigma_calibrated(expected, d["g"][sel], cam)
         width = 2 * cam.cx  # the principal point is the image centre in these sets
         r = patch_depth_pose(n, g, xy, grid_patches(d["uv"][sel], PATCH_FRACTION * width), V0, O0, sigma=sigma)
         V.append(r.V)

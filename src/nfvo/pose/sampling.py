@@ -66,6 +66,14 @@ def to_calibrated(magnitude_px: np.ndarray, g_px: np.ndarray, camera: Camera) ->
     return magnitude_px / k, np.stack([gx / k, gy / k], axis=-1)
 
 
+def sigma_calibrated(expected_px, g_px: np.ndarray, camera: Camera) -> np.ndarray:
+    """Expected |error| of the normal flow in calibrated units (N,) from its expected error in pixels (N,) or None
+    (none known), at pixels whose unit pixel gradients are g_px (N, 2): (SIGMA_FLOOR_PX + error) / focal along g,
+    the same conversion as the normal flow's own (:func:`to_calibrated`)."""
+    err_px = SIGMA_FLOOR_PX + (0.0 if expected_px is None else np.asarray(expected_px, np.float64))
+    return to_calibrated(np.broadcast_to(err_px, g_px.shape[:-1]), g_px, camera)[0]
+
+
 def with_scorer_confidence(nf, gray0: np.ndarray, gray1: np.ndarray, scorer=None):
     """``nf`` itself when its method supplies a confidence (NFlowNet's error head), else a copy scored by the learned
     confidence scorer for external flows (:mod:`nfvo.flow.confidence`; ``scorer`` loaded once by the caller, the
@@ -128,8 +136,8 @@ def sample_pixels(
         pick = np.sort(np.random.default_rng(seed).choice(len(rows), max_pixels, replace=False))
         rows, cols = rows[pick], cols[pick]
     n_cal, g_cal = to_calibrated(mag_px[rows, cols], nf.g[rows, cols], camera)
-    err_px = SIGMA_FLOOR_PX + (0.0 if nf.expected_error is None else nf.expected_error[rows, cols])
-    sigma = to_calibrated(np.broadcast_to(err_px, rows.shape), nf.g[rows, cols], camera)[0]
+    sigma = sigma_calibrated(None if nf.expected_error is None else nf.expected_error[rows, cols],
+                             nf.g[rows, cols], camera)
     uv = np.stack([cols, rows], axis=-1)
     xy = camera.to_calibrated(uv.astype(np.float64))
     if weighting == "confidence" and conf is not None:
