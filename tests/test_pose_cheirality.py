@@ -201,9 +201,10 @@ def test_bad_shapes_raise():
 @given(c=st.floats(0.05, 20.0), seed=st.integers(0, 1000))
 def test_scaling_the_flow_scales_omega_only(c, seed):
     """n -> c n with c > 0 (e.g. a time rescale) maps the solution (V, Omega) to (V, c Omega): rho and the
-    scale s both scale by c, so the objective is invariant."""
+    scale s both scale by c, so the objective is invariant. The smooth hinge has one minimiser; the plain hinge
+    is flat (loss ~1e-24) over a region where the solver may stop anywhere (seed 20, c = 4: 4e-5 rad apart)."""
     (n, g, xy, V0, Om0), _, _ = scene(1, 1500, start_deg=3.0, noise=0.05, seed=seed, dtype=torch.float64)
-    ref = cheirality_pose(n, g, xy, V0, Om0, tol=1e-13, max_iter=100)
-    res = cheirality_pose(c * n, g, xy, V0, c * Om0, tol=1e-13, max_iter=100)
+    ref = cheirality_pose(n, g, xy, V0, Om0, tol=1e-13, max_iter=100, penalty="smooth_hinge2")
+    res = cheirality_pose(c * n, g, xy, V0, c * Om0, tol=1e-13, max_iter=100, penalty="smooth_hinge2")
     torch.testing.assert_close(res.V, ref.V, atol=1e-6, rtol=0)
     torch.testing.assert_close(res.Omega, c * ref.Omega, atol=1e-6 * c, rtol=0)
