@@ -9,9 +9,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nfvo.geometry.motion import A_matrix, B_matrix
+from nfvo.geometry.motion import A_matrix, B_matrix, gradient_rows
 from nfvo.pose import cheirality_pose
-from nfvo.pose.cheirality import PENALTIES, gA_gB
+from nfvo.pose.cheirality import PENALTIES
 from nfvo.synth.points import random_motion_problem
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -36,7 +36,7 @@ def test_rows_match_geometry_matrices():
     gen = torch.Generator().manual_seed(3)
     xy = torch.rand(2, 50, 2, generator=gen, dtype=torch.float64) * 2 - 1
     g = torch.nn.functional.normalize(torch.randn(2, 50, 2, generator=gen, dtype=torch.float64), dim=-1)
-    a, b = gA_gB(g, xy)
+    a, b = gradient_rows(g, xy, axis=1)
     A, Bm = A_matrix(xy.numpy()), B_matrix(xy.numpy())
     np.testing.assert_allclose(a.transpose(1, 2).numpy(), np.einsum("bni,bnij->bnj", g.numpy(), A), atol=1e-12)
     np.testing.assert_allclose(b.transpose(1, 2).numpy(), np.einsum("bni,bnij->bnj", g.numpy(), Bm), atol=1e-12)

@@ -436,7 +436,7 @@ def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work
     import cv2
 
     from nfvo.flow.infer import DEFAULT_MIN_GRADIENT, NormalFlow
-    from nfvo.geometry.warp import flow_from_depth, gradient_direction, image_gradient
+    from nfvo.geometry.warp import flow_from_depth, gradient_direction, image_gradient, project_on_gradient
 
     if f0.depth is None or f1.depth is None or f0.gt_pose is None or f1.gt_pose is None:
         raise InputError(f"{f0.path}: --flow groundtruth needs depth and ground-truth poses for every frame")
@@ -446,7 +446,7 @@ def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work
     flow, valid = flow_from_depth(d0, inverse(f0.gt_pose) @ f1.gt_pose, work, d1)
     g, mag = gradient_direction(image_gradient(gray0_work))
     mask = valid & (mag >= DEFAULT_MIN_GRADIENT)
-    n = np.where(mask[..., None], (flow * g).sum(-1, keepdims=True) * g, 0.0).astype(np.float32)
+    n = project_on_gradient(flow, g, mask)
     return NormalFlow(n, g, mag, mask, None, None, "groundtruth", flow)
 
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.errors import ModelError
-from nfvo.geometry.warp import gradient_direction, image_gradient
+from nfvo.geometry.warp import gradient_direction, image_gradient, warp_image
 
 CHECKPOINT_FORMAT = "nfvo-confidence"
 CHECKPOINT_VERSION = 1
@@ -51,15 +51,6 @@ KEEP_FRACTIONS = np.linspace(1.0, 0.05, 20)  # sparsification: fractions of pixe
 
 
 # ----------------------------------------------------------------------------------------------- features
-def _warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    import cv2
-
-    h, w = flow.shape[:2]
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    return cv2.remap(np.asarray(image, np.float32), u + flow[..., 0], v + flow[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
-
-
 def flow_features(gray1: np.ndarray, gray2: np.ndarray, flow: np.ndarray, flow_bw: np.ndarray) -> np.ndarray:
     """The scorer's input, (C, H, W) float32 with C = len(FEATURES), for one frame pair and its optical flow.
 
@@ -75,13 +66,13 @@ def flow_features(gray1: np.ndarray, gray2: np.ndarray, flow: np.ndarray, flow_b
     gray1 = np.asarray(gray1, np.float32)
     flow = np.asarray(flow, np.float32)
     h, w = gray1.shape
-    warped = _warp(gray2, flow)
+    warped = warp_image(gray2, flow)
     # global gain/offset match so that exposure jumps of real sequences do not read as flow error
     s1, s2 = gray1.std(), warped.std()
     warped = (warped - warped.mean()) * (s1 / s2 if s2 > 1e-6 else 1.0) + gray1.mean()
     grad = image_gradient(gray1)
     g, mag = gradient_direction(grad)
-    fb = flow + _warp_field(flow_bw, flow)
+    fb = flow + warp_image(flow_bw, flow)
     res = cv2.GaussianBlur(warped, (5, 5), 1.0) - cv2.GaussianBlur(gray1, (5, 5), 1.0)
     gxx = cv2.GaussianBlur(grad[..., 0] ** 2, (0, 0), 2.0)
     gyy = cv2.GaussianBlur(grad[..., 1] ** 2, (0, 0), 2.0)
@@ -267,20 +258,10 @@ def forward_backward_error(flow_fw: np.ndarray, flow_bw: np.ndarray) -> np.ndarr
     Args:
         flow_fw: (H, W, 2) flow of frame i to i+1, pixels. flow_bw: (H, W, 2) flow of frame i+1 to i, pixels.
     """
-    back = _warp_field(flow_bw, flow_fw)
+    back = warp_image(flow_bw, flow_fw)
     return np.linalg.norm(flow_fw + back, axis=-1).astype(np.float32)
 
 
-def _warp_field(field_: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    import cv2
-
-    h, w = flow.shape[:2]
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    return cv2.remap(np.ascontiguousarray(field_, np.float32), u + flow[..., 0], v + flow[..., 1],
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-
-
-# ----------------------------------------------------------------------------------------------- evaluation
 def sparsification(err: np.ndarray, badness: np.ndarray, keep=KEEP_FRACTIONS) -> np.ndarray:
     """Mean error of the pixels kept when keeping the fraction ``keep`` with the lowest ``badness``.
 

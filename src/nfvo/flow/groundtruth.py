@@ -19,7 +19,7 @@ import numpy as np
 from nfvo.errors import SequenceError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
-from nfvo.geometry.warp import flow_from_depth
+from nfvo.geometry.warp import flow_from_depth, warp_image
 from nfvo.synth.render import MIN_GRADIENT, normal_flow_truth
 
 
@@ -59,16 +59,6 @@ def pair_ground_truth(gray0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray,
                            np.asarray(T_rel, np.float64))
 
 
-def warp_back(image1: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """Frame i+1 (H, W) sampled at x + flow(x): frame i as predicted by the flow (bilinear), float32."""
-    import cv2
-
-    h, w = flow.shape[:2]
-    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    return cv2.remap(np.asarray(image1, np.float32), u + flow[..., 0], v + flow[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
-
-
 @dataclass
 class Photometric:
     """|I1 - I0| without warping ("before") and |I1(x + u) - I0(x)| with the flow ("after"), grey levels, over
@@ -87,7 +77,7 @@ def photometric_check(gray0: np.ndarray, gray1: np.ndarray, flow: np.ndarray, va
         nan = float("nan")
         return Photometric(nan, nan, nan, nan, 0)
     before = np.abs(np.asarray(gray1, np.float32) - gray0)[valid]
-    after = np.abs(warp_back(gray1, flow) - gray0)[valid]
+    after = np.abs(warp_image(gray1, flow) - gray0)[valid]
     return Photometric(float(before.mean()), float(after.mean()), float(np.median(before)),
                        float(np.median(after)), int(valid.sum()))
 

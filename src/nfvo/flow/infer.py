@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nfvo.errors import NfvoError
-from nfvo.geometry.warp import gradient_direction, image_gradient
+from nfvo.geometry.warp import gradient_direction, image_gradient, project_on_gradient
 
 METHODS = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium", "farneback")
 DEFAULT_MIN_GRADIENT = 4.0  # grey levels / px below which the gradient direction is noise
@@ -100,7 +100,7 @@ class NormalFlowEstimator:
 
             flow = optical_flow(gray1, gray2, self.method)
         mask = mag >= self.min_gradient
-        n = np.where(mask[..., None], (flow * g).sum(-1, keepdims=True) * g, 0.0).astype(np.float32)
+        n = project_on_gradient(flow, g, mask)
         confidence = None if expected is None else (1.0 / (1.0 + expected)).astype(np.float32)
         # the derivative method yields normal flow directly: there is no optical flow to hand on
         return NormalFlow(n, g, mag, mask, confidence, expected, self.method,

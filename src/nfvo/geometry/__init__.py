@@ -21,8 +21,10 @@ from nfvo.geometry.motion import (
     A_matrix,
     B_matrix,
     discrete_from_velocity,
+    gradient_rows,
     motion_field,
     normal_flow_magnitude,
+    tangent_basis,
     velocity_from_discrete,
 )
 from nfvo.geometry.ned import camera_to_ned, ned_to_camera
@@ -41,6 +43,8 @@ __all__ = [
     "tq_to_matrix",
     "A_matrix",
     "B_matrix",
+    "gradient_rows",
+    "tangent_basis",
     "motion_field",
     "normal_flow_magnitude",
     "discrete_from_velocity",

@@ -38,6 +38,45 @@ def B_matrix(xy):
     return _stack([_stack([x * y, -(x * x + 1), y], -1), _stack([y * y + 1, -x * y, -x], -1)], -2)
 
 
+def gradient_rows(g, xy, axis: int = -1):
+    """The motion-field rows seen along the gradient: a = g.A(x) and b = g.B(x), so that the signed normal flow
+    is n = (1/Z) a.V + b.Omega.
+
+    Args:
+        g: (..., 2) unit gradient directions (calibrated coordinates).
+        xy: (..., 2) calibrated coordinates of the same pixels.
+        axis: where the 3 components go in the result: -1 gives (..., 3); 1 gives the planar (B, 3, N) layout
+            the batched cheirality solver uses for (B, N, 2) inputs.
+    Returns:
+        (a, b), numpy arrays or torch tensors like the inputs.
+    """
+    gx, gy = g[..., 0], g[..., 1]
+    x, y = xy[..., 0], xy[..., 1]
+    a = _stack([-gx, -gy, gx * x + gy * y], axis)
+    b = _stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], axis)
+    return a, b
+
+
+def tangent_basis(V):
+    """Orthonormal tangent basis E (..., 3, 2) of the unit sphere at unit vectors V (..., 3); numpy or torch.
+
+    The helper axis is the one along V's smallest component, so the basis is continuous away from ties.
+    """
+    if type(V).__module__.startswith("torch"):
+        import torch
+
+        helper = torch.zeros_like(V)
+        helper.scatter_(-1, V.abs().argmin(-1, keepdim=True), 1.0)
+        e1 = torch.nn.functional.normalize(torch.linalg.cross(V, helper, dim=-1), dim=-1)
+        return torch.stack([e1, torch.linalg.cross(V, e1, dim=-1)], -1)
+    V = np.asarray(V, np.float64)
+    helper = np.zeros_like(V)
+    np.put_along_axis(helper, np.abs(V).argmin(-1)[..., None], 1.0, -1)
+    e1 = np.cross(V, helper)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return np.stack([e1, np.cross(V, e1)], -1)
+
+
 def motion_field(xy, inv_depth, V, Omega):
     """Instantaneous image motion (..., 2), calibrated units per frame.
 

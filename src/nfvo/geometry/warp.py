@@ -91,22 +91,47 @@ def image_gradient(gray255: np.ndarray) -> np.ndarray:
 
 
 def gradient_direction(grad: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """Unit directions g (H, W, 2) and magnitudes |grad I| (H, W) of a gradient field (H, W, 2)."""
-    gx, gy, mag = _direction_components(grad, eps)
-    g = np.empty(gx.shape + (2,), gx.dtype)
-    g[..., 0], g[..., 1] = gx, gy
-    return g.astype(np.float32, copy=False), mag.astype(np.float32, copy=False)
-
-
-def _direction_components(grad: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """gx, gy of the unit direction and |grad| (each (H, W)), as ``np.linalg.norm`` and a division give them."""
+    """Unit directions g (H, W, 2) and magnitudes |grad I| (H, W) of a gradient field (H, W, 2), float32."""
     grad = np.asarray(grad)
     x, y = grad[..., 0], grad[..., 1]
     mag = x * x
     mag += y * y
     np.sqrt(mag, out=mag)
     den = np.maximum(mag, eps)
-    return x / den, y / den, mag
+    g = np.empty(x.shape + (2,), x.dtype)
+    np.divide(x, den, out=g[..., 0])
+    np.divide(y, den, out=g[..., 1])
+    return g.astype(np.float32, copy=False), mag.astype(np.float32, copy=False)
+
+
+def warp_image(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``image`` sampled at x + flow(x) (bilinear, border replicated), float32 of image's shape.
+
+    Args:
+        image: (H, W) or (H, W, C) values on frame i+1's pixel grid (an image, or a field such as a flow).
+        flow: (H, W, 2) flow of frame i to i+1, pixels.
+    Returns:
+        frame i's view of ``image``: what the flow predicts frame i to be.
+    """
+    import cv2
+
+    h, w = flow.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    return cv2.remap(np.ascontiguousarray(image, np.float32), u + flow[..., 0], v + flow[..., 1],
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def project_on_gradient(flow: np.ndarray, g: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Normal-flow vectors n = (u.g) g (H, W, 2) float32, pixels, of a flow u (H, W, 2) on unit gradient
+    directions g (H, W, 2); zero where ``mask`` (H, W) is False."""
+    d = flow[..., 0] * g[..., 0]
+    d += flow[..., 1] * g[..., 1]
+    if mask is not None:
+        d = np.where(mask, d, 0.0)
+    n = np.empty(d.shape + (2,), np.float32)
+    np.multiply(d, g[..., 0], out=n[..., 0])
+    np.multiply(d, g[..., 1], out=n[..., 1])
+    return n
 
 
 def normal_flow_from_flow(flow: np.ndarray, grad: np.ndarray, min_gradient: float = 1e-3) -> np.ndarray:
@@ -114,16 +139,8 @@ def normal_flow_from_flow(flow: np.ndarray, grad: np.ndarray, min_gradient: floa
 
     Zero where |grad I| < ``min_gradient`` grey levels/px (the direction is undefined there).
     """
-    gx, gy, mag = _direction_components(grad, 1e-6)
-    gx, gy = gx.astype(np.float32, copy=False), gy.astype(np.float32, copy=False)
-    flow = np.asarray(flow)
-    d = flow[..., 0] * gx
-    d += flow[..., 1] * gy
-    n = np.empty(d.shape + (2,), np.float32)
-    np.multiply(d, gx, out=n[..., 0])
-    np.multiply(d, gy, out=n[..., 1])
-    n[~(mag.astype(np.float32, copy=False) >= min_gradient)] = 0.0
-    return n
+    g, mag = gradient_direction(grad)
+    return project_on_gradient(np.asarray(flow), g, mag >= min_gradient)
 
 
 def evaluation_mask(valid: np.ndarray, grad_mag: np.ndarray, top_fraction: float = 0.3) -> np.ndarray:

@@ -26,6 +26,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from nfvo.geometry.motion import gradient_rows, tangent_basis
+
 PENALTIES = ("smooth_hinge2", "hinge2", "l1_hinge", "cauchy_hinge", "gelu")
 METHODS = ("lm", "paper")
 MIN_PIXELS = 30
@@ -121,28 +123,6 @@ def penalty_value(z: torch.Tensor, penalty: str, tau: float) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------- geometry
-def gA_gB(g: torch.Tensor, xy: torch.Tensor):
-    """Rows a = g.A(x) and b = g.B(x), each planar (B, 3, N), for unit gradients g (B, N, 2) at calibrated xy.
-
-    Planar (component-first) layout because batched 3-vector products over N pixels are far faster as three
-    fused multiply-adds than as (N, 3) x (3,) matrix products on a CPU.
-    """
-    gx, gy = g[..., 0], g[..., 1]
-    x, y = xy[..., 0], xy[..., 1]
-    a = torch.stack([-gx, -gy, gx * x + gy * y], 1)
-    b = torch.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
-    return a, b
-
-
-def tangent_basis(V: torch.Tensor) -> torch.Tensor:
-    """Orthonormal tangent basis E (B, 3, 2) of the unit sphere at unit vectors V (B, 3)."""
-    helper = torch.zeros_like(V)
-    helper.scatter_(1, V.abs().argmin(1, keepdim=True), 1.0)
-    e1 = torch.nn.functional.normalize(torch.linalg.cross(V, helper), dim=1)
-    e2 = torch.linalg.cross(V, e1)
-    return torch.stack([e1, e2], -1)
-
-
 def retract(V: torch.Tensor, E: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """V moved by tangent coordinates theta (B, 2) in basis E and normalised back onto the sphere."""
     return torch.nn.functional.normalize(V + (E @ theta.unsqueeze(-1)).squeeze(-1), dim=1)
@@ -185,7 +165,9 @@ def prepare(n, g, xy, weights, valid, scale_of) -> _Data:
     w = torch.where(valid, w, zero)
     count = valid.sum(1)
     w = w / w.sum(1, keepdim=True).clamp(min=torch.finfo(n.dtype).tiny)
-    a, b = gA_gB(g, xy)
+    # planar (B, 3, N): batched 3-vector products over N pixels are far faster as three fused multiply-adds
+    # than as (N, 3) x (3,) matrix products on a CPU
+    a, b = gradient_rows(g, xy, axis=1)
     mag = torch.where(valid, scale_of(n, g, a, b), torch.full_like(n, float("nan")))
     s = torch.nanmedian(mag, dim=1, keepdim=True).values
     s = torch.where(torch.isfinite(s), s, zero)

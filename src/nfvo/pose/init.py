@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfvo.geometry.motion import gradient_rows
+
 INITS = ("posenet", "search", "constant-velocity", "essential")
 
 
@@ -34,14 +36,6 @@ def fibonacci_hemisphere(count: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
 
 
-def _rows(g: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """a = g.A(x) and b = g.B(x), each (N, 3), for unit gradients g (N, 2) at calibrated xy (N, 2)."""
-    gx, gy, x, y = g[:, 0], g[:, 1], xy[:, 0], xy[:, 1]
-    a = np.stack([-gx, -gy, gx * x + gy * y], axis=-1)
-    b = np.stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], axis=-1)
-    return a, b
-
-
 def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.05, ridge: float = 1e-6) -> np.ndarray:
     """Omega (K, 3) rad/frame for each candidate direction V (K, 3), from the pixels where g.A(x).V ~ 0.
 
@@ -51,7 +45,7 @@ def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.05, 
     Args:
         n: (N,) calibrated normal-flow magnitudes; g: (N, 2) calibrated unit gradients; xy: (N, 2) calibrated.
     """
-    a, b = _rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
+    a, b = gradient_rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
     n = np.asarray(n, np.float64)
     ratio = np.abs(V @ a.T) / np.maximum(np.linalg.norm(a, axis=1), 1e-12)  # (K, N)
     m = max(12, int(fraction * len(n)))
@@ -65,7 +59,7 @@ def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.05, 
 
 def cheirality_loss(n, g, xy, V: np.ndarray, Omega: np.ndarray, weights=None) -> np.ndarray:
     """Weighted mean hinge^2 of -rho / median|n| (K,) for candidates V, Omega (K, 3): the layer's objective."""
-    a, b = _rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
+    a, b = gradient_rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
     n = np.asarray(n, np.float64)
     w = np.ones_like(n) if weights is None else np.asarray(weights, np.float64)
     w = w / w.sum()

@@ -1,7 +1,7 @@
 """Pose from normal flow with one positive inverse depth per image patch (a refinement of the cheirality pose).
 
 Each pixel's normal flow obeys ``n_i = rho_i (a_i . V) + b_i . Omega`` (a_i = g_i.A(x_i), b_i = g_i.B(x_i), the
-rows of :func:`nfvo.pose.cheirality.gA_gB`; rho_i = |t| / Z_i > 0). The cheirality layer uses only the sign of
+rows of :func:`nfvo.geometry.motion.gradient_rows`; rho_i = |t| / Z_i > 0). The cheirality layer uses only the sign of
 rho_i, and its objective is flat inside the set of motions that satisfy every sign: on TartanAir P000 that set is
 a few degrees wide, so the layer stops anywhere in it. Here neighbouring pixels share their depth: every pixel of
 a patch gets the same rho_P >= 0, the least-squares one for the current motion (variable projection, closed
@@ -24,6 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from nfvo.geometry.motion import gradient_rows, tangent_basis
 
 PATCH_FRACTION = 1 / 40  # patch side as a fraction of the image width: 16 px at 640, 8 px at 320
 
@@ -61,15 +63,6 @@ def grid_patches(uv: np.ndarray, size: float) -> np.ndarray:
     return np.unique(key, return_inverse=True)[1].reshape(-1)
 
 
-def _tangent(V: np.ndarray) -> np.ndarray:
-    """Orthonormal tangent basis (3, 2) of the unit sphere at unit V."""
-    helper = np.zeros(3)
-    helper[np.argmin(np.abs(V))] = 1.0
-    e1 = np.cross(V, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(V, e1)], 1)
-
-
 def _is_numpy(x) -> bool:
     return isinstance(x, np.ndarray)
 
@@ -85,16 +78,7 @@ class PatchProblem:
     """
 
     def __init__(self, n, g, xy, label, inv):
-        if _is_numpy(n):
-            stack = np.stack
-        else:
-            import torch
-
-            stack = torch.stack
-        gx, gy = g[:, 0], g[:, 1]
-        x, y = xy[:, 0], xy[:, 1]
-        self.A = stack([-gx, -gy, gx * x + gy * y], 1)
-        self.B = stack([gx * x * y + gy * (y * y + 1), -gx * (x * x + 1) - gy * x * y, gx * y - gy * x], 1)
+        self.A, self.B = gradient_rows(g, xy)
         self.n, self.inv, self.w = n, inv, inv * inv
         self.label = label
         self.count = int(label.max()) + 1
@@ -208,7 +192,7 @@ def patch_depth_pose(
 
     def solve(Vs):
         """Trust-region least squares in tangent coordinates p of the sphere at Vs, and Omega."""
-        E = _tangent(Vs)
+        E = tangent_basis(Vs)
 
         def unpack(p):
             v = Vs + E @ p[:2]
