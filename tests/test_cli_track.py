@@ -90,14 +90,14 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path):
     _bad(["track", str(EXAMPLE), *CALIB, "--scale", "gt", "--layout", "folder", "--out", str(out)], out)
 
 
-def test_cli_choices_are_the_library_s():
-    """The CLI restates the choices so that --help imports no NumPy; they must not drift apart."""
-    from nfvo.cli import track as cli_track
-    from nfvo.pose.init import INITS
-    from nfvo.track import FLOWS, REFINES, SCALES
+def test_choices_module_imports_no_numpy():
+    """The one list of choices is what --help reads: it must load without NumPy or torch."""
+    import subprocess
+    import sys
 
-    assert (cli_track._FLOWS, cli_track._INITS, cli_track._SCALES, cli_track._REFINES) == (FLOWS, INITS, SCALES,
-                                                                                          REFINES)
+    code = "import sys, nfvo.choices, nfvo.cli; print('numpy' in sys.modules, 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
 
 
 def test_track_with_essential_start_on_the_example(tmp_path):

@@ -34,17 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import REFINES, SCALES
+from nfvo.choices import TRACK_FLOWS as FLOWS  # noqa: F401
 from nfvo.errors import InputError, NfvoError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse, matrix_to_quat
 from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
 
-SCALES = ("posenet", "gt", "none")
-FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
 FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's; the pipeline adds
 # "solver_error" (numerical failure inside the layer) and "rotation_jump" (every solution left the trust region)
 STAGES = ("read", "flow", "flow_wait", "sample", "init", "solve", "refine", "write")
-REFINES = ("patch", "none")
 
 
 @dataclass

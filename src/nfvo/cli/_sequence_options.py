@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import click
 
-# Same as nfvo.io.sequences.LAYOUTS (not imported: the CLI's start-up reads no NumPy for --help).
-LAYOUTS = ("kitti", "tum", "tartanair", "euroc", "folder", "video")
+from nfvo.choices import LAYOUTS
 
 _OPTIONS = [
     click.option("--layout", type=click.Choice(LAYOUTS), default=None,

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import click
 
+from nfvo.choices import TRAJECTORY_FORMATS
 from nfvo.cli._common import console, print_json, warn
-
-_FORMATS = ("tum", "kitti", "tartanair", "euroc")
 
 _HELP = """Score the estimated trajectory EST against the ground truth GT.
 
@@ -35,8 +34,8 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.command("eval", help=_HELP)
 @click.argument("est", metavar="EST")
 @click.argument("gt", metavar="GT")
-@click.option("--format", "est_format", type=click.Choice(_FORMATS), help="Format of EST (default: detect).")
-@click.option("--gt-format", type=click.Choice(_FORMATS), help="Format of GT (default: detect).")
+@click.option("--format", "est_format", type=click.Choice(TRAJECTORY_FORMATS), help="Format of EST (default: detect).")
+@click.option("--gt-format", type=click.Choice(TRAJECTORY_FORMATS), help="Format of GT (default: detect).")
 @click.option("--est-times", type=click.Path(), help="KITTI times file of EST (one timestamp per line, s).")
 @click.option("--gt-times", type=click.Path(), help="KITTI times file of GT.")
 @click.option(

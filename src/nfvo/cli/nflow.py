@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import click
 
+from nfvo.choices import FLOW_METHODS
 from nfvo.cli._common import err_console, print_json, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
-
-METHOD_CHOICES = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium", "farneback")
 
 
 @click.command()
 @click.argument("path", type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
               help="Output folder: DIR/%06d.npy per pair (float32 H x W x 2, pixels, zeros where undefined).")
-@click.option("--method", type=click.Choice(METHOD_CHOICES), default="nflownet", show_default=True,
+@click.option("--method", type=click.Choice(FLOW_METHODS), default="nflownet", show_default=True,
               help="nflownet (shipped network), classical (coarse-to-fine derivative normal flow), derivative "
                    "(one-step -I_t grad I/|grad I|^2), or an OpenCV optical flow projected on the gradient.")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None,

@@ -6,14 +6,11 @@ import re
 
 import click
 
-from nfvo.cli._common import console, err_console, print_json
-from nfvo.errors import InputError
-
 # Same as nfvo.synth.{layouts.LAYOUTS, camera_paths.PROFILES, scenes.SCENE_KINDS}: not imported, so --help
 # stays fast.
-_LAYOUTS = ("tartanair", "tum", "kitti")
-_PROFILES = ("driving", "handheld", "drone")
-_SCENES = ("room", "corridor", "canyon", "clutter", "desk")
+from nfvo.choices import PROFILES, SCENE_KINDS, SYNTH_LAYOUTS
+from nfvo.cli._common import console, err_console, print_json
+from nfvo.errors import InputError
 
 
 def _size(value: str) -> tuple[int, int]:
@@ -25,11 +22,11 @@ def _size(value: str) -> tuple[int, int]:
 
 @click.command()
 @click.argument("out", type=click.Path())
-@click.option("--layout", type=click.Choice(_LAYOUTS), default="tartanair", show_default=True,
+@click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="tartanair", show_default=True,
               help="On-disk layout to write.")
-@click.option("--profile", type=click.Choice(_PROFILES), default="drone", show_default=True,
+@click.option("--profile", type=click.Choice(PROFILES), default="drone", show_default=True,
               help="Camera motion: driving (KITTI-like), handheld (TUM-like), drone (TartanAir-like).")
-@click.option("--scene", type=click.Choice(_SCENES), default=None,
+@click.option("--scene", type=click.Choice(SCENE_KINDS), default=None,
               help="Scene kind [default: canyon for driving, desk for handheld, clutter for drone].")
 @click.option("--frames", type=click.IntRange(min=2), default=200, show_default=True)
 @click.option("--size", "size_text", default="640x480", show_default=True, help="WIDTHxHEIGHT in pixels.")

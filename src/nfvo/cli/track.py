@@ -6,28 +6,24 @@ from pathlib import Path
 
 import click
 
+from nfvo.choices import DEVICES, INITS, REFINES, SCALES, SCORES, TRACK_FLOWS, WEIGHTINGS
 from nfvo.cli._common import console, err_console, print_json, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 
-# Same as nfvo.track.FLOWS / SCALES / REFINES and nfvo.pose.init.INITS (not imported: --help reads no NumPy).
-_FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
-_INITS = ("posenet", "search", "constant-velocity", "essential")
-_SCALES = ("posenet", "gt", "none")
-_REFINES = ("patch", "none")
 _PIPELINE = [
-    click.option("--flow", type=click.Choice(_FLOWS), default="auto", show_default=True,
+    click.option("--flow", type=click.Choice(TRACK_FLOWS), default="auto", show_default=True,
                  help="Normal flow: auto = NFlowNet when its checkpoint is shipped, else dis-medium; "
                       "groundtruth = from depth + ground-truth poses (evaluation upper bound)."),
     click.option("--weights", type=click.Path(dir_okay=False), default=None,
                  help="NFlowNet checkpoint (implies --flow nflownet) [default: shipped]."),
     click.option("--posenet-weights", type=click.Path(dir_okay=False), default=None,
                  help="PoseNet checkpoint [default: shipped]."),
-    click.option("--init", type=click.Choice(_INITS), default="posenet", show_default=True,
+    click.option("--init", type=click.Choice(INITS), default="posenet", show_default=True,
                  help="Start of the cheirality layer: PoseNet's pose (+ the previous pair's), a coarse search "
                       "over translation directions, the previous pair's solution, or the five-point essential "
                       "matrix of the flow estimator's own optical flow (+ the previous pair's; best on road "
                       "footage such as KITTI)."),
-    click.option("--scale", type=click.Choice(_SCALES), default="posenet", show_default=True,
+    click.option("--scale", type=click.Choice(SCALES), default="posenet", show_default=True,
                  help="Step length: PoseNet's |V|, the ground truth's step length (evaluation protocol: "
                       "needs ground truth), or unit steps."),
     click.option("--work-width", type=click.IntRange(min=32), default=640, show_default=True,
@@ -39,20 +35,20 @@ _PIPELINE = [
                  help="Pixels the cheirality layer sees per pair."),
     click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
                  help="Fraction of valid pixels kept by --score before sampling --max-pixels."),
-    click.option("--score", type=click.Choice(["gradient", "confidence"]), default="confidence", show_default=True,
+    click.option("--score", type=click.Choice(SCORES), default="confidence", show_default=True,
                  help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet's error head; "
                       "for an external flow such as dis-medium the learned scorer nfvo.flow.confidence, which "
                       "costs one backward flow and a small network per pair)."),
-    click.option("--weighting", type=click.Choice(["uniform", "confidence", "gradient"]), default="uniform",
+    click.option("--weighting", type=click.Choice(WEIGHTINGS), default="uniform",
                  show_default=True, help="Per-pixel weights in the cheirality loss."),
-    click.option("--refine", type=click.Choice(_REFINES), default="patch", show_default=True,
+    click.option("--refine", type=click.Choice(REFINES), default="patch", show_default=True,
                  help="Refine the layer's pose with one positive inverse depth per image patch "
                       "(nfvo.pose.patchdepth), on the best --refine-keep pixels by --score."),
     click.option("--refine-keep", type=click.FloatRange(0, 1, min_open=True), default=0.25, show_default=True,
                  help="Fraction of valid pixels the refinement keeps by --score."),
     click.option("--refine-pixels", type=click.IntRange(min=30), default=8000, show_default=True,
                  help="Pixels the refinement sees per pair."),
-    click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+    click.option("--device", type=click.Choice(DEVICES), default="cpu", show_default=True,
                  help="Where the networks run."),
     click.option("--prefetch/--no-prefetch", default=True, show_default=True,
                  help="Compute the next pair's normal flow in a second thread while this pair is solved (same "

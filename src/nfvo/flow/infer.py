@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfvo.choices import FLOW_METHODS as METHODS
 from nfvo.errors import NfvoError
 from nfvo.geometry.warp import gradient_direction, image_gradient, project_on_gradient
 
-METHODS = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium", "farneback")
 DEFAULT_MIN_GRADIENT = 4.0  # grey levels / px below which the gradient direction is noise
 
 

@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import LAYOUTS
 from nfvo.errors import CalibrationError, SequenceError
 from nfvo.geometry.camera import Camera
 
-LAYOUTS = ("kitti", "tum", "tartanair", "euroc", "folder", "video")
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"}
 DEFAULT_FPS = 10.0

@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import TRAJECTORY_FORMATS as FORMATS
 from nfvo.errors import TrajectoryError
 from nfvo.geometry.lie import matrix_to_quat, quat_to_matrix
-
-FORMATS = ("tum", "kitti", "tartanair", "euroc")
 
 # |q| within this of 1 is print rounding, normalised silently; up to _QUAT_WARN it is normalised with a
 # warning; beyond that (or zero) the line is rejected: it is most likely a wrong column order.

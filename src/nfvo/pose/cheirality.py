@@ -26,9 +26,9 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from nfvo.choices import PENALTIES
 from nfvo.geometry.motion import gradient_rows, tangent_basis
 
-PENALTIES = ("smooth_hinge2", "hinge2", "l1_hinge", "cauchy_hinge", "gelu")
 METHODS = ("lm", "paper")
 MIN_PIXELS = 30
 

@@ -22,9 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfvo.choices import INITS  # noqa: F401  (the names this module implements)
 from nfvo.geometry.motion import gradient_rows
-
-INITS = ("posenet", "search", "constant-velocity", "essential")
 
 
 def fibonacci_hemisphere(count: int) -> np.ndarray:

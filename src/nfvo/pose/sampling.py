@@ -17,11 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfvo.choices import SCORES, WEIGHTINGS
 from nfvo.geometry.camera import Camera
 
-SCORES = ("gradient", "confidence")
 SIGMA_FLOOR_PX = 0.1  # px: no pixel's expected error counts as smaller (the error head's calibration starts there)
-WEIGHTINGS = ("uniform", "confidence", "gradient")
 
 
 @dataclass

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-PROFILES = ("driving", "handheld", "drone")
+from nfvo.choices import PROFILES
+
 HANDHELD_TARGET = np.array([0.0, 0.45, 1.2])  # the handheld camera looks down at a desk about 1 m ahead
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import SYNTH_LAYOUTS as LAYOUTS
 from nfvo.errors import InputError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
@@ -42,7 +43,6 @@ from nfvo.synth.render import Nuisance, render
 from nfvo.synth.scenes import SCENE_KINDS, make_scene
 from nfvo.synth.textures import make_bank
 
-LAYOUTS = ("tartanair", "tum", "kitti")
 TUM_T0 = 1300000000.0  # seconds: TUM-like epoch timestamps
 # (fx, fy, cx, cy, width, height) of each layout's real camera (the readers' defaults; KITTI 00-02's P0)
 LAYOUT_CAMERAS = {

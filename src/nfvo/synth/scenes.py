@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SCENE_KINDS = ("room", "corridor", "canyon", "clutter", "desk")
+from nfvo.choices import SCENE_KINDS
 
 
 @dataclass
