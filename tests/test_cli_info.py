@@ -123,3 +123,9 @@ def test_info_does_not_import_torch():
     assert proc.returncode == 0, proc.stderr[-2000:]
     imported = {line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
     assert "numpy" in imported and not any(m == "torch" or m.startswith("torch.") for m in imported)
+
+
+def test_library_parameters_are_shown_as_flags():
+    from nfvo.errors import as_flags
+
+    assert as_flags("pass `skip_bad` or `max_width` (not `3`)") == "pass --skip-bad or --max-width (not `3`)"

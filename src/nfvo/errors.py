@@ -1,4 +1,18 @@
-"""User-facing errors: one line that says what is wrong, where, and what to do. The CLI maps them to exit 2."""
+"""User-facing errors: one line that says what is wrong, where, and what to do. The CLI maps them to exit 2.
+
+A message names the setting that fixes it as the library parameter in backticks, e.g. ``pass `skip_bad` to skip
+bad frames``; the command line shows the same text with its flag (``--skip-bad``), see :func:`as_flags`. So
+the library never speaks of command-line flags, and the two never drift apart.
+"""
+
+import re
+
+_PARAMETER = re.compile(r"`([a-z][a-z0-9_]*)`")
+
+
+def as_flags(message: str) -> str:
+    """``message`` with each backticked parameter written as its command-line flag: `max_width` -> --max-width."""
+    return _PARAMETER.sub(lambda m: "--" + m.group(1).replace("_", "-"), message)
 
 
 class NfvoError(Exception):

@@ -13,7 +13,7 @@ import sys
 import click
 
 from nfvo import __version__
-from nfvo.errors import NfvoError
+from nfvo.errors import NfvoError, as_flags
 
 
 class _Group(click.Group):
@@ -21,7 +21,7 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except NfvoError as exc:
-            click.echo(f"nfvo: error: {exc}", err=True)
+            click.echo(f"nfvo: error: {as_flags(str(exc))}", err=True)
             ctx.exit(2)
 
 
