@@ -87,7 +87,7 @@ class Sources:
 
     def __call__(self, source, g1, g2, gt):
         """(flow, backward flow or None, {ranking: expected error}), each (H, W, 2) / (H, W) px."""
-        from nfvo.flow.confidence import flow_of
+        from nfvo.flow.registry import compute_flow
 
         if source == "groundtruth":
             return gt.flow, None, {}
@@ -97,7 +97,7 @@ class Sources:
             if self.scorer is not None:  # the external-flow scorer applied to NFlowNet's flow, for comparison
                 scores["scorer"] = self.scorer(g1, g2, flow, back)[0]
             return flow, back, scores
-        flow, back = flow_of(source, g1, g2), flow_of(source, g2, g1)
+        flow, back = compute_flow(source, g1, g2), compute_flow(source, g2, g1)
         return flow, back, {} if self.scorer is None else {"learned": self.scorer(g1, g2, flow, back)[0]}
 
 

@@ -84,7 +84,8 @@ def test_gross_errors_at_known_pixels_are_ranked_lowest(synthetic_pair):
     expected, conf = scorer(p.image0, p.image1, flow, back)
     auc = C.roc_auc(expected[usable], bad[usable])
     assert auc >= 0.9, auc
-    assert C.roc_auc(-conf[usable], bad[usable]) == pytest.approx(auc, abs=1e-9)
+    # the same ranking reversed; float32 rounding of 1 / (1 + e) ties a few neighbouring scores
+    assert C.roc_auc(-conf[usable], bad[usable]) == pytest.approx(auc, abs=1e-6)
 
 
 def test_sparsification_and_ause_closed_forms():

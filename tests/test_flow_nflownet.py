@@ -165,7 +165,7 @@ def test_estimator_result_is_typed_and_consistent():
 def test_estimator_refuses_bad_input():
     with pytest.raises(NfvoError, match="unknown normal-flow method"):
         NormalFlowEstimator("raft")
-    with pytest.raises(NfvoError, match="--weights"):
+    with pytest.raises(NfvoError, match="`weights` applies to the nflownet method only"):
         NormalFlowEstimator("classical", weights="x.pt")
     with pytest.raises(NfvoError, match="one size"):
         NormalFlowEstimator("classical")(np.zeros((10, 10)), np.zeros((10, 12)))

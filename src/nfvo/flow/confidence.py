@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.errors import ModelError
+from nfvo.flow.registry import compute_flow
 from nfvo.geometry.warp import gradient_direction, image_gradient, warp_image
 
 CHECKPOINT_FORMAT = "nfvo-confidence"
@@ -246,7 +247,7 @@ def with_confidence(nf, gray1: np.ndarray, gray2: np.ndarray, scorer: Confidence
     if nf.flow is None:
         raise ValueError(f"method {nf.method} returns no optical flow to score")
     if flow_bw is None:
-        flow_bw = flow_of(nf.method, gray2, gray1)
+        flow_bw = compute_flow(nf.method, gray2, gray1)
     expected, conf = scorer(gray1, gray2, nf.flow, flow_bw)
     return dataclasses.replace(nf, confidence=conf, expected_error=expected)
 
@@ -328,17 +329,6 @@ class ConfidenceTrainResult:
     calibration_ause: dict  # on calib_frames, per source: learned / forward-backward / gradient AUSE (px)
 
 
-def flow_of(method: str, gray1: np.ndarray, gray2: np.ndarray) -> np.ndarray:
-    """(H, W, 2) optical flow px of an external method: classical or an OpenCV peer (dis-*, farneback)."""
-    if method == "classical":
-        from nfvo.flow.classical import classical_flow
-
-        return classical_flow(gray1, gray2)
-    from nfvo.flow.peers import optical_flow
-
-    return optical_flow(gray1, gray2, method)
-
-
 def normal_flow_error(flow: np.ndarray, gt_flow: np.ndarray, grad: np.ndarray) -> np.ndarray:
     """|n_hat.g - n.g| (H, W) float32 px: error of the normal-flow magnitude of ``flow`` against ``gt_flow``
     (both (H, W, 2) px) along the unit gradient of ``grad`` (H, W, 2)."""
@@ -400,7 +390,7 @@ def _training_crops(cfg: ConfidenceTrainConfig, rng: np.random.Generator):
     for g1, g2, gt in _items(cfg, cfg.train_frames, cfg.synth_pairs):
         mask = _loss_mask(gt)
         for src in cfg.sources:
-            flow, back = flow_of(src, g1, g2), flow_of(src, g2, g1)
+            flow, back = compute_flow(src, g1, g2), compute_flow(src, g2, g1)
             for f in (flow, corrupt_flow(flow, rng)) if cfg.outlier_copies else (flow,):
                 crops(flow_features(g1, g2, f, back), normal_flow_error(f, gt.flow, gt.grad), mask)
     return torch.from_numpy(np.stack(X)), torch.from_numpy(np.stack(E)), torch.from_numpy(np.stack(M))
@@ -438,7 +428,7 @@ def _calibration_data(scorer_net, cfg: ConfidenceTrainConfig):
         mask = _loss_mask(gt)
         _, mag = gradient_direction(gt.grad)
         for src in cfg.sources:
-            flow, back = flow_of(src, g1, g2), flow_of(src, g2, g1)
+            flow, back = compute_flow(src, g1, g2), compute_flow(src, g2, g1)
             with torch.inference_mode():
                 b = torch.exp(scorer_net(torch.from_numpy(flow_features(g1, g2, flow, back))[None]))[0, 0].numpy()
             d = out[src]

@@ -4,6 +4,8 @@ Example::
 
     est = NormalFlowEstimator("nflownet")          # loads the shipped checkpoint once
     nf = est(frame_i.gray, frame_j.gray)           # NormalFlow: n, g, grad_mag, mask, confidence
+
+The methods themselves, and how to add one, are in :mod:`nfvo.flow.registry`.
 """
 
 from __future__ import annotations
@@ -12,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.choices import FLOW_METHODS as METHODS
 from nfvo.errors import NfvoError
+from nfvo.flow.registry import REGISTRY, flow_method
 from nfvo.geometry.warp import gradient_direction, image_gradient, project_on_gradient
 
 DEFAULT_MIN_GRADIENT = 4.0  # grey levels / px below which the gradient direction is noise
@@ -52,29 +54,25 @@ class NormalFlow:
 
 
 class NormalFlowEstimator:
-    """A reusable normal-flow estimator (holds the network and its weights).
+    """A reusable normal-flow estimator (holds the method's network and weights, if it has any).
 
     Args:
-        method: one of ``METHODS``.
-        weights: NFlowNet checkpoint path (default: the shipped one); only for ``nflownet``.
+        method: one of ``FLOW_METHODS`` (:mod:`nfvo.flow.registry`).
+        weights: checkpoint path for a method that takes one (``nflownet``; default: the shipped one).
         min_gradient: |grad I| (grey levels / px) below which the mask is False and n = 0.
     Raises:
         NfvoError for an unknown method; ModelError for an unreadable checkpoint.
     """
 
     def __init__(self, method: str = "nflownet", weights=None, min_gradient: float = DEFAULT_MIN_GRADIENT):
-        if method not in METHODS:
-            raise NfvoError(f"unknown normal-flow method {method!r}; choose one of {', '.join(METHODS)}")
-        if weights is not None and method != "nflownet":
-            raise NfvoError("--weights applies to --method nflownet only")
+        entry = flow_method(method)
+        if weights is not None and not entry.takes_weights:
+            takes = ", ".join(m for m, e in REGISTRY.items() if e.takes_weights)
+            raise NfvoError(f"`weights` applies to the {takes} method only, not to {method}")
         self.method = method
         self.min_gradient = float(min_gradient)
-        self.model = None
-        self.meta: dict = {}
-        if method == "nflownet":
-            from nfvo.flow.nflownet import load_nflownet
-
-            self.model, self.meta = load_nflownet(weights)
+        self.optical = entry.optical
+        self._flow = entry.build(weights)
 
     def __call__(self, gray1: np.ndarray, gray2: np.ndarray) -> NormalFlow:
         """Normal flow of frame 1 -> frame 2; gray1, gray2 (H, W) float grey levels 0-255, same size."""
@@ -84,27 +82,12 @@ class NormalFlowEstimator:
             raise NfvoError(f"frames must be two grey images of one size, got {gray1.shape} and {gray2.shape}")
         grad = image_gradient(gray1)
         g, mag = gradient_direction(grad)
-        expected = None
-        if self.method == "nflownet":
-            flow, expected = nflownet_flow(self.model, gray1, gray2)
-        elif self.method == "classical":
-            from nfvo.flow.classical import classical_flow
-
-            flow = classical_flow(gray1, gray2)
-        elif self.method == "derivative":
-            from nfvo.flow.classical import derivative_normal_flow
-
-            flow = derivative_normal_flow(gray1, gray2)
-        else:
-            from nfvo.flow.peers import optical_flow
-
-            flow = optical_flow(gray1, gray2, self.method)
+        flow, expected = self._flow(gray1, gray2)
         mask = mag >= self.min_gradient
         n = project_on_gradient(flow, g, mask)
         confidence = None if expected is None else (1.0 / (1.0 + expected)).astype(np.float32)
-        # the derivative method yields normal flow directly: there is no optical flow to hand on
-        return NormalFlow(n, g, mag, mask, confidence, expected, self.method,
-                          None if self.method == "derivative" else flow)
+        # a method that yields normal flow directly has no optical flow to hand on
+        return NormalFlow(n, g, mag, mask, confidence, expected, self.method, flow if self.optical else None)
 
 
 def nflownet_flow(model, gray1: np.ndarray, gray2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
