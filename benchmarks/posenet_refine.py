@@ -41,7 +41,8 @@ def heldout_sets(flow: str = "dis-medium"):
 def pipeline(ckpt, flow: str) -> dict:
     from nfvo.io.sequences import open_sequence
     from nfvo.io.trajectory import read_trajectory
-    from nfvo.track import TrackConfig, track
+    from nfvo.pipeline.config import TrackConfig
+    from nfvo.pipeline.track import track
     from vo_accuracy import pair_errors
 
     seq = open_sequence(P000, start=80, stop=100)

@@ -88,7 +88,7 @@ def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dic
 
 def run_nfvo(seq, name, config):
     from nfvo.io.trajectory import read_trajectory
-    from nfvo.track import track
+    from nfvo.pipeline.track import track
 
     out = OUT / "traj" / f"{name}.txt"
     summary = track(seq, out, config)  # its wall time: reading to written trajectory, networks already loaded
@@ -98,9 +98,9 @@ def run_nfvo(seq, name, config):
 
 def run_posenet_alone(seq, config):
     from nfvo.geometry.motion import discrete_from_velocity
-    from nfvo.track import PairEstimator
+    from nfvo.pipeline.frontend import Frontend
 
-    est = PairEstimator(seq.camera, config)  # loading the networks is not timed, as in run_nfvo
+    est = Frontend(seq.camera, config)  # loading the networks is not timed, as in run_nfvo
     poses, prev = [np.eye(4)], None
     t = time.perf_counter()
     for frame in seq.frames(depth=False):
@@ -141,7 +141,7 @@ def run_opencv(seq, features, gt_steps: bool = False):
 
 
 def methods(has_depth: bool, posenet: bool):
-    from nfvo.track import TrackConfig
+    from nfvo.pipeline.config import TrackConfig
 
     m = {"nfvo (default: --init posenet)": ("nfvo", TrackConfig())}
     for init in ("search", "constant-velocity", "essential"):

@@ -32,3 +32,4 @@ SCENE_KINDS = ("room", "corridor", "canyon", "clutter", "desk")
 # reading and writing
 LAYOUTS = ("kitti", "tum", "tartanair", "euroc", "folder", "video")
 TRAJECTORY_FORMATS = ("tum", "kitti", "tartanair", "euroc")
+OUTPUT_FORMATS = ("tum", "kitti")  # what a streamed run writes

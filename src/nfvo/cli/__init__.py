@@ -23,6 +23,9 @@ class _Group(click.Group):
         except NfvoError as exc:
             click.echo(f"nfvo: error: {as_flags(str(exc))}", err=True)
             ctx.exit(2)
+        except KeyboardInterrupt:  # click would print "Aborted!" and exit 1, the code of a failed CI gate
+            click.echo("nfvo: interrupted", err=True)
+            ctx.exit(130)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

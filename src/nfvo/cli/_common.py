@@ -1,9 +1,15 @@
-"""Output helpers shared by the command modules: rich consoles, JSON, warnings."""
+"""Output helpers shared by the command modules: rich consoles, JSON, warnings, progress.
+
+Outside a terminal (CI logs, nohup, a pipe) nothing is hard-wrapped and progress is a plain line every few
+seconds or every tenth of the work, never a bar drawn only at the end.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import time
 
 import click
 
@@ -17,7 +23,7 @@ def console():
     if _console is None:
         from rich.console import Console
 
-        _console = Console()
+        _console = Console(soft_wrap=True, highlight=False)
     return _console
 
 
@@ -27,7 +33,7 @@ def err_console():
     if _err_console is None:
         from rich.console import Console
 
-        _err_console = Console(stderr=True)
+        _err_console = Console(stderr=True, soft_wrap=True, highlight=False)
     return _err_console
 
 
@@ -51,3 +57,54 @@ def print_json(obj) -> None:
 def warn(message: str) -> None:
     """One warning line on stderr."""
     click.echo(f"nfvo: warning: {message}", err=True)
+
+
+class _PlainProgress:
+    """Progress as plain lines on stderr: at most one every ``every_s`` seconds or tenth of the total."""
+
+    def __init__(self, label: str, total: int, every_s: float = 5.0):
+        self.label, self.total, self.every_s = label, total, every_s
+        self.t0 = self.last_t = time.perf_counter()
+        self.last_done = 0
+
+    def update(self, done: int, info: str = "") -> None:
+        now = time.perf_counter()
+        step = max(1, self.total // 10)
+        if done < self.total and now - self.last_t < self.every_s and done - self.last_done < step:
+            return
+        rate = done / (now - self.t0) if now > self.t0 else float("nan")
+        extra = f", {info}" if info else ""
+        click.echo(f"{self.label}: {done}/{self.total} frames, {rate:.1f} frames/s{extra}", err=True)
+        self.last_t, self.last_done = now, done
+
+
+class _BarProgress:
+    def __init__(self, progress, task):
+        self.progress, self.task = progress, task
+
+    def update(self, done: int, info: str = "") -> None:
+        speed = self.progress.tasks[0].speed
+        self.progress.update(self.task, completed=done, fps=f"{speed:.1f}" if speed else "-", info=info)
+
+
+@contextlib.contextmanager
+def progress(label: str, total: int, enabled: bool = True):
+    """A progress reporter with ``update(done, info="")``: a transient bar on a terminal, plain lines elsewhere,
+    nothing when not ``enabled`` (e.g. under ``--json``)."""
+    if not enabled:
+        yield _Silent()
+        return
+    if not err_console().is_terminal:
+        yield _PlainProgress(label, total)
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} fps"),
+                  TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=err_console(),
+                  transient=True) as bar:
+        yield _BarProgress(bar, bar.add_task(label, total=total, fps="-", info=""))
+
+
+class _Silent:
+    def update(self, done: int, info: str = "") -> None:
+        pass

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import click
 
-from nfvo.cli._common import console, print_json
+from nfvo.cli._common import console, print_json, progress
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
-from nfvo.cli.track import config_from, open_checked, pipeline_options, run_with_progress
+from nfvo.cli.track import config_from, open_checked, pipeline_options
 
 _COLUMNS_HELP = """Columns: index0 index1 t0 t1 (frames, seconds); vx vy vz (unit translation direction, camera frame of
 the first frame: x right, y down, z forward); scale (metres/frame applied to V); wx wy wz (rotation, rad/frame);
@@ -25,35 +27,30 @@ policy (solved | static | pure-rotation | repeat-previous); valid_pixels."""
 @click.option("--json", "as_json", is_flag=True, help="Also print one JSON object: summary and every pair.")
 def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
     import csv
-    import tempfile
-    from pathlib import Path
 
     from nfvo.io.files import atomic_write
-    from nfvo.track import CSV_COLUMNS
+    from nfvo.pipeline.frontend import CSV_COLUMNS, Frontend
+    from nfvo.pipeline.track import pair_results
 
     seq_kwargs = sequence_kwargs(options)
     config = config_from(options)
     sequence = open_checked(seq, seq_kwargs, config)
-    rows = []
-    with atomic_write(out) as fh, tempfile.TemporaryDirectory(prefix="nfvo-pose-") as tmp:
+    frontend = Frontend(sequence.camera, config)  # a bad weights file fails before any output
+    rows, policies = [], Counter()
+    with atomic_write(out) as fh, progress("pose", len(sequence), enabled=not as_json) as bar:
         writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
         writer.writeheader()
-
-        def on_pair(pair):
+        for pair in pair_results(sequence, config, frontend=frontend):
             row = pair.row()
             writer.writerow(row)
-            if as_json:
-                rows.append(row)
-
-        summary = run_with_progress(sequence, Path(tmp) / "traj.txt", config, resume=False, quiet=as_json,
-                                    label="pose", pairs_out=on_pair)
-    d = summary.to_dict()
-    d["out"] = out
+            rows.append(row)
+            policies.update([pair.policy])
+            bar.update(len(rows) + 1, "" if pair.policy == "solved" else pair.policy)
     if as_json:
-        print_json({**d, "pairs": rows})
+        print_json({"out": out, "frames": len(sequence), "pairs": rows, "policies": dict(policies)})
     else:
-        console().print(f"{summary.pairs} pairs -> {out}: {summary.fps:.1f} pairs/s, flow {summary.flow}, "
-                        f"init {config.init}; policies {summary.policies}")
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(policies.items()))
+        console().print(f"{len(rows)} pairs -> {out}: flow {frontend.flow_method}, init {config.init}; {counts}")
 
 
 COMMANDS = [pose_cmd]

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from nfvo.choices import DEVICES, INITS, REFINES, SCALES, SCORES, TRACK_FLOWS, WEIGHTINGS
-from nfvo.cli._common import console, err_console, print_json, warn
+from nfvo.choices import DEVICES, INITS, OUTPUT_FORMATS, REFINES, SCALES, SCORES, TRACK_FLOWS, WEIGHTINGS
+from nfvo.cli._common import console, print_json, progress, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 
 _PIPELINE = [
@@ -65,19 +65,15 @@ def pipeline_options(func):
 
 def config_from(o: dict):
     """TrackConfig from the command's options (pops them)."""
-    from nfvo.track import TrackConfig
+    from nfvo.pipeline.config import TrackConfig
 
     flow = o.pop("flow")
     weights = o.pop("weights")
     if weights is not None and flow == "auto":
         flow = "nflownet"
-    return TrackConfig(flow=flow, flow_weights=weights, init=o.pop("init"), scale=o.pop("scale"),
-                       posenet_weights=o.pop("posenet_weights"), work_width=o.pop("work_width"),
-                       work_height=o.pop("work_height"),
-                       max_pixels=o.pop("max_pixels"), keep=o.pop("keep"), score=o.pop("score"),
-                       weighting=o.pop("weighting"), refine=o.pop("refine"), refine_keep=o.pop("refine_keep"),
-                       refine_pixels=o.pop("refine_pixels"), device=o.pop("device"),
-                       prefetch=o.pop("prefetch"))
+    names = ("init", "scale", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
+             "weighting", "refine", "refine_keep", "refine_pixels", "device", "prefetch")
+    return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
 
 
 def open_checked(path: str, seq_kwargs: dict, config):
@@ -94,44 +90,44 @@ def open_checked(path: str, seq_kwargs: dict, config):
     return seq
 
 
-def run_with_progress(seq, out, config, *, resume, quiet, label, pairs_out=None):
-    from nfvo.track import PairEstimator, track
+def interrupted(out: str) -> None:
+    """The line a user reads after Ctrl-C: how to continue."""
+    click.echo(f"nfvo: interrupted; {out}.partial holds the poses so far: rerun the same command with --resume "
+               "to continue", err=True)
 
-    est = PairEstimator(seq.camera, config)  # loads the networks: a bad weights file fails before any output
-    if quiet:
-        return track(seq, out, config, resume=resume, pairs_out=pairs_out, estimator=est)
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} fps"),
-                  TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=err_console(),
-                  transient=False) as progress:
-        task = progress.add_task(label, total=len(seq), fps="-", info="")
-
-        def on_pair(pair, done):
-            speed = progress.tasks[0].speed
-            progress.update(task, completed=done, fps=f"{speed:.1f}" if speed else "-",
-                            info=f"{pair.policy}" if pair.policy != "solved" else "")
-
-        return track(seq, out, config, resume=resume, on_pair=on_pair, pairs_out=pairs_out, estimator=est)
+def warn_counts(summary) -> None:
+    """Warnings for poses missing from the output and pairs that could not be measured."""
+    if summary.poses < summary.frames:
+        warn(f"wrote {summary.poses} poses for {summary.frames} selected frames (frames were skipped or the "
+             "sequence ended early; see the warnings above)")
+    if summary.failed:
+        warn(f"{summary.failed} of {sum(summary.policies.values())} pairs could not be measured and repeat the "
+             "previous pair's motion")
 
 
 @click.command("track")
 @click.argument("seq", metavar="SEQ")
 @click.option("--out", required=True, type=click.Path(dir_okay=False),
-              help="TUM trajectory (camera-to-world, the sequence's timestamps, first pose identity).")
+              help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity).")
+@click.option("--format", "fmt", type=click.Choice(OUTPUT_FORMATS), default="tum", show_default=True,
+              help="TUM (timestamp tx ty tz qx qy qz qw) or KITTI (12 numbers of the 3x4 pose, no time).")
 @pipeline_options
 @sequence_options
 @click.option("--resume", is_flag=True, help="Continue a killed run from OUT.partial.")
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
               help="PNG of the trajectory against the ground truth (needs ground truth).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary (frames, fps, per-stage ms, flags).")
-def track_cmd(seq: str, out: str, resume: bool, plot: str | None, as_json: bool, **options) -> None:
+def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_json: bool, **options) -> None:
     """Track the camera through SEQ (any layout `nfvo info` reads) and write its trajectory.
 
-    Normal flow -> PoseNet / search start -> cheirality layer -> scale -> chained poses, streamed to OUT.partial
-    and renamed to OUT at the end. With --gt FILE, ATE (Sim3-aligned) and RPE are printed as `nfvo eval` would.
+    Normal flow -> starts -> cheirality layer -> patch-depth refinement -> step lengths -> chained poses,
+    streamed to OUT.partial and renamed to OUT at the end. With --gt FILE, ATE (Sim3-aligned) and RPE are
+    printed as `nfvo eval` would (for EuRoC, against the ground truth moved into the camera frame).
     """
     from nfvo.errors import NfvoError
+    from nfvo.pipeline.frontend import Frontend
+    from nfvo.pipeline.track import track
 
     seq_kwargs = sequence_kwargs(options)
     gt_given = seq_kwargs.get("gt") is not None
@@ -139,19 +135,16 @@ def track_cmd(seq: str, out: str, resume: bool, plot: str | None, as_json: bool,
     sequence = open_checked(seq, seq_kwargs, config)
     if plot and sequence.ground_truth is None:
         raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
-    summary = run_with_progress(sequence, out, config, resume=resume, quiet=as_json, label="track")
-    result = None
-    if gt_given or plot:
-        from nfvo.io.trajectory import read_trajectory
-        from nfvo.metrics.evaluate import EvalOptions, evaluate
-
-        result = evaluate(read_trajectory(out, "tum"), sequence.ground_truth, EvalOptions())
-        if plot:
-            from nfvo.io.files import atomic_path
-            from nfvo.metrics.plots import plot_eval
-
-            with atomic_path(plot) as tmp:
-                plot_eval(result, tmp, title=f"nfvo track {Path(seq).name}  vs  ground truth")
+    frontend = Frontend(sequence.camera, config)  # loads the networks: a bad weights file fails before any output
+    try:
+        with progress("track", len(sequence), enabled=not as_json) as bar:
+            summary = track(sequence, out, config, fmt=fmt, resume=resume, frontend=frontend,
+                            on_pose=lambda pose, done: bar.update(done, _info(pose)))
+    except KeyboardInterrupt:
+        interrupted(out)
+        click.get_current_context().exit(130)
+    warn_counts(summary)
+    result = _evaluate(out, fmt, sequence, plot, seq) if (gt_given or plot) else None
     d = summary.to_dict()
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
@@ -160,14 +153,39 @@ def track_cmd(seq: str, out: str, resume: bool, plot: str | None, as_json: bool,
     if as_json:
         print_json(d)
         return
+    _print_summary(summary, out, config, result)
+
+
+def _info(pose) -> str:
+    return "" if pose.pair is None or pose.pair.policy == "solved" else pose.pair.policy
+
+
+def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
+    from nfvo.io.trajectory import from_poses, read_trajectory
+    from nfvo.metrics.evaluate import EvalOptions, evaluate
+
+    est = read_trajectory(out, fmt)
+    if fmt == "kitti":  # KITTI rows carry no time: they are the sequence's frames in order
+        est = from_poses(sequence.timestamps[: len(est)], est.poses)
+    result = evaluate(est, sequence.ground_truth, EvalOptions())
+    if plot:
+        from nfvo.io.files import atomic_path
+        from nfvo.metrics.plots import plot_eval
+
+        with atomic_path(plot) as tmp:
+            plot_eval(result, tmp, title=f"nfvo track {Path(name).name}  vs  ground truth")
+    return result
+
+
+def _print_summary(summary, out: str, config, result) -> None:
     stages = "  ".join(f"{k} {v:.1f}" for k, v in summary.stage_ms.items())
-    flags = ", ".join(f"{k} {v}" for k, v in sorted(summary.policies.items()))
+    pairs = ", ".join(f"{k} {v}" for k, v in sorted(summary.policies.items()))
     resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
-    console().print(f"{summary.frames} poses -> {out}{resumed}: {summary.fps:.1f} pairs/s at "
+    console().print(f"{summary.poses} poses -> {out}{resumed}: {summary.fps:.1f} pairs/s at "
                     f"{summary.work_size[0]}x{summary.work_size[1]}, flow {summary.flow}, init {config.init}, "
                     f"scale {config.scale}")
     refined = f", refined {summary.refined}" if config.refine != "none" else ""
-    console().print(f"  ms/pair: {stages}   pairs: {flags}{refined}", style="dim")
+    console().print(f"  ms/pair: {stages}   pairs: {pairs}{refined}", style="dim")
     if result is not None:
         console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "
                         f"{result.rpe.trans.rmse:.4f} m   rot {result.rpe.rot.rmse:.4f} deg")

@@ -1,4 +1,5 @@
-"""The pipeline: chaining conventions on real ground truth, pixel sampling, search starts, degenerate policy, resume."""
+"""The pipeline: chaining conventions on real ground truth, pixel sampling, starts, trust region, degenerate policy,
+resume, lock."""
 
 from __future__ import annotations
 
@@ -11,7 +12,17 @@ from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import relative_poses, rotation_angle
 from nfvo.geometry.motion import discrete_from_velocity, normal_flow_magnitude, velocity_from_discrete
 from nfvo.io.trajectory import read_trajectory
-from nfvo.track import TUM_HEADER, PairEstimator, TrackConfig, chain, track, tum_line
+from nfvo.pipeline.backend import chain
+from nfvo.pipeline.config import TrackConfig
+from nfvo.pipeline.frontend import (
+    Frontend,
+    degenerate_policy,
+    refine_pose,
+    select_in_trust_region,
+    working_camera,
+)
+from nfvo.pipeline.output import TUM_HEADER, pose_line
+from nfvo.pipeline.track import track
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
 
@@ -32,7 +43,7 @@ def test_chaining_ground_truth_relative_poses_reproduces_trajectory(shared_data,
     poses = chain(discrete_from_velocity(V, Om), gt.poses[0])
     np.testing.assert_allclose(poses, gt.poses, atol=1e-9)
     out = tmp_path / "traj.txt"
-    out.write_text(TUM_HEADER + "".join(tum_line(t, T) for t, T in zip(gt.timestamps, poses, strict=True)))
+    out.write_text(TUM_HEADER + "".join(pose_line("tum", t, T) for t, T in zip(gt.timestamps, poses, strict=True)))
     back = read_trajectory(out, "tum")
     np.testing.assert_allclose(back.poses, gt.poses, atol=1e-9)
     np.testing.assert_allclose(back.timestamps, gt.timestamps, atol=1e-9)
@@ -96,26 +107,26 @@ def test_search_starts_and_layer_recover_the_motion(V):
 
 @pytest.fixture(scope="module")
 def estimator():
-    return PairEstimator(Camera(160.0, 160.0, 159.75, 119.75, 320, 240),
-                         TrackConfig(flow="dis-fast", init="search", scale="none"))
+    return Frontend(Camera(160.0, 160.0, 159.75, 119.75, 320, 240),
+                    TrackConfig(flow="dis-fast", init="search", scale="none"))
 
 
-def test_degenerate_policy_never_gives_nan(estimator):
-    est = estimator
-    est.prev, est.prev_reliable = None, False
-    V, s, Om, p = est._policy(np.full(3, np.nan), 1.0, np.full(3, np.nan), [], False)
+def test_degenerate_policy_never_gives_nan():
+    V, s, Om, p = degenerate_policy(np.full(3, np.nan), 1.0, np.full(3, np.nan), (), False, None, False)
     assert p == "repeat-previous" and s == 0 and np.all(V == 0) and np.all(Om == 0)  # first pair: identity
-    V, s, Om, p = est._policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ["no_motion"], False)
+    V, s, Om, p = degenerate_policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ("no_motion",), False,
+                                    None, False)
     assert p == "static" and s == 0 and np.all(Om == 0)
-    V, s, Om, p = est._policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ["pure_rotation"], False)
+    V, s, Om, p = degenerate_policy(np.array([0, 0, 1.0]), 1.0, np.array([0, 0.01, 0]), ("pure_rotation",), False,
+                                    None, False)
     assert p == "pure-rotation" and s == 0 and np.all(V == 0) and Om[1] == 0.01
-    est.prev, est.prev_reliable = (np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.02, 0.0])), True
-    for flags, V_in in ((["too_few_pixels"], np.zeros(3)), (["bad_start"], np.array([1.0, 0, 0])),
-                        ([], np.full(3, np.nan))):
-        V, s, Om, p = est._policy(V_in, 2.0, np.zeros(3), flags, False)
+    prev = (np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.02, 0.0]))
+    for flags, V_in in ((("too_few_pixels",), np.zeros(3)), (("bad_start",), np.array([1.0, 0, 0])),
+                        ((), np.full(3, np.nan))):
+        V, s, Om, p = degenerate_policy(V_in, 2.0, np.zeros(3), flags, False, prev, True)
         assert p == "repeat-previous" and s == pytest.approx(0.3) and np.allclose(V, [0, 0, 1])
         assert np.allclose(Om, [0, 0.02, 0])
-    V, s, Om, p = est._policy(np.array([0, 0, 2.0]), 0.5, np.zeros(3), [], True)
+    V, s, Om, p = degenerate_policy(np.array([0, 0, 2.0]), 0.5, np.zeros(3), (), True, prev, True)
     assert p == "solved" and np.allclose(V, [0, 0, 1]) and s == 0.5
     T = discrete_from_velocity(s * V, Om)[0]
     assert np.isfinite(T).all() and rotation_angle(T[None, :3, :3])[0] == 0
@@ -130,7 +141,7 @@ def test_a_pair_without_texture_is_flagged_and_chained(estimator):
     f0 = Frame(0, 0.0, flat, None, None, None, "a")
     f1 = Frame(1, 0.1, flat, None, None, None, "b")
     pair = est(f0, f1)
-    assert pair.flags == ["too_few_pixels"] and pair.policy == "repeat-previous"
+    assert pair.flags == ("too_few_pixels",) and pair.policy == "repeat-previous" and pair.failed
     np.testing.assert_array_equal(pair.T_rel, np.eye(4))
 
 
@@ -143,37 +154,32 @@ def test_resume_gives_the_same_trajectory(tmp_path):
     full_summary = track(seq, full, cfg)
     killed = tmp_path / "killed.txt"
 
-    def die(pair, done):
+    def die(pose, done):
         if done == 9:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        track(seq, killed, cfg, on_pair=die)
+        track(seq, killed, cfg, on_pose=die)
     assert not killed.exists() and (tmp_path / "killed.txt.partial").exists()
     summary = track(seq, killed, cfg, resume=True)
     assert summary.resumed_from == 9 and summary.pairs == 11
     assert summary.refined == full_summary.refined > 0  # the count survives the resume
     assert killed.read_bytes() == full.read_bytes()
-    assert not (tmp_path / "killed.txt.partial").exists()
-    assert len(read_trajectory(full, "tum")) == 20
+    assert not (tmp_path / "killed.txt.partial").exists() and not (tmp_path / "killed.txt.lock").exists()
+    assert len(read_trajectory(full, "tum")) == 20 and summary.poses == 20
 
 
-def test_rotation_trust_region_rejects_far_solutions(estimator):
-    from types import SimpleNamespace
-
-    import torch
-
-    est = estimator
-    ref = (np.array([0.0, 0.0, 1.0]), np.radians([0.0, 2.0, 0.0]), "posenet")
+def test_rotation_trust_region_rejects_far_solutions():
+    ref = np.radians([0.0, 2.0, 0.0])
     # start 1 has the lowest loss but 11 deg/frame of yaw (the spurious KITTI minimum); start 0 is near the prior
-    res = SimpleNamespace(Omega=torch.tensor(np.radians([[0.0, 2.5, 0.0], [0.0, 11.0, 0.0]])),
-                          loss=torch.tensor([1e-2, 1e-5]))
-    assert est._select(res, 1, ref) == (0, False)
-    res.Omega[0, 1] = np.radians(5.0)
-    assert est._select(res, 1, ref) == (1, True)
-    assert est._select(res, 1, None) == (1, False)  # --init search: no prior, no trust region
-    V, s, Om, p = est._policy(np.array([0.0, 0, 1]), 0.4, ref[1], ["rotation_jump"], False)
-    assert p == "prior" and s == 0.4 and np.allclose(Om, ref[1])
+    Omega, loss = np.radians([[0.0, 2.5, 0.0], [0.0, 11.0, 0.0]]), np.array([1e-2, 1e-5])
+    assert select_in_trust_region(Omega, loss, 1, ref, 2.0) == (0, False)
+    Omega[0, 1] = np.radians(5.0)
+    assert select_in_trust_region(Omega, loss, 1, ref, 2.0) == (1, True)
+    assert select_in_trust_region(Omega, loss, 1, None, 2.0) == (1, False)  # --init search: no trust region
+    assert select_in_trust_region(Omega, np.array([np.nan, 1e-5]), 1, ref, 20.0) == (1, False)
+    V, s, Om, p = degenerate_policy(np.array([0.0, 0, 1]), 0.4, ref, ("rotation_jump",), False, None, False)
+    assert p == "prior" and s == 0.4 and np.allclose(Om, ref)
 
 
 def test_prefetch_gives_the_same_bytes(tmp_path):
@@ -197,22 +203,20 @@ def test_confidence_ranking_scores_external_flows():
 
     seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75, stop=2)
     f0, f1 = list(seq.frames(depth=False))
-    est = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="confidence"))
+    est = Frontend(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="confidence"))
     assert est.scorer is not None
     nf = est.normal_flow(f0, f1)
     assert nf.confidence is not None and nf.confidence.shape == nf.mask.shape
     assert 0 < float(nf.confidence.min()) <= float(nf.confidence.max()) <= 1
     pair = est(f0, f1)
     assert np.isfinite(pair.T_rel).all()
-    plain = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="gradient"))
+    plain = Frontend(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none", score="gradient"))
     assert plain.scorer is None and plain.normal_flow(f0, f1).confidence is None
 
 
 @pytest.mark.parametrize(("size", "work"), [((640, 480), (320, 240)), ((1241, 376), (640, 194)),
                                             ((752, 480), (376, 240)), ((320, 200), (320, 200))])
 def test_working_size_fits_the_box_and_keeps_the_aspect(size, work):
-    from nfvo.track import working_camera
-
     cam = Camera(400.0, 400.0, size[0] / 2 - 0.5, size[1] / 2 - 0.5, *size)
     w = working_camera(cam, 640, 240)
     assert (w.width, w.height) == work
@@ -293,18 +297,18 @@ def test_refinement_outside_the_trust_region_keeps_the_layer_pose():
 
     seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75, stop=2)
     f0, f1 = list(seq.frames(depth=False))
-    est = PairEstimator(seq.camera, TrackConfig(flow="dis-fast", init="search", scale="none"))
+    cfg = TrackConfig(flow="dis-fast", init="search", scale="none")
+    est = Frontend(seq.camera, cfg)
     nf = est.normal_flow(f0, f1)
     V, Om = np.array([0.0, 0.0, 1.0]), np.zeros(3)
-    far = (V, np.radians([0.0, 20.0, 0.0]), "posenet")
-    V2, Om2, taken = est._refine(nf, V, Om, far, 0)
+    V2, Om2, taken = refine_pose(cfg, nf, est.work, V, Om, np.radians([0.0, 20.0, 0.0]), 0)
     assert not taken and V2 is V and Om2 is Om
-    V3, Om3, taken = est._refine(nf, V, Om, None, 0)
+    V3, Om3, taken = refine_pose(cfg, nf, est.work, V, Om, None, 0)
     assert taken and abs(np.linalg.norm(V3) - 1) < 1e-9 and not np.array_equal(Om3, Om)
 
 
 def test_unknown_refine_is_refused():
     from nfvo.errors import NfvoError
 
-    with pytest.raises(NfvoError, match="--refine"):
-        PairEstimator(Camera(300.0, 300.0, 159.5, 119.5, 320, 240), TrackConfig(refine="bundle", flow="dis-fast"))
+    with pytest.raises(NfvoError, match="`refine`"):
+        Frontend(Camera(300.0, 300.0, 159.5, 119.5, 320, 240), TrackConfig(refine="bundle", flow="dis-fast"))

@@ -1,0 +1,445 @@
+"""One frame pair, as small steps: normal flow -> pixels -> starts -> cheirality layer -> trust region ->
+patch-depth refinement -> step length -> degenerate-pair policy (:class:`Frontend`).
+
+Conventions: poses camera-to-world ``T_wc`` (metres; camera x right, y down, z forward). A pair (i -> j) gives
+``T_rel = T_wc(i)^-1 T_wc(j)`` built from the layer's unit V, the step length s and Omega as
+``discrete_from_velocity(s V, Omega)`` (R = exp(Omega), t = s V), and the chain is ``T_wc(j) = T_wc(i) T_rel``.
+
+Degenerate pairs (the layer's flags) never give a NaN pose (:func:`degenerate_policy`):
+
+- ``no_motion`` (static pair): identity motion.
+- ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined).
+- ``rotation_jump`` (every solution of the layer left the rotation trust region around the reference start):
+  the reference start's pose, policy ``prior``.
+- ``too_few_pixels``, ``bad_start``, ``solver_error`` (a numerical failure inside the layer), non-finite output,
+  or a solve the layer calls unreliable while the previous pair was reliable: the previous pair's motion is
+  repeated (constant velocity); identity for the first pair.
+
+Where to change the start policy: :func:`choose_starts` (which starts the layer gets and which is the trust
+region's reference) and :func:`select_in_trust_region` (which solution is kept).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nfvo.errors import InputError, NfvoError
+from nfvo.geometry.camera import Camera
+from nfvo.geometry.lie import inverse
+from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
+from nfvo.pipeline.config import TrackConfig
+
+LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
+FAILED_POLICY = "repeat-previous"  # the policy of a pair whose motion could not be measured
+FAILURE_FLAGS = ("too_few_pixels", "bad_start", "solver_error")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PairResult:
+    """One frame pair (i -> j) after the whole frontend.
+
+    Attributes:
+        index0, index1: frame positions in the sequence; t0, t1: their timestamps (s).
+        V: (3,) unit translation direction, camera frame at i (zero for static / pure-rotation pairs).
+        scale: metres per frame applied to V (1 for ``scale=none``).
+        Omega: (3,) rad/frame, camera frame at i.
+        T_rel: (4, 4) pose of camera j in camera i's frame as chained.
+        loss, violation_rate, iterations, converged, reliable: the cheirality layer's diagnostics.
+        flags: degeneracy flags that were set (:data:`LAYER_FLAGS`, ``solver_error``, ``rotation_jump``).
+        init: which start won (``posenet``, ``previous``, ``search``, ``essential``, ``none``); policy: what the
+            chain used (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
+        valid_pixels: pixels the layer used. refined: the patch-depth refinement's pose was taken.
+        ms: per-stage milliseconds.
+    """
+
+    index0: int
+    index1: int
+    t0: float
+    t1: float
+    V: np.ndarray
+    scale: float
+    Omega: np.ndarray
+    T_rel: np.ndarray
+    loss: float
+    violation_rate: float
+    iterations: int
+    converged: bool
+    reliable: bool
+    flags: tuple[str, ...]
+    init: str
+    policy: str
+    valid_pixels: int
+    refined: bool = False
+    ms: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        """The pair's motion could not be measured (its pose repeats the previous pair's)."""
+        return self.policy == FAILED_POLICY and any(f in FAILURE_FLAGS for f in self.flags)
+
+    def row(self) -> dict:
+        """Flat dict for CSV / JSON (keys :data:`CSV_COLUMNS`)."""
+        return {name: get(self) for name, get in _COLUMNS.items()}
+
+
+_COLUMNS = {
+    "index0": lambda p: p.index0, "index1": lambda p: p.index1, "t0": lambda p: p.t0, "t1": lambda p: p.t1,
+    "vx": lambda p: float(p.V[0]), "vy": lambda p: float(p.V[1]), "vz": lambda p: float(p.V[2]),
+    "scale": lambda p: p.scale,
+    "wx": lambda p: float(p.Omega[0]), "wy": lambda p: float(p.Omega[1]), "wz": lambda p: float(p.Omega[2]),
+    "loss": lambda p: p.loss, "violation_rate": lambda p: p.violation_rate, "iterations": lambda p: p.iterations,
+    "converged": lambda p: p.converged, "reliable": lambda p: p.reliable, "flags": lambda p: "|".join(p.flags),
+    "init": lambda p: p.init, "policy": lambda p: p.policy, "valid_pixels": lambda p: p.valid_pixels,
+    "refined": lambda p: p.refined,
+}
+CSV_COLUMNS = tuple(_COLUMNS)
+
+
+@dataclass(frozen=True)
+class LayerPose:
+    """The layer's chosen solution of one pair: V (3,) unit and Omega (3,) rad/frame (camera frame at i), its
+    diagnostics, the flags that were set and the name of the start it came from."""
+
+    V: np.ndarray
+    Omega: np.ndarray
+    loss: float
+    violation_rate: float
+    iterations: int
+    converged: bool
+    reliable: bool
+    flags: tuple[str, ...]
+    init: str
+
+    @classmethod
+    def failed(cls, flag: str) -> LayerPose:
+        """No solution: NaN motion for a numerical failure, zero motion otherwise."""
+        fill = np.nan if flag == "solver_error" else 0.0
+        return cls(np.full(3, fill), np.full(3, fill), float("nan"), float("nan"), 0, False, False, (flag,), "none")
+
+
+@dataclass
+class Reference:
+    """The start the trust region is centred on: V (3,), Omega (3,) rad/frame, and its name."""
+
+    V: np.ndarray
+    Omega: np.ndarray
+    name: str
+
+
+# ----------------------------------------------------------------------------------------------- steps
+def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
+    """The camera of the frames shrunk to fit in max_width x max_height (aspect kept), or ``camera`` if they fit."""
+    s = min(max_width / camera.width, max_height / camera.height)
+    if s >= 1:
+        return camera
+    return camera.resized(max(1, int(round(camera.width * s))), max(1, int(round(camera.height * s))))
+
+
+def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed: int):
+    """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
+
+    Args:
+        cfg: the settings (``init``, ``previous_start``, ``search_*``).
+        sample: the layer's :class:`~nfvo.pose.sampling.PixelSample` (calibrated units).
+        nf: the pair's NormalFlow (its optical flow feeds the essential start).
+        prior: PoseNet's (V metres/frame, Omega rad/frame), camera frame at i, or None.
+        prev: the previous pair's (t (3,) metres/frame, Omega (3,) rad/frame), or None.
+        K: (3, 3) intrinsics of the working frames, pixels.
+        seed: the pair's seed (RANSAC, sampling).
+    """
+    from nfvo.pose.cheirality import MIN_PIXELS
+    from nfvo.pose.init import Start, essential_start, search_starts
+
+    V, O, names = [], [], []
+
+    def add(v, o, name):
+        V.append(np.asarray(v, np.float64)), O.append(np.asarray(o, np.float64)), names.append(name)
+
+    if cfg.init == "essential" and nf.flow is not None:
+        trust = nf.grad_mag if nf.confidence is None else nf.confidence
+        es = essential_start(nf.flow, np.where(nf.mask, trust, 0.0), K, seed=seed)
+        if es is not None:
+            add(*es, "essential")
+    if prior is not None and (cfg.init == "posenet" or (cfg.init == "essential" and not names)):
+        add(*prior, "posenet")
+    moving_prev = prev is not None and np.linalg.norm(prev[0]) > 0
+    if moving_prev and (cfg.init == "constant-velocity" or (cfg.init != "search" and cfg.previous_start)):
+        add(*prev, "previous")
+    if (cfg.init == "search" or not names) and len(sample) >= MIN_PIXELS:
+        sub = slice(None, None, max(1, len(sample) // 800))  # the search needs no more pixels than this
+        sv, so = search_starts(sample.n[sub], sample.g[sub], sample.xy[sub], sample.weights[sub],
+                               directions=cfg.search_directions, best=cfg.search_best,
+                               omega_prior=None if prev is None else prev[1])
+        for v, o in zip(sv, so, strict=True):
+            add(v, o, "search")
+    if not names:
+        return None, None
+    ref = Reference(V[0], O[0], names[0]) if cfg.init != "search" and names[0] != "search" else None
+    return Start(np.stack(V), np.stack(O), names), ref
+
+
+def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, ref_omega: np.ndarray | None,
+                           limit_deg: float | None) -> tuple[int, bool]:
+    """The lowest-loss solution whose Omega is within ``limit_deg`` of the reference's; (index, jumped).
+
+    The cheirality objective alone has spurious near-zero minima at large rotations traded against a lateral
+    translation (the two fields look alike in a narrow field of view: on KITTI it prefers ~11 deg/frame of
+    yaw with a sideways V to the true forward motion), so a solution may not move far from a good start.
+
+    Args:
+        Omega: (K, 3) rad/frame, the layer's solutions from each start. loss: (K,) their losses (NaN = failed).
+        best: the index of the lowest loss overall (returned when there is no reference or limit).
+        ref_omega: (3,) rad/frame, the reference start's rotation, or None.
+        limit_deg: the trust region's radius, deg/frame, or None.
+    Returns:
+        (index, jumped): jumped is True when every solution left the region (the index is then ``best``).
+    """
+    if ref_omega is None or limit_deg is None:
+        return best, False
+    dist = np.linalg.norm(np.asarray(Omega, np.float64) - ref_omega, axis=1)
+    loss = np.where(np.isfinite(loss) & (dist <= np.radians(limit_deg)), loss, np.inf)
+    if not np.isfinite(loss).any():
+        return best, True
+    return int(np.argmin(loss)), False
+
+
+def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None) -> LayerPose:
+    """The layer from every start (one batch), the trust region, and the chosen solution as a LayerPose."""
+    import torch
+
+    from nfvo.pose.init import solve_multistart
+
+    try:
+        with torch.no_grad():
+            res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
+    except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
+        return LayerPose.failed("solver_error")
+    k, jumped = select_in_trust_region(res.Omega.double().numpy(), res.loss.double().numpy(), k,
+                                       None if ref is None else ref.Omega, cfg.max_rotation_change)
+    row = res[k]
+    flags = tuple(f for f in LAYER_FLAGS if row[f])
+    pose = LayerPose(np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64), float(row["loss"]),
+                     float(row["violation_rate"]), int(row["iterations"]), bool(row["converged"]),
+                     bool(row["reliable"]), flags, start.names[k])
+    if not jumped:
+        return pose
+    # every solution left the trust region: keep the reference start
+    V = ref.V / max(np.linalg.norm(ref.V), 1e-12)
+    return LayerPose(V, ref.Omega.copy(), pose.loss, pose.violation_rate, pose.iterations, pose.converged, False,
+                     (*flags, "rotation_jump"), ref.name)
+
+
+def refine_pose(cfg: TrackConfig, nf, work: Camera, V: np.ndarray, Om: np.ndarray, ref_omega: np.ndarray | None,
+                seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(V, Omega, taken) after :func:`nfvo.pose.patchdepth.patch_depth_pose` from the layer's (V, Omega) (camera
+    frame at i, unit V, rad/frame) on its own sample; the layer's pose where there are too few pixels or the
+    refined rotation leaves the trust region around ``ref_omega``."""
+    from nfvo.pose.cheirality import MIN_PIXELS
+    from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches, patch_depth_pose
+    from nfvo.pose.sampling import sample_pixels
+
+    s = sample_pixels(nf, work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score, seed=seed)
+    if len(s) < MIN_PIXELS:
+        return V, Om, False
+    r = patch_depth_pose(s.n, s.g, s.xy, grid_patches(s.uv, PATCH_FRACTION * work.width), V, Om, sigma=s.sigma)
+    limit = cfg.max_rotation_change
+    if not (np.isfinite(r.V).all() and np.isfinite(r.Omega).all()) or (
+            ref_omega is not None and limit is not None and np.linalg.norm(r.Omega - ref_omega) > np.radians(limit)):
+        return V, Om, False
+    return r.V, r.Omega, True
+
+
+def step_length(scale: str, f0, f1, prior, prev) -> float:
+    """Metres per frame of a pair: PoseNet's |V| (``posenet``), the ground truth's (``gt``; the previous step,
+    else 1, where a frame has none), or 1 (``none``). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
+    None; prev: the previous pair's (t, Omega) or None."""
+    if scale == "gt":
+        if f0.gt_pose is None or f1.gt_pose is None:
+            step = 0.0 if prev is None else float(np.linalg.norm(prev[0]))
+            return step if step > 0 else 1.0
+        return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
+    if scale == "posenet" and prior is not None:
+        return float(np.linalg.norm(prior[0]))
+    return 1.0
+
+
+def degenerate_policy(V, scale: float, Om, flags, reliable: bool, prev, prev_reliable: bool):
+    """The policy of the module docstring: (V (3,) unit or zero, scale, Omega (3,), policy name).
+
+    Args:
+        V: (3,) the solved direction (any norm); scale: its step length; Om: (3,) rad/frame; flags: the pair's
+            flags; reliable: the layer's verdict; prev: the previous pair's (t, Omega) or None; prev_reliable:
+            whether that pair was solved and reliable.
+    """
+    finite = np.isfinite(V).all() and np.isfinite(Om).all() and np.isfinite(scale)
+    if finite and "no_motion" in flags:
+        return np.zeros(3), 0.0, np.zeros(3), "static"
+    if finite and "pure_rotation" in flags:
+        return np.zeros(3), 0.0, Om, "pure-rotation"
+    if finite and "rotation_jump" in flags:
+        return V, scale, Om, "prior"
+    if not finite or any(f in flags for f in ("too_few_pixels", "bad_start")) or (not reliable and prev_reliable):
+        if prev is None:
+            return np.zeros(3), 0.0, np.zeros(3), FAILED_POLICY
+        t, w = prev
+        s = float(np.linalg.norm(t))
+        return (t / s if s > 0 else np.zeros(3)), s, w.copy(), FAILED_POLICY
+    return V / np.linalg.norm(V), scale, Om, "solved"
+
+
+def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work: Camera):
+    """NormalFlow from frame i's depth and the ground-truth relative pose, at the working resolution."""
+    import cv2
+
+    from nfvo.flow.infer import DEFAULT_MIN_GRADIENT, NormalFlow
+    from nfvo.geometry.warp import flow_from_depth, gradient_direction, image_gradient, project_on_gradient
+
+    if f0.depth is None or f1.depth is None or f0.gt_pose is None or f1.gt_pose is None:
+        raise InputError(f"{f0.path}: ground-truth normal flow needs depth and ground-truth poses for every frame")
+    size = (work.width, work.height)
+    d0, d1 = (d if d.shape[::-1] == size else cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+              for d in (f0.depth, f1.depth))
+    flow, valid = flow_from_depth(d0, inverse(f0.gt_pose) @ f1.gt_pose, work, d1)
+    g, mag = gradient_direction(image_gradient(gray0_work))
+    mask = valid & (mag >= DEFAULT_MIN_GRADIENT)
+    return NormalFlow(project_on_gradient(flow, g, mask), g, mag, mask, None, None, "groundtruth", flow)
+
+
+# ----------------------------------------------------------------------------------------------- the frontend
+class _Clock:
+    """Accumulates milliseconds per stage into ``ms``."""
+
+    def __init__(self, ms: dict):
+        self.ms, self.t = ms, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (now - self.t)
+        self.t = now
+
+
+class Frontend:
+    """Relative motion of consecutive frame pairs of one camera (see the module docstring).
+
+    Holds the networks and the previous pair's motion (for the previous-pair start and the degenerate policy).
+    Call it with consecutive frames in order; :meth:`state` / :meth:`restore` carry that memory across a resume.
+    """
+
+    def __init__(self, camera: Camera, config: TrackConfig):
+        from nfvo.flow.infer import NormalFlowEstimator
+
+        config.validate()
+        if config.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise NfvoError("`device` cuda: no CUDA device is available; use cpu")
+        self.config, self.camera = config, camera
+        self.work = working_camera(camera, config.work_width, config.work_height)
+        self.flow_method = resolve_flow(config.flow)
+        self.flow = None
+        if self.flow_method != "groundtruth":
+            weights = config.flow_weights if self.flow_method == "nflownet" else None
+            self.flow = NormalFlowEstimator(self.flow_method, weights)
+        self.posenet = None
+        if config.init == "posenet" or config.scale == "posenet":
+            from nfvo.pose.posenet import load_posenet
+
+            self.posenet = load_posenet(config.posenet_weights, device=config.device)
+        self.scorer = None  # the learned confidence scorer, for external flows ranked or weighted by confidence
+        if "confidence" in (config.score, config.weighting) and self.flow_method not in ("nflownet", "groundtruth"):
+            from nfvo.flow.confidence import load_confidence
+
+            self.scorer = load_confidence()
+        if config.refine == "patch":
+            import scipy.optimize  # noqa: F401  (its import, ~0.4 s, is start-up, not the first pair's time)
+        self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
+        self.prev_reliable = False
+
+    def state(self) -> dict:
+        """The memory of the previous pair, JSON-ready."""
+        return {"prev": None if self.prev is None else [self.prev[0].tolist(), self.prev[1].tolist()],
+                "prev_reliable": self.prev_reliable}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state`'s output."""
+        p = state.get("prev")
+        self.prev = None if p is None else (np.array(p[0]), np.array(p[1]))
+        self.prev_reliable = bool(state.get("prev_reliable", False))
+
+    def normal_flow(self, f0, f1):
+        """NormalFlow of the pair (two :class:`~nfvo.io.sequences.Frame`) at the working resolution."""
+        g0, g1 = (self._work_gray(f) for f in (f0, f1))
+        if self.flow_method == "groundtruth":
+            return groundtruth_normal_flow(f0, f1, g0, self.camera, self.work)
+        nf = self.flow(g0, g1)
+        if self.scorer is not None:
+            from nfvo.pose.sampling import with_scorer_confidence
+
+            nf = with_scorer_confidence(nf, g0, g1, self.scorer)
+        return nf
+
+    def timed_normal_flow(self, f0, f1):
+        """(NormalFlow, milliseconds) of the pair, for a prefetching thread."""
+        t = time.perf_counter()
+        nf = self.normal_flow(f0, f1)
+        return nf, 1e3 * (time.perf_counter() - t)
+
+    def _work_gray(self, frame) -> np.ndarray:
+        if (self.work.width, self.work.height) == (self.camera.width, self.camera.height):
+            return frame.gray
+        import cv2
+
+        return cv2.resize(frame.gray, (self.work.width, self.work.height), interpolation=cv2.INTER_AREA)
+
+    def __call__(self, f0, f1, ms: dict | None = None, nf=None) -> PairResult:
+        """Motion of the pair (f0 -> f1), two frames of one camera; ``nf``: their normal flow when already
+        computed (prefetched); ``ms`` receives per-stage milliseconds."""
+        from nfvo.pose.cheirality import MIN_PIXELS
+        from nfvo.pose.sampling import sample_pixels
+
+        cfg, seed = self.config, int(f0.index)
+        ms = {} if ms is None else ms
+        clock = _Clock(ms)
+        if nf is None:
+            nf = self.normal_flow(f0, f1)
+            clock.lap("flow")
+        sample = sample_pixels(nf, self.work, max_pixels=cfg.max_pixels, keep=cfg.keep, score=cfg.score,
+                               weighting=cfg.weighting, seed=seed)
+        clock.lap("sample")
+        prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
+        start, ref = choose_starts(cfg, sample, nf, prior, self.prev, self.work.K, seed)
+        clock.lap("init")
+        if start is None or len(sample) < MIN_PIXELS:
+            layer = LayerPose.failed("too_few_pixels")
+        else:
+            layer = solve_layer(cfg, sample, start, ref)
+        clock.lap("solve")
+        V, Om, refined = layer.V, layer.Omega, False
+        if cfg.refine == "patch" and not layer.flags and np.isfinite(V).all() and np.isfinite(Om).all():
+            V, Om, refined = refine_pose(cfg, nf, self.work, V, Om, None if ref is None else ref.Omega, seed)
+        clock.lap("refine")
+        scale = step_length(cfg.scale, f0, f1, prior, self.prev)
+        V, scale, Om, policy = degenerate_policy(V, scale, Om, layer.flags, layer.reliable, self.prev,
+                                                 self.prev_reliable)
+        T_rel = discrete_from_velocity(scale * V, Om)[0]
+        t, w = velocity_from_discrete(T_rel[None])
+        self.prev, self.prev_reliable = (t[0], w[0]), policy == "solved" and layer.reliable
+        return PairResult(index0=int(f0.index), index1=int(f1.index), t0=float(f0.timestamp),
+                          t1=float(f1.timestamp), V=V, scale=float(scale), Omega=Om, T_rel=T_rel, loss=layer.loss,
+                          violation_rate=layer.violation_rate, iterations=layer.iterations,
+                          converged=layer.converged, reliable=layer.reliable, flags=layer.flags, init=layer.init,
+                          policy=policy, valid_pixels=len(sample), refined=refined, ms=ms)
+
+
+def resolve_flow(method: str) -> str:
+    """``auto`` -> ``nflownet`` when the shipped checkpoint exists, else ``dis-medium``."""
+    if method != "auto":
+        return method
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[1] / "weights" / "nflownet.pt"
+    return "nflownet" if shipped.is_file() else "dis-medium"
