@@ -72,7 +72,7 @@ def test_kitti_dataset_layout_times_and_camera2(tmp_path):
     (seq_dir / "times.txt").write_text("\n".join(f"{0.1037 * i:.6e}" for i in range(4)) + "\n")
     rows = [np.hstack([np.eye(3), [[0.0], [0.0], [float(i)]]]).reshape(-1) for i in range(4)]
     np.savetxt(tmp_path / "dataset" / "poses" / "07.txt", rows)
-    with pytest.raises(SequenceError, match="image_0.*--camera"):
+    with pytest.raises(SequenceError, match="image_0.*`camera`"):
         open_sequence(seq_dir, camera=0)
     seq = open_sequence(seq_dir, camera=2)
     assert (seq.camera.fx, seq.camera.fy, seq.camera.cx, seq.camera.cy) == (700, 701, 30, 20)
@@ -85,7 +85,7 @@ def test_kitti_dataset_layout_times_and_camera2(tmp_path):
     # default camera: the only image_N present
     assert open_sequence(seq_dir).camera.fx == 700
     (seq_dir / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    with pytest.raises(CalibrationError, match="P2.*--fx"):
+    with pytest.raises(CalibrationError, match="P2.*`fx`"):
         open_sequence(seq_dir, camera=2)
     assert open_sequence(seq_dir, camera=2, fx=500).camera.cx == pytest.approx(29.5)
 
@@ -269,7 +269,7 @@ def test_tum_fr1_undistorts_and_unknown_camera_needs_flags(tmp_path):
     f = seq[0]
     assert not np.array_equal(f.color, _texture(480, 640, 0))  # remapped
     other, _, _ = _tum_fixture(tmp_path / "b", name="my_recording", n=2)
-    with pytest.raises(CalibrationError, match="freiburg.*--fx"):
+    with pytest.raises(CalibrationError, match="freiburg.*`fx`"):
         open_sequence(other)
     seq = open_sequence(other, fx=525, fy=525, cx=319.5, cy=239.5)
     assert seq.camera == Camera(525, 525, 319.5, 239.5, 640, 480) and not seq.undistorted
@@ -290,7 +290,7 @@ def test_tum_ground_truth_not_covering_frames_warns(tmp_path):
 
 def test_folder_natural_sort_fov_times(tmp_path):
     folder = _image_folder(tmp_path, names=["img10.png", "img2.png", "img1.png"])
-    with pytest.raises(CalibrationError, match="--fx.*--fov"):
+    with pytest.raises(CalibrationError, match="`fx`.*`fov`"):
         open_sequence(folder)
     seq = open_sequence(folder, fov=90.0)
     assert seq.camera == Camera.from_fov(90.0, 64, 48)
@@ -381,7 +381,7 @@ def test_corrupt_image_in_the_middle(tmp_path):
     folder = _image_folder(tmp_path, n=6)
     (folder / "frame3.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     seq = open_sequence(folder, fx=40)
-    with pytest.raises(SequenceError, match=r"frame3\.png: cannot decode.*--skip-bad"):
+    with pytest.raises(SequenceError, match=r"frame3\.png: cannot decode.*`skip_bad`"):
         list(seq)
     seen = []
     seq = open_sequence(folder, fx=40, skip_bad=True, warn=seen.append)
@@ -405,11 +405,11 @@ def test_mixed_sizes(tmp_path):
 
 def test_bad_options(tmp_path):
     folder = _image_folder(tmp_path, n=2)
-    with pytest.raises(SequenceError, match="--resize or --max-width"):
+    with pytest.raises(SequenceError, match="`resize` or `max_width`"):
         open_sequence(folder, fx=10, resize=10, max_width=10)
-    with pytest.raises(SequenceError, match="--camera"):
+    with pytest.raises(SequenceError, match="`camera`"):
         open_sequence(folder, fx=10, camera=1)
-    with pytest.raises(SequenceError, match="--fov"):
+    with pytest.raises(SequenceError, match="`fov`"):
         open_sequence(folder, fov=200)
     with pytest.raises(SequenceError, match="rgb.txt"):
         open_sequence(folder, layout="tum")

@@ -1,22 +1,9 @@
 """Image sequences of every layout behind one interface: frames, timestamps, the camera, ground truth, depth.
 
-Layouts (detected from the folder, ``layout=`` overrides):
-
-- ``kitti``: ``image_0`` (``camera=2`` for ``image_2``), ``calib.txt`` (``P0:`` / ``P2:`` rows), ``times.txt``
-  (absent: nominal 10 Hz and a warning), ground truth ``poses/<name>.txt`` beside the sequence's folder
-  (``<root>/poses/<name>.txt``) or two levels up (``dataset/sequences/XX`` + ``dataset/poses/XX.txt``).
-- ``tum``: ``rgb.txt``, ``depth.txt`` (16-bit PNG, 5000 per metre), ``groundtruth.txt``; intrinsics of fr1/fr2/fr3
-  from the folder name (TUM's published values). fr1 and fr2 images and depth are undistorted here with TUM's
-  published coefficients, keeping those intrinsics (fr3 images are already undistorted), rather than
-  the ROS default 525 525 319.5 239.5 on raw images; the residual error of that default is what we avoid.
-- ``tartanair``: ``image_left/*_left.png``, ``depth_left/*_left_depth.npy``, ``pose_left.txt`` (NED, converted by
-  the trajectory reader); fx = fy = 320, cx = 320, cy = 240; timestamps frame index / fps (10 Hz).
-- ``euroc``: ``mav0/cam0/data.csv`` + ``data/``, ``sensor.yaml`` (pinhole, radial-tangential or equidistant,
-  undistorted here), ground truth ``mav0/state_groundtruth_estimate0/data.csv`` (body poses) moved into the
-  camera with ``T_BS``.
-- ``folder``: images in natural order, intrinsics from ``fx/fy/cx/cy`` or ``fov``; timestamps from a ``times.txt``
-  beside them or frame index / fps.
-- ``video``: any file OpenCV opens; timestamps frame index / its frame rate.
+The layouts (KITTI, TUM RGB-D, TartanAir, EuRoC, a folder of images, a video) and what each reads are
+described in :mod:`nfvo.io.layouts`; ``layout=`` overrides the detected one. :func:`open_sequence` reads the
+layout, selects frames, resolves the camera (:func:`nfvo.io.calibration.resolve_camera`: undistortion, the
+caller's intrinsics, resizing) and attaches the ground truth (:func:`nfvo.io.groundtruth.attach_ground_truth`).
 
 Ground truth is always camera-to-world in the camera convention (x right, y down, z forward), associated to the
 frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp within 20 ms otherwise.
@@ -24,34 +11,29 @@ frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp 
 
 from __future__ import annotations
 
-import json
 import os
-import re
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from nfvo.choices import LAYOUTS
-from nfvo.errors import CalibrationError, SequenceError
+from nfvo.errors import SequenceError
 from nfvo.geometry.camera import Camera
+from nfvo.io.calibration import resolve_camera
+from nfvo.io.groundtruth import GroundTruth, attach_ground_truth
+from nfvo.io.imagefile import header_size, read_image
+from nfvo.io.layouts import READERS, Request, Source, detect_layout
+from nfvo.io.layouts.base import DEFAULT_FPS, IMAGE_SUFFIXES, SYNTH_METADATA, VIDEO_SUFFIXES
+from nfvo.io.layouts.tartanair import TARTANAIR_INTRINSICS, TARTANAIR_SIZE
+from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"}
-VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"}
-DEFAULT_FPS = 10.0
-GT_MAX_DIFF = 0.02  # seconds, nearest-timestamp association (TUM's associate.py default)
-TUM_DEPTH_FACTOR = 5000.0  # depth PNG units per metre
-TARTANAIR_INTRINSICS = (320.0, 320.0, 320.0, 240.0)
-TARTANAIR_SIZE = (640, 480)  # every TartanAir frame is rendered at this size with these intrinsics
-# TUM RGB-D published colour intrinsics and distortion (k1 k2 p1 p2 k3); fr3 images are already undistorted.
-TUM_CAMERAS = {
-    "freiburg1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
-    "freiburg2": ((520.9, 521.0, 325.1, 249.7), (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
-    "freiburg3": ((535.4, 539.2, 320.1, 247.6), None),
-}
-_CALIB_FLAGS = "--fx --fy --cx --cy (pixels) or --fov DEG"
+__all__ = [
+    "DEFAULT_FPS", "IMAGE_SUFFIXES", "SYNTH_METADATA", "TARTANAIR_INTRINSICS", "TARTANAIR_SIZE", "TUM_CAMERAS",
+    "TUM_DEPTH_FACTOR", "VIDEO_SUFFIXES", "Frame", "Sequence", "detect_layout", "open_sequence",
+]
 
 
 @dataclass(frozen=True)
@@ -64,7 +46,7 @@ class Frame:
         gray: (H, W) float32 grey levels 0-255, undistorted and resized like ``Sequence.camera``.
         color: (H, W, 3) uint8 BGR, or None for grayscale sources.
         depth: (H, W) float32 z-depth in metres (NaN where unknown), or None.
-        gt_pose: (4, 4) float64 camera-to-world ground-truth pose of this frame, or None.
+        gt_pose: (4, 4) float64 camera-to-world ground-truth pose of this frame, metres, or None.
         path: the file it came from (``video.mp4#123`` for video frames).
     """
 
@@ -77,387 +59,9 @@ class Frame:
     path: str
 
 
-@dataclass
-class _Source:
-    """What a layout reader finds, before selection, undistortion and resizing."""
-
-    layout: str
-    root: Path
-    images: list[str]
-    timestamps: np.ndarray
-    timestamps_from: str
-    K: tuple[float, float, float, float] | None = None
-    K_size: tuple[int, int] | None = None  # image size K belongs to, when frames may come resized (TartanAir)
-    distortion: tuple[str, np.ndarray] | None = None  # ("radtan" | "equidistant", coefficients)
-    depths: list[str | None] | None = None
-    gt: object | None = None  # Trajectory, camera-to-world
-    gt_by_index: bool = False
-    calib_from: str = ""
-    calib_missing: str = ""  # why K is None, for the error message
-    T_BS: np.ndarray | None = None  # EuRoC: camera-to-body; ground truth (body poses) is moved by it
-    notes: list[str] = field(default_factory=list)
-
-
-def _natural_key(name: str):
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
-
-
-def _list_images(folder: Path) -> list[Path]:
-    return sorted(
-        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
-        key=lambda p: _natural_key(p.name),
-    )
-
-
-def _read_number_column(path: Path) -> np.ndarray:
-    try:
-        values = [float(line.split()[0]) for line in path.read_text().splitlines() if line.strip()]
-    except (ValueError, OSError) as exc:
-        raise SequenceError(f"{path}: cannot read timestamps ({exc}); fix or remove the file") from None
-    return np.asarray(values, dtype=np.float64)
-
-
-def _read_trajectory(path: Path, fmt: str | None, *, fps: float, warn, times_path=None):
-    from nfvo.io.trajectory import read_trajectory
-
-    return read_trajectory(path, fmt, fps=fps, times_path=times_path, warn=warn)
-
-
-# --------------------------------------------------------------------------------------------- layouts
-
-
-def _kitti(root: Path, camera: int | None, fps: float | None, warn) -> _Source:
-    cams = sorted(int(p.name[6:]) for p in root.glob("image_[0-9]") if p.is_dir())
-    if camera is None:
-        camera = 0 if 0 in cams or not cams else cams[0]
-    image_dir = root / f"image_{camera}"
-    if not image_dir.is_dir():
-        raise SequenceError(f"{image_dir}: no such folder (cameras here: {cams or 'none'}); pass --camera N")
-    images = _list_images(image_dir)
-    notes: list[str] = []
-    K = None
-    calib = root / "calib.txt"
-    if calib.is_file():
-        for line in calib.read_text().splitlines():
-            if line.startswith(f"P{camera}:"):
-                try:
-                    P = np.asarray([float(v) for v in line.split()[1:]], dtype=np.float64).reshape(3, 4)
-                except ValueError:
-                    raise CalibrationError(f"{calib}: bad P{camera}: row; fix it or pass {_CALIB_FLAGS}") from None
-                K = (P[0, 0], P[1, 1], P[0, 2], P[1, 2])
-    times = root / "times.txt"
-    if times.is_file():
-        timestamps, from_ = _read_number_column(times), "times.txt"
-        if len(timestamps) != len(images):
-            raise SequenceError(
-                f"{times} has {len(timestamps)} lines for {len(images)} images in {image_dir}; fix or remove it"
-            )
-    else:
-        rate = fps or DEFAULT_FPS
-        timestamps, from_ = np.arange(len(images)) / rate, f"nominal {rate:g} Hz"
-        if fps is None:
-            notes.append(f"{root}: no times.txt; assuming the nominal KITTI rate of {rate:g} Hz (pass --fps)")
-    gt = None
-    for cand in (root.parent / "poses" / f"{root.name}.txt", root.parent.parent / "poses" / f"{root.name}.txt"):
-        if cand.is_file():
-            gt = _read_trajectory(
-                cand, "kitti", fps=fps or DEFAULT_FPS, warn=warn, times_path=times if times.is_file() else None
-            )
-            break
-    missing = f"{calib} has no P{camera}: row" if calib.is_file() else "no calib.txt"
-    return _Source("kitti", root, [str(p) for p in images], timestamps, from_, K=K, gt=gt, gt_by_index=True,
-                   calib_from=f"{calib.name} P{camera}" if K else "", calib_missing=missing, notes=notes)
-
-
-def _read_assoc_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    stamps, names = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            stamps.append(float(parts[0]))
-            names.append(parts[1])
-        except (ValueError, IndexError):
-            raise SequenceError(f"{path}:{n}: expected 'timestamp filename'; fix the line") from None
-    return np.asarray(stamps, dtype=np.float64), names
-
-
-def _nearest(query: np.ndarray, ref: np.ndarray, max_diff: float) -> np.ndarray:
-    """Index into sorted ``ref`` of the nearest value to each ``query`` within ``max_diff``, else -1."""
-    if len(ref) == 0:
-        return np.full(len(query), -1)
-    j = np.clip(np.searchsorted(ref, query), 1, max(len(ref) - 1, 1))
-    j0 = np.clip(j - 1, 0, len(ref) - 1)
-    j = np.where(np.abs(ref[j0] - query) <= np.abs(ref[np.minimum(j, len(ref) - 1)] - query), j0,
-                 np.minimum(j, len(ref) - 1))
-    return np.where(np.abs(ref[j] - query) <= max_diff, j, -1)
-
-
-SYNTH_METADATA = "nfvo_synth.json"  # written by `nfvo synth` beside the layout it writes
-
-
-def _synth_camera(root: Path) -> tuple[tuple[float, float, float, float], tuple[int, int]] | None:
-    """(fx, fy, cx, cy) and (width, height) recorded by ``nfvo synth`` in the sequence folder, if any."""
-    meta = root / SYNTH_METADATA
-    if not meta.is_file():
-        return None
-    try:
-        info = json.loads(meta.read_text())
-        c = info["camera"]
-        return (float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"])), (int(info["width"]),
-                                                                                   int(info["height"]))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise CalibrationError(f"{meta}: unreadable camera ({exc}); fix the file or pass --fx --fy --cx --cy") from exc
-
-
-def _tum(root: Path, fps: float | None, warn) -> _Source:
-    stamps, names = _read_assoc_list(root / "rgb.txt")
-    order = np.argsort(stamps, kind="stable")
-    stamps, names = stamps[order], [names[i] for i in order]
-    depths = None
-    if (root / "depth.txt").is_file():
-        d_stamps, d_names = _read_assoc_list(root / "depth.txt")
-        d_order = np.argsort(d_stamps, kind="stable")
-        match = _nearest(stamps, d_stamps[d_order], GT_MAX_DIFF)
-        depths = [str(root / d_names[d_order[j]]) if j >= 0 else None for j in match]
-    K = distortion = K_size = None
-    calib_from = ""
-    for key, (k, d) in TUM_CAMERAS.items():
-        if key in root.name:
-            K, calib_from = k, f"TUM {key} published"
-            distortion = ("radtan", np.asarray(d)) if d else None
-    synth = _synth_camera(root)
-    if synth is not None:
-        (K, K_size), distortion, calib_from = synth, None, SYNTH_METADATA
-    gt = None
-    if (root / "groundtruth.txt").is_file():
-        gt = _read_trajectory(root / "groundtruth.txt", "tum", fps=fps or DEFAULT_FPS, warn=warn)
-    return _Source("tum", root, [str(root / n) for n in names], stamps, "rgb.txt", K=K, K_size=K_size,
-                   distortion=distortion, depths=depths, gt=gt, calib_from=calib_from,
-                   calib_missing=f"cannot tell the TUM camera (freiburg1/2/3) from the folder name {root.name!r}")
-
-
-def _tartanair(root: Path, fps: float | None, warn) -> _Source:
-    images = sorted((root / "image_left").glob("*_left.png"), key=lambda p: _natural_key(p.name))
-    rate = fps or DEFAULT_FPS
-    depths = None
-    if (root / "depth_left").is_dir():
-        depths = []
-        for p in images:
-            d = root / "depth_left" / f"{p.stem}_depth.npy"
-            depths.append(str(d) if d.is_file() else None)
-    gt = None
-    if (root / "pose_left.txt").is_file():
-        gt = _read_trajectory(root / "pose_left.txt", "tartanair", fps=rate, warn=warn)
-    K, K_size, calib_from = TARTANAIR_INTRINSICS, TARTANAIR_SIZE, "TartanAir default"
-    synth = _synth_camera(root)
-    if synth is not None:
-        (K, K_size), calib_from = synth, SYNTH_METADATA
-    return _Source("tartanair", root, [str(p) for p in images], np.arange(len(images)) / rate,
-                   f"frame index / {rate:g} Hz", K=K, K_size=K_size, depths=depths, gt=gt, gt_by_index=True,
-                   calib_from=calib_from)
-
-
-def _yaml_list(text: str, key: str) -> list[float] | None:
-    m = re.search(rf"^\s*{key}\s*:\s*\[([^\]]*)\]", text, re.M)
-    if not m:
-        return None
-    return [float(v) for v in m.group(1).replace("\n", " ").split(",") if v.strip()]
-
-
-def _yaml_scalar(text: str, key: str) -> str | None:
-    m = re.search(rf"^\s*{key}\s*:\s*([^#\n]+)", text, re.M)
-    return m.group(1).strip().strip("'\"") if m else None
-
-
-def _euroc_camera(yaml_path: Path) -> tuple[tuple, tuple | None, np.ndarray, float | None]:
-    """Intrinsics, distortion, T_BS (4, 4) and rate of an ASL ``sensor.yaml`` (a tiny parser, no PyYAML)."""
-    try:
-        text = yaml_path.read_text()
-        intr = _yaml_list(text, "intrinsics")
-        coeffs = _yaml_list(text, "distortion_coefficients")
-        m = re.search(r"T_BS\s*:.*?data\s*:\s*\[([^\]]*)\]", text, re.S)
-        T_BS = np.asarray([float(v) for v in m.group(1).split(",")], dtype=np.float64).reshape(4, 4) if m else None
-        rate = _yaml_scalar(text, "rate_hz")
-    except (OSError, ValueError) as exc:
-        raise CalibrationError(f"{yaml_path}: cannot parse ({exc}); fix it or pass {_CALIB_FLAGS}") from None
-    model = (_yaml_scalar(text, "camera_model") or "pinhole").lower()
-    if intr is None or len(intr) != 4 or model != "pinhole":
-        raise CalibrationError(f"{yaml_path}: no pinhole 'intrinsics: [fu, fv, cu, cv]'; pass {_CALIB_FLAGS}")
-    dist_model = (_yaml_scalar(text, "distortion_model") or "radial-tangential").lower()
-    distortion = None
-    if coeffs and any(coeffs):
-        if dist_model in ("radial-tangential", "radtan", "plumb_bob"):
-            distortion = ("radtan", np.asarray(coeffs))
-        elif dist_model in ("equidistant", "fisheye"):
-            distortion = ("equidistant", np.asarray(coeffs))
-        else:
-            raise CalibrationError(f"{yaml_path}: unsupported distortion_model {dist_model!r}; undistort first")
-    if T_BS is None:
-        T_BS = np.eye(4)
-    return tuple(intr), distortion, T_BS, float(rate) if rate else None
-
-
-def _euroc_cam_dir(root: Path, camera: int | None) -> Path:
-    cam = f"cam{camera or 0}"
-    for cand in (root / "mav0" / cam, root / cam, root):
-        if (cand / "data.csv").is_file() and (cand / "data").is_dir():
-            return cand
-    raise SequenceError(f"{root}: no mav0/{cam}/data.csv with a data/ folder; check the path or pass --camera N")
-
-
-def _euroc(root: Path, camera: int | None, fps: float | None, gt_override: bool, warn) -> _Source:
-    cam_dir = _euroc_cam_dir(root, camera)
-    stamps_ns, names = [], []
-    for n, line in enumerate((cam_dir / "data.csv").read_text().splitlines(), 1):
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = [p.strip() for p in line.split(",")]
-        try:
-            stamps_ns.append(int(parts[0]))
-            names.append(parts[1])
-        except (ValueError, IndexError):
-            raise SequenceError(f"{cam_dir / 'data.csv'}:{n}: expected 'timestamp_ns,filename'") from None
-    order = np.argsort(stamps_ns, kind="stable")
-    timestamps = np.asarray(stamps_ns, dtype=np.int64)[order] * 1e-9
-    images = [str(cam_dir / "data" / names[i]) for i in order]
-    K = distortion = None
-    T_BS = np.eye(4)
-    if (cam_dir / "sensor.yaml").is_file():
-        K, distortion, T_BS, _ = _euroc_camera(cam_dir / "sensor.yaml")
-    gt = None
-    mav0 = cam_dir.parent
-    gt_csv = mav0 / "state_groundtruth_estimate0" / "data.csv"
-    if not gt_override and gt_csv.is_file():
-        gt = _read_trajectory(gt_csv, "euroc", fps=fps or DEFAULT_FPS, warn=warn)
-    return _Source("euroc", root, images, timestamps, "data.csv", K=K, distortion=distortion, gt=gt,
-                   calib_from=f"{cam_dir.name}/sensor.yaml" if K else "", T_BS=T_BS,
-                   calib_missing=f"no {cam_dir / 'sensor.yaml'}")
-
-
-def _folder(root: Path, fps: float | None) -> _Source:
-    images = _list_images(root)
-    times = root / "times.txt"
-    notes: list[str] = []
-    if times.is_file():
-        timestamps, from_ = _read_number_column(times), "times.txt"
-        if len(timestamps) != len(images):
-            raise SequenceError(f"{times} has {len(timestamps)} lines for {len(images)} images; fix or remove it")
-    else:
-        rate = fps or DEFAULT_FPS
-        timestamps, from_ = np.arange(len(images)) / rate, f"frame index / {rate:g} Hz"
-        if fps is None:
-            notes.append(f"{root}: no timestamps; assuming {rate:g} Hz (pass --fps)")
-    return _Source("folder", root, [str(p) for p in images], timestamps, from_, notes=notes)
-
-
-def _video(path: Path, fps: float | None) -> _Source:
-    import cv2
-
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise SequenceError(f"{path}: OpenCV cannot open this video; convert it (e.g. ffmpeg -i IN out.mp4)")
-    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    native = cap.get(cv2.CAP_PROP_FPS)
-    cap.release()
-    notes = []
-    rate = fps or (native if native and np.isfinite(native) and native > 0 else None)
-    if rate is None:
-        rate = DEFAULT_FPS
-        notes.append(f"{path}: no frame rate in the video; assuming {rate:g} Hz (pass --fps)")
-    images = [f"{path}#{i}" for i in range(max(count, 0))]
-    return _Source("video", path, images, np.arange(len(images)) / rate, f"video {rate:g} Hz", notes=notes)
-
-
-def detect_layout(path: str | os.PathLike) -> tuple[str, Path]:
-    """The layout of a sequence path and the root it reads from (an ``image_0`` folder gives its KITTI parent).
-
-    Raises SequenceError when the path is missing or holds nothing readable.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise SequenceError(f"{path}: no such file or folder; check the path")
-    if path.is_file():
-        if path.suffix.lower() in IMAGE_SUFFIXES:
-            raise SequenceError(f"{path}: a single image, not a sequence; pass the folder that holds the images")
-        return "video", path
-    if re.fullmatch(r"image_\d", path.name) and (path.parent / "calib.txt").is_file():
-        return "kitti", path.parent
-    if path.name == "image_left" and (path.parent / "pose_left.txt").is_file():
-        return "tartanair", path.parent
-    if any((path / f"image_{i}").is_dir() for i in range(4)):
-        return "kitti", path
-    if (path / "sequences").is_dir():  # a KITTI dataset root: read its sequence when there is one
-        seqs = sorted(p for p in (path / "sequences").iterdir() if p.is_dir())
-        if len(seqs) == 1:
-            return detect_layout(seqs[0])
-        if seqs:
-            raise SequenceError(f"{path}: a KITTI dataset of {len(seqs)} sequences; pass one, e.g. {seqs[0]}")
-    if (path / "rgb.txt").is_file():
-        return "tum", path
-    if (path / "image_left").is_dir():
-        return "tartanair", path
-    if any((c / "data.csv").is_file() for c in (path / "mav0" / "cam0", path / "cam0", path)):
-        return "euroc", path
-    if path.name == "data" and (path.parent / "data.csv").is_file():
-        return "euroc", path.parent
-    if _list_images(path):
-        return "folder", path
-    videos = [p for p in path.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES]
-    hint = f" (it holds a video: pass {videos[0]})" if len(videos) == 1 else ""
-    raise SequenceError(f"{path}: no images and no known dataset layout found{hint}; pass a folder of images")
-
-
-# --------------------------------------------------------------------------------------------- decoding
-
-
-def _undistortion(K: tuple, distortion: tuple[str, np.ndarray], width: int, height: int):
-    """Remap tables and the pinhole camera of the undistorted image (same size).
-
-    Radial-tangential: the new camera is K itself. Equidistant (fisheye): OpenCV's new camera with balance 0.
-    """
-    import cv2
-
-    Km = np.array([[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]])
-    model, coeffs = distortion
-    size = (width, height)
-    if model == "equidistant":
-        D = np.asarray(coeffs[:4], dtype=np.float64).reshape(4, 1)
-        newK = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(Km, D, size, np.eye(3), balance=0.0)
-        maps = cv2.fisheye.initUndistortRectifyMap(Km, D, np.eye(3), newK, size, cv2.CV_16SC2)
-    else:
-        # Keep K (as TUM's and EuRoC's published pipelines do): square pixels stay square; EuRoC's barrel
-        # distortion leaves every pixel valid, TUM fr1/fr2 lose ~6 % in the corners (border replicated).
-        D = np.asarray(coeffs, dtype=np.float64)
-        newK = Km
-        maps = cv2.initUndistortRectifyMap(Km, D, None, newK, size, cv2.CV_16SC2)
-    return maps, Camera(float(newK[0, 0]), float(newK[1, 1]), float(newK[0, 2]), float(newK[1, 2]), width, height)
-
-
-def _png_jpeg_size(path: str) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header without decoding, or None if not recognised."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(65536)
-    except OSError:
-        return None
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if head[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(head):
-            if head[i] != 0xFF:
-                return None
-            marker = head[i + 1]
-            seg = int.from_bytes(head[i + 2 : i + 4], "big")
-            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                return int.from_bytes(head[i + 7 : i + 9], "big"), int.from_bytes(head[i + 5 : i + 7], "big")
-            i += 2 + seg
-    return None
-
-
 class _Bad:
+    """A frame that could not be delivered, and why."""
+
     def __init__(self, index: int, path: str, reason: str):
         self.index, self.path, self.reason = index, path, reason
 
@@ -475,6 +79,7 @@ class Sequence:
         frame_indices: (N,) indices of the selected frames in the full sequence.
         ground_truth: ``Trajectory`` (camera-to-world) at the timestamps of the frames it covers, or None.
         gt_path: file the ground truth came from, or None.
+        gt_frame: which frame the ground-truth poses are of, in words (EuRoC: body poses moved by ``T_BS``).
         has_depth: whether frames carry depth.
         undistorted: whether frames are undistorted here (the camera is then the new pinhole camera).
         warnings: the non-fatal problems found so far (bad frames skipped during iteration are appended).
@@ -482,9 +87,9 @@ class Sequence:
     Iterating yields ``Frame`` objects, decoded lazily in background threads; ``seq[i]`` decodes one.
     """
 
-    def __init__(self, src: _Source, *, camera: Camera, source_size: tuple[int, int], selection: np.ndarray,
-                 undistort_maps, gt_poses: np.ndarray | None, gt_path: str | None, skip_bad: bool,
-                 warn: Callable[[str], None] | None, calib_from: str):
+    def __init__(self, src: Source, *, camera: Camera, source_size: tuple[int, int], selection: np.ndarray,
+                 undistort_maps, gt: GroundTruth | None, skip_bad: bool, warn: Callable[[str], None] | None,
+                 calib_from: str, notes: list[str]):
         self.layout = src.layout
         self.path = src.root
         self.camera = camera
@@ -495,21 +100,22 @@ class Sequence:
         self.calib_from = calib_from
         self.has_depth = src.depths is not None and any(src.depths[i] is not None for i in selection)
         self.undistorted = undistort_maps is not None
-        self.gt_path = gt_path
+        self.gt_path = gt.path if gt is not None else None
+        self.gt_frame = gt.frame if gt is not None else None
         self.warnings: list[str] = []
         self._warn = warn
         self._images = [src.images[i] for i in selection]
         self._depths = [src.depths[i] for i in selection] if self.has_depth else None
         self._maps = undistort_maps
-        self._gt_poses = gt_poses  # (N, 4, 4) with NaN rows where uncovered, or None
+        self._gt_poses = gt.poses if gt is not None else None  # (N, 4, 4), NaN rows where uncovered
         self._skip_bad = skip_bad
         self.ground_truth = None
-        if gt_poses is not None:
+        if gt is not None:
             from nfvo.io.trajectory import from_poses
 
-            ok = np.isfinite(gt_poses[:, 0, 0])
-            self.ground_truth = from_poses(self.timestamps[ok], gt_poses[ok])
-        for note in src.notes:
+            ok = np.isfinite(gt.poses[:, 0, 0])
+            self.ground_truth = from_poses(self.timestamps[ok], gt.poses[ok])
+        for note in notes:
             self._note(note)
 
     def _note(self, message: str) -> None:
@@ -536,12 +142,10 @@ class Sequence:
 
     def _decode(self, i: int, depth: bool = True):
         """Frame i of the selection, or a _Bad. Runs in worker threads (OpenCV releases the GIL)."""
-        import cv2
-
         path = self._images[i]
-        img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-        if img is None or img.size == 0:
-            return _Bad(i, path, "cannot decode image" if os.path.exists(path) else "file is missing")
+        img, why = read_image(path)
+        if img is None:
+            return _Bad(i, path, why)
         return self._finish(i, path, img, depth)
 
     def _finish(self, i: int, path: str, img: np.ndarray, depth: bool = True):
@@ -583,7 +187,7 @@ class Sequence:
             except (OSError, ValueError):
                 return None
         else:
-            raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+            raw, _ = read_image(path)
             if raw is None:
                 return None
             depth = raw.astype(np.float32) / TUM_DEPTH_FACTOR
@@ -621,7 +225,7 @@ class Sequence:
             return item
         if not self._skip_bad:
             raise SequenceError(f"{item.path}: {item.reason} (frame {item.index}); fix or remove it, "
-                                f"or pass --skip-bad to skip bad frames")
+                                f"or pass `skip_bad` to skip bad frames")
         self._note(f"skipped {item.path}: {item.reason} (frame {item.index}, t={self.timestamps[item.index]:.6f})")
         return None
 
@@ -686,7 +290,7 @@ class Sequence:
         if self.layout == "video":
             return 0
         for i, path in enumerate(self._images):
-            size = _png_jpeg_size(path)
+            size = header_size(path)
             if size is None:
                 continue
             checked += 1
@@ -720,6 +324,7 @@ class Sequence:
             "has_depth": self.has_depth,
             "has_gt": self.ground_truth is not None,
             "gt_path": self.gt_path,
+            "gt_frame": self.gt_frame,
             "gt_frames": self.gt_frames,
             "gt_length_m": float(self.ground_truth.length_m) if self.ground_truth is not None else None,
             "warnings": list(self.warnings),
@@ -729,7 +334,37 @@ class Sequence:
 # --------------------------------------------------------------------------------------------- opening
 
 
-def _first_size(src: _Source, selection: np.ndarray, skip_bad: bool) -> tuple[int, int]:
+def _check_options(*, fps, fx, fy, resize, max_width, stride, fov, start, stop) -> None:
+    """Refuse option values no layout can use (one line naming the parameter)."""
+    for name, value in (("fps", fps), ("fx", fx), ("fy", fy), ("resize", resize), ("max_width", max_width),
+                        ("stride", stride)):
+        if value is not None and not value > 0:
+            raise SequenceError(f"`{name}` must be positive, got {value}")
+    if fov is not None and not 0 < fov < 180:
+        raise SequenceError(f"`fov` must be between 0 and 180 degrees, got {fov}")
+    if start < 0 or (stop is not None and stop < 0):
+        raise SequenceError(f"`start`/`stop` must be >= 0, got {start}/{stop}")
+    if resize is not None and max_width is not None:
+        raise SequenceError("pass either `resize` or `max_width`, not both")
+    if fov is not None and fx is not None:
+        raise SequenceError("pass either `fov` or `fx`, not both")
+
+
+def _layout_and_root(path, layout: str | None, camera: int | None) -> tuple[str, Path]:
+    detected, root = detect_layout(path)
+    if layout is None:
+        layout = detected
+    elif layout not in LAYOUTS:
+        raise SequenceError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    elif detected in ("kitti", "tartanair", "euroc") and layout == "folder":
+        root = Path(path)
+    if camera is not None and layout not in ("kitti", "euroc"):
+        raise SequenceError("`camera` applies to the kitti and euroc layouts only")
+    return layout, root
+
+
+def _first_size(src: Source, selection: np.ndarray, skip_bad: bool) -> tuple[int, int]:
+    """(width, height) in pixels of the first decodable selected frame."""
     import cv2
 
     if src.layout == "video":
@@ -740,40 +375,25 @@ def _first_size(src: _Source, selection: np.ndarray, skip_bad: bool) -> tuple[in
             raise SequenceError(f"{src.root}: cannot decode the first video frame; convert the video")
         return img.shape[1], img.shape[0]
     for i in selection:
-        img = cv2.imread(src.images[i], cv2.IMREAD_UNCHANGED)
-        if img is not None and img.size:
+        img, why = read_image(src.images[i])
+        if img is not None:
             return img.shape[1], img.shape[0]
         if not skip_bad:
-            raise SequenceError(f"{src.images[i]}: cannot decode image (frame {i}); fix or remove it, "
-                                f"or pass --skip-bad to skip bad frames")
+            raise SequenceError(f"{src.images[i]}: {why} (frame {i}); fix or remove it, "
+                                f"or pass `skip_bad` to skip bad frames")
     raise SequenceError(f"{src.root}: none of the selected images can be decoded")
 
 
-def _associate_gt(src: _Source, traj, selection: np.ndarray, by_index: bool, name: str, note) -> np.ndarray:
-    """(N, 4, 4) ground-truth poses of the selected frames, NaN where none."""
-    n_all = len(src.images)
-    poses = np.full((len(selection), 4, 4), np.nan)
-    if by_index:
-        if len(traj) != n_all:
-            note(f"ground truth {name} has {len(traj)} poses for {n_all} frames; row i is taken as frame i")
-        frames = traj.frames if getattr(traj, "frames", None) is not None else np.arange(len(traj))
-        row_of = np.full(max(n_all, int(frames.max()) + 1), -1)
-        row_of[frames] = np.arange(len(frames))
-        rows = row_of[selection]
-        poses[rows >= 0] = traj.poses[rows[rows >= 0]]
-    else:
-        match = _nearest(src.timestamps[selection], np.asarray(traj.timestamps), GT_MAX_DIFF)
-        poses[match >= 0] = traj.poses[match[match >= 0]]
-    covered = int(np.isfinite(poses[:, 0, 0]).sum())
-    if covered < len(selection):
-        if by_index:
-            how = "by row"
-        else:
-            t, tg = src.timestamps[selection], np.asarray(traj.timestamps)
-            how = (f"within {GT_MAX_DIFF * 1000:g} ms; frames span {t[0]:.3f}..{t[-1]:.3f} s, "
-                   f"ground truth {tg[0]:.3f}..{tg[-1]:.3f} s")
-        note(f"ground truth {name} covers {covered} of {len(selection)} frames ({how}); the others have none")
-    return poses
+def _selection(src: Source, start: int, stop: int | None, stride: int) -> np.ndarray:
+    if not src.images:
+        raise SequenceError(f"{src.root}: no images found; pass a folder of images or a dataset folder")
+    if src.layout in ("tum", "euroc") and not Path(src.images[0]).exists():
+        raise SequenceError(f"{src.images[0]}: listed but missing; check the dataset is complete")
+    selection = np.arange(len(src.images))[start:stop:stride]
+    if len(selection) == 0:
+        raise SequenceError(f"{src.root}: `start` {start} `stop` {stop} `stride` {stride} selects no frames "
+                            f"of {len(src.images)}")
+    return selection
 
 
 def open_sequence(
@@ -806,8 +426,8 @@ def open_sequence(
         fx, fy, cx, cy: intrinsics in pixels of the undistorted, full-size image (override the layout's).
             fy defaults to fx, cx/cy to the image centre.
         fov: horizontal field of view in degrees (square pixels, centred principal point), instead of fx.
-        gt: ground-truth file (TUM, KITTI, TartanAir or EuRoC format) replacing the layout's own. For EuRoC it
-            is taken as body (IMU) poses like the dataset's files and moved into the camera with T_BS.
+        gt: ground-truth file (TUM, KITTI, TartanAir or EuRoC format) replacing the layout's own. For EuRoC it is
+            taken as body (IMU) poses like the dataset's files and moved into the camera with T_BS.
         resize: output width in pixels (height keeps the aspect ratio); ``max_width``: shrink only if wider.
         start, stop, stride: frame selection, like ``range(start, stop, stride)`` over the full sequence.
         skip_bad: skip unreadable or wrongly sized frames with a warning instead of raising.
@@ -817,124 +437,15 @@ def open_sequence(
     Raises:
         SequenceError (CalibrationError for missing intrinsics), TrajectoryError for a bad ground-truth file.
     """
-    for name, value, low in (("--fps", fps, 0), ("--fx", fx, 0), ("--fy", fy, 0), ("--resize", resize, 0),
-                             ("--max-width", max_width, 0), ("--stride", stride, 0)):
-        if value is not None and not value > low:
-            raise SequenceError(f"{name} must be positive, got {value}")
-    if fov is not None and not 0 < fov < 180:
-        raise SequenceError(f"--fov must be between 0 and 180 degrees, got {fov}")
-    if start < 0 or (stop is not None and stop < 0):
-        raise SequenceError(f"--start/--stop must be >= 0, got {start}/{stop}")
-    if resize is not None and max_width is not None:
-        raise SequenceError("pass either --resize or --max-width, not both")
-    if fov is not None and fx is not None:
-        raise SequenceError("pass either --fov or --fx, not both")
-    detected, root = detect_layout(path)
-    if layout is None:
-        layout = detected
-    elif layout not in LAYOUTS:
-        raise SequenceError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
-    elif detected in ("kitti", "tartanair", "euroc") and layout == "folder":
-        root = Path(path)
-    if camera is not None and layout not in ("kitti", "euroc"):
-        raise SequenceError("--camera applies to the kitti and euroc layouts only")
-    notes: list[str] = []
-    note = notes.append
-    if layout == "kitti":
-        src = _kitti(root, camera, fps, warn)
-    elif layout == "tum":
-        if not (root / "rgb.txt").is_file():
-            raise SequenceError(f"{root}: no rgb.txt, so not a TUM RGB-D sequence; check the path or --layout")
-        src = _tum(root, fps, warn)
-    elif layout == "tartanair":
-        if not (root / "image_left").is_dir():
-            raise SequenceError(f"{root}: no image_left folder, so not a TartanAir sequence; check --layout")
-        src = _tartanair(root, fps, warn)
-    elif layout == "euroc":
-        src = _euroc(root, camera, fps, gt is not None, warn)
-    elif layout == "folder":
-        if root.is_file():
-            raise SequenceError(f"{root}: a file, not a folder of images; check --layout")
-        src = _folder(root, fps)
-    else:
-        if not root.is_file():
-            raise SequenceError(f"{root}: not a video file; check --layout")
-        src = _video(root, fps)
-    notes.extend(src.notes)
-    if not src.images:
-        where = root / f"image_{camera or 0}" if layout == "kitti" else root
-        raise SequenceError(f"{where}: no images found; pass a folder of images or a dataset folder")
-    if src.layout != "video" and not Path(src.images[0]).exists() and layout in ("tum", "euroc"):
-        raise SequenceError(f"{src.images[0]}: listed but missing; check the dataset is complete")
-    selection = np.arange(len(src.images))[start:stop:stride]
-    if len(selection) == 0:
-        raise SequenceError(f"{root}: --start {start} --stop {stop} --stride {stride} selects no frames "
-                            f"of {len(src.images)}")
+    _check_options(fps=fps, fx=fx, fy=fy, resize=resize, max_width=max_width, stride=stride, fov=fov,
+                   start=start, stop=stop)
+    layout, root = _layout_and_root(path, layout, camera)
+    src = READERS[layout](root, Request(camera=camera, fps=fps, own_gt=gt is None, warn=warn))
+    notes = list(src.notes)
+    selection = _selection(src, start, stop, stride)
     width, height = _first_size(src, selection, skip_bad)
-
-    # intrinsics: the layout's, undistorted; then the user's overrides; then resizing
-    maps = None
-    calib_from = src.calib_from
-    if src.K is not None and src.distortion is not None:
-        maps, cam = _undistortion(src.K, src.distortion, width, height)
-        calib_from += ", undistorted"
-    elif src.K is not None and src.K_size is not None and src.K_size != (width, height):
-        # A downsized copy of the dataset keeps its field of view: scale the default intrinsics with it.
-        cam = Camera(*map(float, src.K), *src.K_size).resized(width, height)
-        calib_from += f", scaled from {src.K_size[0]}x{src.K_size[1]}"
-    elif src.K is not None:
-        cam = Camera(*map(float, src.K), width, height)
-    else:
-        cam = None
-    if fov is not None:
-        cam, calib_from = Camera.from_fov(fov, width, height), f"--fov {fov:g}"
-    elif fx is not None or fy is not None or cx is not None or cy is not None:
-        base = cam
-        if fx is None and base is None:
-            raise CalibrationError(f"{root}: --fy/--cx/--cy given without --fx; pass --fx too")
-        cam = Camera(
-            float(fx if fx is not None else base.fx),
-            float(fy if fy is not None else (fx if fx is not None else base.fy)),
-            float(cx if cx is not None else (base.cx if base else (width - 1) / 2.0)),
-            float(cy if cy is not None else (base.cy if base else (height - 1) / 2.0)),
-            width,
-            height,
-        )
-        calib_from = "command line" + (f" over {calib_from}" if calib_from else "")
-    if cam is None:
-        raise CalibrationError(f"{root}: {src.calib_missing or 'no calibration for a plain ' + layout}; "
-                               f"pass {_CALIB_FLAGS}")
-    new_width = resize if resize is not None else (max_width if max_width is not None and width > max_width
-                                                   else None)
-    if new_width is not None and new_width != width:
-        new_height = max(1, int(round(height * new_width / width)))
-        cam = cam.resized(int(new_width), new_height)
-
-    # ground truth
-    gt_poses = gt_path = None
-    traj = src.gt
-    by_index = src.gt_by_index
-    if gt is not None:
-        gt_file = Path(gt)
-        if not gt_file.is_file():
-            raise SequenceError(f"{gt_file}: no such ground-truth file; check --gt")
-        from nfvo.io.trajectory import detect_format
-
-        fmt = detect_format(gt_file)
-        traj = _read_trajectory(gt_file, fmt, fps=fps or DEFAULT_FPS, warn=warn)
-        by_index = fmt in ("kitti", "tartanair")
-        gt_path = str(gt_file)
-    elif traj is not None:
-        gt_path = str(traj.path) if getattr(traj, "path", None) else None
-    if traj is not None:
-        if src.T_BS is not None:
-            from nfvo.io.trajectory import from_poses
-
-            traj = from_poses(traj.timestamps, traj.poses @ src.T_BS, format=traj.format)
-        gt_poses = _associate_gt(src, traj, selection, by_index, gt_path or "", note)
-        if not np.isfinite(gt_poses[:, 0, 0]).any():
-            gt_poses = None
-    src.notes = notes
+    cam, maps, calib_from = resolve_camera(src, width, height, fx=fx, fy=fy, cx=cx, cy=cy, fov=fov,
+                                           resize=resize, max_width=max_width)
+    truth = attach_ground_truth(src, selection, gt=gt, fps=fps, warn=warn, note=notes.append)
     return Sequence(src, camera=cam, source_size=(width, height), selection=selection, undistort_maps=maps,
-                    gt_poses=gt_poses, gt_path=gt_path if gt_poses is not None else None, skip_bad=skip_bad,
-                    warn=warn, calib_from=calib_from)
+                    gt=truth, skip_bad=skip_bad, warn=warn, calib_from=calib_from, notes=notes)
