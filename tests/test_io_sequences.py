@@ -275,6 +275,29 @@ def test_tum_fr1_undistorts_and_unknown_camera_needs_flags(tmp_path):
     assert seq.camera == Camera(525, 525, 319.5, 239.5, 640, 480) and not seq.undistorted
 
 
+def test_renamed_tum_folder_takes_the_camera_from_the_rgb_txt_header(tmp_path):
+    """A few real fr1/rpy frames in a folder of another name: freiburg1 from '# file: ...freiburg1_rpy.bag'."""
+    real = shared_path("tum", "rgbd_dataset_freiburg1_rpy")
+    copy = tmp_path / "office_take_2"
+    (copy / "rgb").mkdir(parents=True)
+    lines = (real / "rgb.txt").read_text().splitlines()
+    header = [ln for ln in lines if ln.startswith("#")]
+    rows = [ln for ln in lines if ln and not ln.startswith("#")][:3]
+    assert "# file: 'rgbd_dataset_freiburg1_rpy.bag'" in header
+    for row in rows:
+        shutil.copy(real / row.split()[1], copy / row.split()[1])
+    (copy / "rgb.txt").write_text("\n".join(header + rows) + "\n")
+    seq, ref = open_sequence(copy), open_sequence(real, stop=3)
+    K, D = TUM_CAMERAS["freiburg1"]
+    assert (seq.camera.fx, seq.camera.fy, seq.camera.cx, seq.camera.cy) == K == (517.3, 516.5, 318.6, 255.3)
+    assert seq.undistorted and "freiburg1" in seq.calib_from and "rgb.txt" in seq.calib_from
+    assert D == (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    for a, b in zip(seq, ref, strict=True):
+        np.testing.assert_array_equal(a.gray, b.gray)
+    raw = cv2.imread(str(real / rows[0].split()[1]), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    assert np.abs(seq[0].gray - raw).mean() > 1.0  # remapped, not the raw image
+
+
 def test_tum_ground_truth_not_covering_frames_warns(tmp_path):
     # ground truth ends 0.6 s after its first stamp; frames run 0.5 .. 0.5 + 19/30 s
     root, stamps, gt = _tum_fixture(tmp_path, n=20, gt_rows=slice(0, 60))
