@@ -103,7 +103,7 @@ class Sources:
 
 def pair_data(name, seq, i, sources: Sources, cache: Path):
     """Per-pixel arrays of the pair's candidate pixels for every source (cached on disk)."""
-    from nfvo.flow.confidence import forward_backward_error
+    from nfvo.flow.confidence_features import forward_backward_error
     from nfvo.geometry.warp import gradient_direction
 
     stem = f"{name.replace(' ', '_')}_{i:06d}"
@@ -270,7 +270,7 @@ def main() -> int:
     import cv2
     import torch
 
-    from nfvo.flow.confidence import KEEP_FRACTIONS, ause, sparsification
+    from nfvo.metrics.ranking import KEEP_FRACTIONS, ause, sparsification
 
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)

@@ -1,7 +1,8 @@
-"""nfvo.flow.confidence: the learned normal-flow confidence, its baselines and the ranking metrics.
+"""nfvo.flow.confidence and its parts: the learned normal-flow confidence, its baselines, its calibration,
+its training, and the ranking metrics of nfvo.metrics.ranking.
 
-The cheirality layer's side of the issue (pixels of weight 0 leave the solution unchanged; gradcheck of the
-implicit backward with per-pixel weights) is covered by tests/test_pose_cheirality.py:
+How the cheirality layer uses per-pixel weights (pixels of weight 0 leave the solution unchanged; gradcheck of
+the implicit backward with weights) is covered by tests/test_pose_cheirality.py:
 test_zero_weight_and_masked_pixels_leave_the_solution_unchanged and test_gradcheck_implicit_backward.
 """
 
@@ -13,6 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nfvo.flow import confidence as C
+from nfvo.flow import confidence_train as T
+from nfvo.flow.confidence_calibration import Calibration, isotonic_calibration
+from nfvo.flow.confidence_features import FEATURES, flow_features, forward_backward_error
+from nfvo.metrics.ranking import ause, roc_auc, sparsification
 
 torch = pytest.importorskip("torch")
 
@@ -23,7 +28,9 @@ def _scorer(shipped: bool):
             pytest.skip("no shipped confidence weights")
         return C.load_confidence()
     torch.manual_seed(0)
-    return C.ConfidenceScorer(C.make_net().eval(), C.Calibration(), {})
+    from nfvo.flow.confidence_net import make_net
+
+    return C.ConfidenceScorer(make_net().eval(), Calibration(), {})
 
 
 @pytest.mark.parametrize("shipped", [False, True])
@@ -44,11 +51,11 @@ def test_shape_and_range_at_odd_sizes(shipped, shape):
 def test_feature_stack_matches_the_declared_names():
     rng = np.random.default_rng(1)
     g = rng.uniform(0, 255, (20, 24)).astype(np.float32)
-    f = C.flow_features(g, g, np.zeros((20, 24, 2), np.float32), np.zeros((20, 24, 2), np.float32))
-    assert f.shape == (len(C.FEATURES), 20, 24)
+    f = flow_features(g, g, np.zeros((20, 24, 2), np.float32), np.zeros((20, 24, 2), np.float32))
+    assert f.shape == (len(FEATURES), 20, 24)
     # zero flow between identical frames: no residual, no forward-backward gap, nothing leaves the image
     for name in ("residual", "residual_over_grad", "log_flow", "log_fb", "leaves_image"):
-        np.testing.assert_allclose(f[C.FEATURES.index(name)], 0, atol=1e-5)
+        np.testing.assert_allclose(f[FEATURES.index(name)], 0, atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -82,19 +89,19 @@ def test_gross_errors_at_known_pixels_are_ranked_lowest(synthetic_pair):
     amount = rng.uniform(3, 8, len(pick)) * rng.choice([-1, 1], len(pick))
     flow[rows[pick], cols[pick]] += amount[:, None] * g[rows[pick], cols[pick]]
     expected, conf = scorer(p.image0, p.image1, flow, back)
-    auc = C.roc_auc(expected[usable], bad[usable])
+    auc = roc_auc(expected[usable], bad[usable])
     assert auc >= 0.9, auc
     # the same ranking reversed; float32 rounding of 1 / (1 + e) ties a few neighbouring scores
-    assert C.roc_auc(-conf[usable], bad[usable]) == pytest.approx(auc, abs=1e-6)
+    assert roc_auc(-conf[usable], bad[usable]) == pytest.approx(auc, abs=1e-6)
 
 
 def test_sparsification_and_ause_closed_forms():
     err = np.array([4.0, 1.0, 3.0, 2.0])
     keep = np.array([1.0, 0.5, 0.25])
-    np.testing.assert_allclose(C.sparsification(err, err, keep), [2.5, 1.5, 1.0])
-    np.testing.assert_allclose(C.sparsification(err, -err, keep), [2.5, 3.5, 4.0])  # the worst ranking
-    assert C.ause(err, err, keep) == 0.0
-    assert C.ause(err, -err, keep) == pytest.approx((0 + 2 + 3) / 3)
+    np.testing.assert_allclose(sparsification(err, err, keep), [2.5, 1.5, 1.0])
+    np.testing.assert_allclose(sparsification(err, -err, keep), [2.5, 3.5, 4.0])  # the worst ranking
+    assert ause(err, err, keep) == 0.0
+    assert ause(err, -err, keep) == pytest.approx((0 + 2 + 3) / 3)
 
 
 @settings(max_examples=30, deadline=None)
@@ -102,8 +109,8 @@ def test_sparsification_and_ause_closed_forms():
 def test_oracle_is_the_lower_bound(errors, seed):
     err = np.array(errors)
     other = np.random.default_rng(seed).permutation(len(err)).astype(float)
-    assert (C.sparsification(err, other) >= C.sparsification(err, err) - 1e-9).all()
-    assert C.ause(err, other) >= -1e-12
+    assert (sparsification(err, other) >= sparsification(err, err) - 1e-9).all()
+    assert ause(err, other) >= -1e-12
 
 
 def test_roc_auc_against_pairwise_count():
@@ -111,27 +118,27 @@ def test_roc_auc_against_pairwise_count():
     s, y = rng.normal(size=40).round(1), rng.random(40) < 0.3
     pos, neg = s[y], s[~y]
     pairs = (pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean()
-    assert C.roc_auc(s, y) == pytest.approx(pairs)
+    assert roc_auc(s, y) == pytest.approx(pairs)
 
 
 def test_isotonic_calibration_is_monotone_and_matches_bin_means():
     rng = np.random.default_rng(3)
     b = np.exp(rng.normal(size=20000))
     err = rng.exponential(b)  # Laplace |e| with scale b: E|e| = b
-    cal = C.isotonic_calibration(b, err, bins=16)
+    cal = isotonic_calibration(b, err, bins=16)
     assert np.all(np.diff(cal.error) >= 0)
     mid = np.array([0.5, 1.0, 2.0])
     np.testing.assert_allclose(cal(mid), mid, rtol=0.15)
     # a decreasing relation is pooled into one flat level (the mean)
-    flat = C.isotonic_calibration(b, 1 / b, bins=8)
+    flat = isotonic_calibration(b, 1 / b, bins=8)
     np.testing.assert_allclose(flat.error, np.mean(1 / b), rtol=1e-9)
 
 
 def test_forward_backward_error_of_consistent_and_inconsistent_flows():
     fw = np.broadcast_to(np.float32([2.0, -1.0]), (30, 40, 2)).copy()
-    fb = C.forward_backward_error(fw, -fw)
+    fb = forward_backward_error(fw, -fw)
     np.testing.assert_allclose(fb, 0, atol=1e-6)
-    np.testing.assert_allclose(C.forward_backward_error(fw, np.zeros_like(fw)), np.sqrt(5), rtol=1e-6)
+    np.testing.assert_allclose(forward_backward_error(fw, np.zeros_like(fw)), np.sqrt(5), rtol=1e-6)
 
 
 def test_with_confidence_fills_an_external_normal_flow():
@@ -148,9 +155,9 @@ def test_with_confidence_fills_an_external_normal_flow():
 
 
 def test_training_writes_a_loadable_checkpoint(tmp_path):
-    cfg = C.ConfidenceTrainConfig(real=None, synth_pairs=1, sources=("dis-fast",), crops_per_item=2, crop=48,
+    cfg = T.ConfidenceTrainConfig(real=None, synth_pairs=1, sources=("dis-fast",), crops_per_item=2, crop=48,
                                   steps=2, batch=2, seed=0)
-    result = C.train_confidence(cfg, tmp_path / "c.pt", tmp_path / "log.csv")
+    result = T.train_confidence(cfg, tmp_path / "c.pt", tmp_path / "log.csv")
     assert result.steps == 2 and (tmp_path / "log.csv").read_text().startswith("step,loss")
     scorer = C.load_confidence(tmp_path / "c.pt")
     assert scorer.meta["steps"] == 2 and scorer.meta["parameters"] <= 50_000
@@ -174,3 +181,23 @@ def test_cli_registers_and_rejects_overlapping_frames():
     r = CliRunner().invoke(cli, ["train", "confidence", "--real", ".", "--train-frames", "0", "70"])
     assert r.exit_code == 2
     assert "overlap" in r.output and "Traceback" not in r.output
+
+
+def test_training_refuses_a_source_it_cannot_score(tmp_path):
+    from nfvo.errors import NfvoError
+
+    for source in ("nflownet", "derivative"):
+        cfg = T.ConfidenceTrainConfig(real=None, synth_pairs=1, sources=(source,), steps=1)
+        with pytest.raises(NfvoError, match=f"`sources` {source}: the scorer learns classical, dis-fast"):
+            T.train_confidence(cfg, tmp_path / "c.pt")
+    assert not (tmp_path / "c.pt").exists()
+
+
+def test_ranking_metrics_need_neither_torch_nor_the_flow_package():
+    import subprocess
+    import sys
+
+    code = ("import sys, nfvo.metrics.ranking; "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('nfvo.flow')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -9,8 +9,7 @@ import click
 
 from nfvo.cli._common import err_console, print_json
 from nfvo.cli.train import train
-
-FLOW_SOURCES = ("dis-medium", "dis-fast", "farneback", "classical")
+from nfvo.flow.registry import scorable_methods
 
 
 @train.command("confidence")
@@ -24,8 +23,8 @@ FLOW_SOURCES = ("dis-medium", "dis-fast", "farneback", "classical")
               help="Frames [A, B) of --real held out for the calibration (expected error in px).")
 @click.option("--synth-pairs", type=click.IntRange(min=0), default=64, show_default=True,
               help="Rendered 320x240 pairs with exact ground truth added to the training set.")
-@click.option("--source", "sources", type=click.Choice(FLOW_SOURCES), multiple=True,
-              help="Optical-flow methods whose errors it learns (repeatable; default all four).")
+@click.option("--source", "sources", type=click.Choice(scorable_methods()), multiple=True,
+              help="Optical-flow methods whose errors it learns (repeatable; default all of them).")
 @click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
 @click.option("--minutes", type=click.FloatRange(min=0.0, min_open=True), default=12.0, show_default=True,
               help="Stop the optimisation after this many minutes.")
@@ -44,15 +43,15 @@ def train_confidence_cmd(run_dir, real, train_frames, calib_frames, synth_pairs,
     from pathlib import Path
 
     from nfvo.errors import NfvoError
-    from nfvo.flow.confidence import ConfidenceTrainConfig, train_confidence
+    from nfvo.flow.confidence_train import ConfidenceTrainConfig, train_confidence
 
     if real and train_frames[0] < calib_frames[1] and calib_frames[0] < train_frames[1]:
         raise NfvoError(f"--train-frames {train_frames} overlap --calib-frames {calib_frames}")
     if not real and synth_pairs == 0:
         raise NfvoError("nothing to train on: give --real or --synth-pairs > 0")
     cfg = ConfidenceTrainConfig(real=real, train_frames=tuple(train_frames), calib_frames=tuple(calib_frames),
-                                synth_pairs=synth_pairs, sources=tuple(sources) or FLOW_SOURCES, steps=steps,
-                                max_minutes=minutes, batch=batch, lr=lr, seed=seed, threads=threads,
+                                synth_pairs=synth_pairs, sources=tuple(sources) or ConfidenceTrainConfig.sources,
+                                steps=steps, max_minutes=minutes, batch=batch, lr=lr, seed=seed, threads=threads,
                                 meta={"command": "nfvo " + " ".join(sys.argv[1:])})
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
