@@ -147,3 +147,59 @@ def test_eval_does_not_import_heavy_modules():
     assert "HEAVY []" in p.stderr, p.stderr
     assert json.loads(p.stdout)["matched"] == 4541
     assert np.isfinite(json.loads(p.stdout)["kitti"]["t_rel"])
+
+
+# ----------------------------------------------------------------------------------------------- KITTI clocks
+
+KITTI_STEP = 0.1036576  # s: a real times.txt runs at ~9.65 Hz, not the nominal 10 Hz
+
+
+@pytest.fixture(scope="module")
+def kitti_run(tmp_path_factory):
+    """A synthetic KITTI sequence with a 9.65 Hz times.txt, and an estimate as `nfvo track` writes it: the
+    sequence's (times.txt) timestamps, the ground-truth poses at half scale (Sim(3) alignment undoes that)."""
+    from nfvo.io.sequences import open_sequence
+    from nfvo.io.trajectory import from_poses, write_trajectory
+    from nfvo.synth.layouts import synthesize
+
+    root = tmp_path_factory.mktemp("kitti")
+    res = synthesize(root / "k", "kitti", profile="driving", frames=160, size=(96, 32), seed=1)
+    seq_dir = res.path / "sequences" / "00"
+    (seq_dir / "times.txt").write_text("".join(f"{i * KITTI_STEP:.6e}\n" for i in range(160)))
+    seq = open_sequence(seq_dir)
+    assert seq.timestamps[-1] == pytest.approx(159 * KITTI_STEP) and seq.gt_frames == 160
+    est = seq.ground_truth.poses.copy()
+    est[:, :3, 3] *= 0.5
+    est_path = root / "traj.txt"
+    write_trajectory(est_path, from_poses(seq.timestamps, est), "tum")
+    sub_path = root / "traj_from_20.txt"
+    write_trajectory(sub_path, from_poses(seq.timestamps[20:], est[20:]), "tum")
+    return est_path, sub_path, res.path / "poses" / "00.txt", seq_dir / "times.txt"
+
+
+def test_kitti_ground_truth_without_times_meets_a_timed_estimate_row_by_row(kitti_run):
+    est, _, gt, _ = kitti_run
+    r = _run(est, gt, "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["matched"] == 160 and d["associated_by"] == "index"
+    assert d["ate"]["rmse"] < 1e-9 and d["align"]["scale"] == pytest.approx(2.0, rel=1e-9)
+    assert "row by row" in r.stderr and "--gt-times" in r.stderr
+
+
+def test_kitti_gt_times_match_by_time(kitti_run):
+    est, sub, gt, times = kitti_run
+    for path, n in ((est, 160), (sub, 140)):
+        d = json.loads(_run(path, gt, "--gt-times", times, "--json").stdout)
+        assert d["matched"] == n and d["associated_by"] == "time" and d["ate"]["rmse"] < 1e-9
+
+
+def test_time_association_dropping_most_poses_is_refused(kitti_run, tmp_path):
+    """140 poses stamped by times.txt against 160 rows at frame / 10 Hz: few stamps meet, so no score."""
+    _, sub, gt, _ = kitti_run
+    out = tmp_path / "a.txt"
+    r = _run(sub, gt, "--save-aligned", out)
+    assert r.exit_code == 2, r.output
+    err = r.stderr.strip()
+    assert err.startswith("nfvo: error: only ") and "\n" not in err and "--gt-times" in err, err
+    assert not out.exists()

@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 
 from conftest import shared_path
 from nfvo.errors import TrajectoryError
+from nfvo.io.association import associate
 from nfvo.io.trajectory import (
     FORMATS,
-    associate,
     detect_format,
     from_poses,
     read_trajectory,
@@ -160,3 +160,18 @@ def test_timed_estimate_meets_untimed_ground_truth_by_nominal_time():
     a = associate(est, gt)
     assert a.by == "time"
     assert a.gt_idx.tolist() == list(range(80, 100))
+
+
+def test_untimed_kitti_meets_a_timed_trajectory_of_equal_length_row_by_row(tmp_path):
+    T = np.tile(np.eye(4), (30, 1, 1))
+    T[:, 0, 3] = np.arange(30.0)
+    kitti = tmp_path / "gt.txt"
+    write_trajectory(kitti, from_poses(np.arange(30.0), T), "kitti")
+    gt = read_trajectory(kitti)
+    assert not gt.timed
+    timed = from_poses(np.arange(30) * 0.1036576, T)
+    a = associate(timed, gt)
+    assert a.by == "index" and a.est_idx.tolist() == a.gt_idx.tolist() == list(range(30)) and "row by row" in a.note
+    # fewer poses: back to the nominal frame / 10 Hz clock, which only meets where the two clocks agree
+    b = associate(from_poses(timed.timestamps[5:], T[5:]), gt)
+    assert b.by == "time" and len(b) < 10

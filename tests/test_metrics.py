@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from conftest import shared_path
 from nfvo.errors import TrajectoryError
-from nfvo.io.trajectory import associate, from_poses, read_trajectory
+from nfvo.io.association import associate
+from nfvo.io.trajectory import from_poses, read_trajectory
 from nfvo.metrics.align import align, umeyama
 from nfvo.metrics.ate_rpe import Stats, ate_errors, rpe, rpe_pairs
 from nfvo.metrics.evaluate import EvalOptions, evaluate
@@ -259,5 +260,5 @@ def test_too_few_matches_and_no_overlap():
     gt = from_poses(np.arange(10.0), T)
     with pytest.raises(TrajectoryError, match="only 2 matched"):
         evaluate(from_poses([3.0, 4.0], T[:2]), gt)
-    with pytest.raises(TrajectoryError, match=r"no matching timestamps.*0\.000000\.\.9\.000000.*--offset"):
+    with pytest.raises(TrajectoryError, match=r"no matching timestamps.*0\.000000\.\.9\.000000.*`offset`"):
         associate(from_poses(np.arange(10.0) + 100, T), gt)

@@ -13,8 +13,9 @@ _HELP = """Score the estimated trajectory EST against the ground truth GT.
 
 \b
 Formats (detected from name and content; --format/--gt-format override): tum (t tx ty tz qx qy qz qw),
-kitti (12 numbers, 3x4 camera-to-world; optional times file, else associated by frame index),
-tartanair (pose_left.txt, NED, converted to camera axes), euroc (ground-truth csv).
+kitti (12 numbers, 3x4 camera-to-world; optional times file, else matched by frame index, or row by row
+with a timed file of as many poses), tartanair (pose_left.txt, NED, converted to camera axes),
+euroc (ground-truth csv).
 
 \b
 Figures and the evo flags they equal (fmt = tum|kitti|euroc):
@@ -95,9 +96,11 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         offset=o["offset"],
     )
     result = evaluate(est_traj, gt_traj, options)
+    if result.association.note:
+        warn(result.association.note + " (pass --est-times/--gt-times to match by time)")
     # TartanAir files never carry time (frame / fps is their documented clock); a KITTI file may have a times file.
     untimed = [t.path for t in (est_traj, gt_traj) if not t.timed and t.format != "tartanair"]
-    if len(untimed) == 1 and (est_traj.timed or gt_traj.timed):
+    if len(untimed) == 1 and result.association.by == "time":
         warn(
             f"{untimed[0]} has no timestamps: its frame index / {o['fps']:g} Hz stands in for time "
             "(pass --fps, or --est-times/--gt-times)"

@@ -1,14 +1,12 @@
-"""Trajectory files: TUM, KITTI, TartanAir and EuRoC readers/writers, format detection, association.
+"""Trajectory files: TUM, KITTI, TartanAir and EuRoC readers/writers, and format detection.
 
 Every reader returns a :class:`Trajectory` of camera-to-world poses ``T_wc`` (N, 4, 4) in metres with
 timestamps in seconds. TartanAir's NED axes are converted to the camera convention (x right, y down,
 z forward) here, once. EuRoC ground truth is body-to-world ``T_WB`` as the file gives it.
 
 Formats carrying no timestamps (KITTI without a times file, TartanAir) keep their frame indices in
-``Trajectory.frames`` and get ``timestamps = frames / fps``. Two trajectories that both lack real timestamps
-are associated by frame index (as evo does for KITTI files); otherwise by time, the nominal ``frames / fps``
-standing in for the missing side (so an nfvo output of TartanAir frames 80-99, stamped 8.0-9.9 s, meets
-rows 80-99 of ``pose_left.txt``).
+``Trajectory.frames`` and get ``timestamps = frames / fps``; :mod:`nfvo.io.association` says how such a
+trajectory meets a timed one.
 """
 
 from __future__ import annotations
@@ -302,7 +300,7 @@ def detect_format(path) -> str:
         return "kitti"
     raise TrajectoryError(
         f"{path}:{lines[0]}: cannot tell the format from {width} columns "
-        f"(tum has 8, kitti 12, tartanair 7, euroc is csv); pass --format"
+        f"(tum has 8, kitti 12, tartanair 7, euroc is csv); name the format (`format`, `gt_format`)"
     )
 
 
@@ -437,83 +435,3 @@ def from_poses(timestamps, poses, format: str = "tum") -> Trajectory:
     if len(T) and np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max() > _ROT_TOL:
         raise TrajectoryError("trajectory poses have rotation blocks that are not orthonormal")
     return Trajectory(t.copy(), T.copy(), format)
-
-
-# ----------------------------------------------------------------------------------------------- association
-
-
-@dataclass
-class Association:
-    """Matched rows of two trajectories: ``est_idx[k]`` of the estimate pairs with ``gt_idx[k]`` of the GT.
-
-    ``by`` is ``"time"`` or ``"index"`` (frame indices, when neither side has real timestamps).
-    """
-
-    est_idx: np.ndarray
-    gt_idx: np.ndarray
-    by: str
-
-    def __len__(self) -> int:
-        return len(self.est_idx)
-
-
-def _nearest(short: np.ndarray, long: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
-    """For each stamp of ``short`` the nearest of sorted ``long`` within max_diff (evo's matching_time_indices)."""
-    j = np.searchsorted(long, short, side="right")
-    j = np.minimum(j, len(long) - 1)
-    diff_ub = long[j] - short
-    diff_lb = np.where(j > 0, short - long[np.maximum(j - 1, 0)], np.inf)
-    take_ub = (diff_ub <= max_diff) & (diff_ub < diff_lb)
-    take_lb = ~take_ub & (diff_lb <= max_diff) & (diff_lb <= diff_ub)
-    inside = (short >= long[0] - max_diff) & (short <= long[-1] + max_diff)
-    ok = (take_ub | take_lb) & inside
-    best = np.where(take_ub, j, j - 1)
-    i_short = np.nonzero(ok)[0]
-    i_long = best[ok]
-    # One-to-one: where several stamps chose the same partner keep the closest (first on ties).
-    if len(i_long) and np.any(np.diff(i_long) == 0):
-        d = np.abs(long[i_long] - short[i_short])
-        order = np.lexsort((i_short, d, i_long))
-        _, first = np.unique(i_long[order], return_index=True)
-        keep = np.sort(order[first])
-        i_short, i_long = i_short[keep], i_long[keep]
-    return i_short, i_long
-
-
-def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.01, offset: float = 0.0) -> Association:
-    """Pair the poses of an estimate with those of the ground truth.
-
-    By time when both carry timestamps: for each stamp of the shorter trajectory the nearest stamp of the
-    longer within ``max_diff`` seconds, after adding ``offset`` to the estimate's stamps (evo's
-    ``associate_trajectories`` with ``--t_max_diff``/``--t_offset``, made one-to-one by keeping the closest
-    where two stamps pick the same partner). By frame index when neither has real timestamps (two KITTI
-    files); a side without real timestamps otherwise takes its nominal ``frames / fps``.
-
-    Raises:
-        TrajectoryError: when nothing matches; the message gives both time ranges and what to try.
-    """
-    if not est.timed and not gt.timed:
-        fe = est.frames if est.frames is not None else np.arange(len(est))
-        fg = gt.frames if gt.frames is not None else np.arange(len(gt))
-        _, ie, ig = np.intersect1d(fe, fg, assume_unique=True, return_indices=True)
-        if len(ie) == 0:
-            raise TrajectoryError(
-                f"no frame indices in common: estimate has frames {fe[0]}..{fe[-1]}, "
-                f"ground truth {fg[0]}..{fg[-1]}"
-            )
-        return Association(ie, ig, "index")
-    te = est.timestamps + offset
-    tg = gt.timestamps
-    if len(te) <= len(tg):
-        ie, ig = _nearest(te, tg, max_diff)
-    else:
-        ig, ie = _nearest(tg, te, max_diff)
-    if len(ie) == 0:
-        shift = f" (after --offset {offset:g})" if offset else ""
-        raise TrajectoryError(
-            f"no matching timestamps within --max-diff {max_diff:g} s: estimate spans "
-            f"{te[0]:.6f}..{te[-1]:.6f}{shift}, ground truth {tg[0]:.6f}..{tg[-1]:.6f}; "
-            f"if the clocks differ pass --offset (about {tg[0] - est.timestamps[0]:.6f} aligns the starts), "
-            f"if the rates differ raise --max-diff"
-        )
-    return Association(ie, ig, "time")

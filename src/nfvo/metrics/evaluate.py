@@ -22,12 +22,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from nfvo.errors import TrajectoryError
-from nfvo.io.trajectory import Association, Trajectory, associate
+from nfvo.io.association import Association, associate, matchable
+from nfvo.io.trajectory import Trajectory
 from nfvo.metrics.align import Alignment, align
 from nfvo.metrics.ate_rpe import RPE, Stats, ate_errors, rpe
 from nfvo.metrics.kitti import KittiResult, kitti_metric
 
 MIN_MATCHED = 3
+# A time association pairing fewer than this share of the poses that could pair (those inside the other's
+# time span) means the clocks do not agree (e.g. a times.txt run against 10 Hz frame stamps): refused, as the
+# figures would score a different, arbitrary subset of poses.
+MIN_MATCHED_SHARE = 0.5
 
 
 @dataclass
@@ -75,6 +80,7 @@ class EvalResult:
         return {
             "matched": self.matched,
             "associated_by": self.association.by,
+            "association_note": self.association.note or None,
             "est_poses": self.est_poses_total,
             "gt_poses": self.gt_poses_total,
             "align": {
@@ -109,6 +115,27 @@ class EvalResult:
         }
 
 
+def _check_share(est: Trajectory, gt: Trajectory, a: Association, o: EvalOptions) -> None:
+    """Refuse a time association that leaves out most of the poses that could have been paired."""
+    if a.by != "time":
+        return
+    possible = matchable(est, gt, o.max_diff, o.offset)
+    if len(a) >= MIN_MATCHED_SHARE * possible:
+        return
+    untimed = [(t, name) for t, name in ((gt, "gt"), (est, "est")) if not t.timed]
+    if untimed:
+        t, name = untimed[0]
+        hint = (f"{t.path or 'one side'} has no timestamps and its frame index / fps does not meet the other's "
+                f"clock: pass its times file (`{name}_times`)"
+                + (", or a trajectory with as many poses to match row by row" if t.format == "kitti" else ""))
+    else:
+        hint = "if the clocks differ pass `offset`, if the rates differ raise `max_diff`"
+    raise TrajectoryError(
+        f"only {len(a)} of {possible} poses matched by timestamp within `max_diff` {o.max_diff:g} s, so the "
+        f"figures would score an arbitrary subset; {hint}"
+    )
+
+
 def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None) -> EvalResult:
     """Associate, align and score an estimate against ground truth.
 
@@ -119,8 +146,10 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
     Returns:
         :class:`EvalResult`.
     Raises:
-        TrajectoryError: no common timestamps/frames, fewer than 3 matches, degenerate alignment, a delta
-            selecting no pair, or ``kitti`` on a path shorter than 100 m.
+        TrajectoryError: no common timestamps/frames, fewer than 3 matches, a time association pairing fewer
+            than half the poses that could pair, degenerate alignment, a delta selecting no pair, or ``kitti``
+            on a path shorter than 100 m. Messages name ``est_times``/``gt_times``: the times files the
+            trajectories were read with (``read_trajectory(times_path=...)``).
 
     Examples:
         >>> from nfvo.io.trajectory import from_poses
@@ -134,9 +163,10 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
     a = associate(est, gt, max_diff=o.max_diff, offset=o.offset)
     if len(a) < MIN_MATCHED:
         raise TrajectoryError(
-            f"only {len(a)} matched pose(s) (need {MIN_MATCHED}); check --max-diff/--offset and that both "
+            f"only {len(a)} matched pose(s) (need {MIN_MATCHED}); check `max_diff`/`offset` and that both "
             f"files cover the same run"
         )
+    _check_share(est, gt, a, o)
     P, Q = est.poses[a.est_idx], gt.poses[a.gt_idx]
     alignment = align(P, Q, o.align, n=o.align_first, origin=o.align_origin)
     P_aligned = alignment.apply(P)
