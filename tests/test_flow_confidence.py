@@ -169,7 +169,7 @@ def test_bad_checkpoint_is_a_model_error(tmp_path):
     with pytest.raises(ModelError, match="no confidence checkpoint"):
         C.load_confidence(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ModelError, match="unreadable"):
+    with pytest.raises(ModelError, match="not a readable confidence checkpoint"):
         C.load_confidence(tmp_path / "junk.pt")
 
 

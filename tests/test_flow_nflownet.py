@@ -128,15 +128,15 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 def test_bad_checkpoints_are_one_line_model_errors(tmp_path):
-    with pytest.raises(ModelError, match="not found"):
+    with pytest.raises(ModelError, match="missing.pt: no NFlowNet checkpoint there; check `weights`"):
         read_checkpoint(tmp_path / "missing.pt")
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ModelError, match="not a readable"):
+    with pytest.raises(ModelError, match="junk.pt: not a readable NFlowNet checkpoint"):
         read_checkpoint(junk)
     other = tmp_path / "other.pt"
     torch.save({"state_dict": {}}, other)
-    with pytest.raises(ModelError, match="not an NFlowNet"):
+    with pytest.raises(ModelError, match="no nfvo format tag.*not a NFlowNet checkpoint"):
         read_checkpoint(other)
 
 

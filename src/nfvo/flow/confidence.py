@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo import checkpoint
 from nfvo.errors import ModelError
 from nfvo.flow.confidence_calibration import Calibration
 from nfvo.flow.confidence_features import FEATURES, flow_features
@@ -34,7 +35,7 @@ from nfvo.flow.registry import compute_flow
 
 CHECKPOINT_FORMAT = "nfvo-confidence"
 CHECKPOINT_VERSION = 1
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "confidence.pt"
+DEFAULT_WEIGHTS = checkpoint.shipped("confidence.pt")
 
 
 @dataclass
@@ -64,43 +65,34 @@ class ConfidenceScorer:
 
 
 def save_confidence(path, net, calibration: Calibration, meta: dict) -> None:
-    """Write a scorer checkpoint atomically (format ``nfvo-confidence`` v1)."""
-    import torch
-
-    from nfvo.io.files import atomic_path
-
-    state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "width": net.stem.out_channels,
-             "features": list(FEATURES), "state_dict": {k: v.half() for k, v in net.state_dict().items()},
-             "calibration": dataclasses.asdict(calibration), "meta": meta}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    """Write a scorer checkpoint atomically (format ``nfvo-confidence`` v1; weights stored as float16)."""
+    checkpoint.save(path, CHECKPOINT_FORMAT, {
+        "width": net.stem.out_channels, "features": list(FEATURES),
+        "state_dict": {k: v.half() for k, v in net.state_dict().items()},
+        "calibration": dataclasses.asdict(calibration), "meta": meta}, CHECKPOINT_VERSION)
 
 
 def load_confidence(path=None) -> ConfidenceScorer:
     """Load a scorer checkpoint (default: the shipped ``weights/confidence.pt``).
 
     Raises:
-        ModelError: missing, unreadable or not a confidence checkpoint.
+        ModelError: missing, unreadable, not a confidence checkpoint, or made for other features.
     """
-    import torch
-
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
-    if not path.is_file():
-        raise ModelError(f"{path}: no confidence checkpoint there; train one with `nfvo train confidence`")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is the same user-facing problem
-        raise ModelError(f"{path}: unreadable checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ModelError(f"{path}: not an nfvo confidence checkpoint")
+    state = checkpoint.load(path, CHECKPOINT_FORMAT, what="confidence", version=CHECKPOINT_VERSION,
+                            hint="train one with `nfvo train confidence`")
     if state.get("features") != list(FEATURES):
-        raise ModelError(f"{path}: trained on features {state.get('features')}, this nfvo computes {FEATURES}")
-    from nfvo.flow.confidence_net import make_net
+        raise ModelError(f"{path}: trained on features {state.get('features')}, this nfvo computes {FEATURES}; "
+                         "train it again with `nfvo train confidence`")
 
-    net = make_net(state["width"])
-    net.load_state_dict({k: v.float() for k, v in state["state_dict"].items()})
-    net.eval()
-    return ConfidenceScorer(net, Calibration(**state["calibration"]), state.get("meta", {}))
+    def build():
+        from nfvo.flow.confidence_net import make_net
+
+        net = make_net(state["width"])
+        net.load_state_dict({k: v.float() for k, v in state["state_dict"].items()})
+        return ConfidenceScorer(net.eval(), Calibration(**state["calibration"]), state.get("meta", {}))
+
+    return checkpoint.restore(path, "confidence scorer", build)
 
 
 def with_confidence(nf, gray1: np.ndarray, gray2: np.ndarray, scorer: ConfidenceScorer, flow_bw=None):

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nfvo.errors import ModelError
+from nfvo import checkpoint
 
 CHECKPOINT_FORMAT = "nfvo-nflownet"
 CHECKPOINT_VERSION = 1
@@ -181,51 +181,35 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def save_checkpoint(path, model: NFlowNet, meta: dict | None = None, extra: dict | None = None) -> None:
-    """Write a checkpoint (atomic): format tag, config, weights, and metadata (data, steps, wall time, PEE)."""
-    from nfvo.io.files import atomic_path
-
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "config": asdict(model.config),
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "meta": dict(meta or {}),
-    }
-    state.update(extra or {})
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+def save_checkpoint(path, model: NFlowNet, meta: dict | None = None) -> None:
+    """Write an NFlowNet checkpoint atomically: its config, weights and metadata (data, steps, wall time, PEE)."""
+    state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    checkpoint.save(path, CHECKPOINT_FORMAT, {"config": asdict(model.config), "state_dict": state_dict,
+                                              "meta": dict(meta or {})}, CHECKPOINT_VERSION)
 
 
-def read_checkpoint(path) -> dict:
-    """The raw checkpoint dict of an NFlowNet file; ModelError if missing, corrupt or of another kind."""
-    path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"{path}: weights file not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many kinds for corrupt files
-        raise ModelError(f"{path}: not a readable torch checkpoint ({type(exc).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ModelError(f"{path}: not an NFlowNet checkpoint (expected format '{CHECKPOINT_FORMAT}')")
-    if state.get("version", 0) > CHECKPOINT_VERSION:
-        raise ModelError(f"{path}: checkpoint version {state['version']} is newer than this nfvo supports")
-    return state
+def read_checkpoint(path, hint: str = "check `weights`") -> dict:
+    """The raw checkpoint dict of an NFlowNet file; ModelError (ending in ``hint``) if it is missing, corrupt,
+    of another kind or newer than this nfvo."""
+    return checkpoint.load(path, CHECKPOINT_FORMAT, what="NFlowNet", hint=hint, version=CHECKPOINT_VERSION)
 
 
 def load_nflownet(path=None) -> tuple[NFlowNet, dict]:
     """The NFlowNet in ``path`` (default: the checkpoint shipped in nfvo/weights) in eval mode, and its meta."""
-    path = Path(path) if path is not None else default_weights_path()
-    state = read_checkpoint(path)
-    try:
+    if path is None:
+        path, hint = default_weights_path(), "the shipped weights are missing: reinstall nfvo or pass `weights`"
+    else:
+        path, hint = Path(path), "check `weights`"
+    state = read_checkpoint(path, hint)
+
+    def build():
         model = NFlowNet(NFlowNetConfig(**state["config"]))
         model.load_state_dict(state["state_dict"])
-    except (TypeError, KeyError, RuntimeError) as exc:
-        raise ModelError(f"{path}: checkpoint does not match the NFlowNet architecture ({exc})") from None
-    model.eval()
-    return model, dict(state.get("meta", {}))
+        return model.eval()
+
+    return checkpoint.restore(path, "NFlowNet", build), dict(state.get("meta", {}))
 
 
 def default_weights_path() -> Path:
     """The NFlowNet checkpoint shipped inside the package."""
-    return Path(__file__).resolve().parents[1] / "weights" / "nflownet.pt"
+    return checkpoint.shipped("nflownet.pt")

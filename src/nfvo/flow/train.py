@@ -21,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo import checkpoint
 from nfvo.errors import InputError
 from nfvo.geometry.warp import gradient_direction, image_gradient
 
 LOSS_MIN_GRADIENT = 4.0
+RUN_STATE_FORMAT = "nfvo-nflownet-run"  # last.pt: weights, optimiser state and step of a resumable run
 
 
 @dataclass
@@ -198,6 +200,9 @@ def train_nflownet(cfg: TrainConfig, run_dir, *, resume: bool = False, on_progre
 
     ``on_progress(step, total, metrics: dict)`` is called after every step (metrics: loss, pee, nll, val_pee).
     Stops after ``cfg.steps`` steps or ``cfg.max_minutes`` minutes of this invocation, whichever comes first.
+
+    Raises:
+        ModelError: ``resume`` with a ``last.pt`` that is not a readable training state.
     """
     import torch
 
@@ -213,7 +218,8 @@ def train_nflownet(cfg: TrainConfig, run_dir, *, resume: bool = False, on_progre
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, wall_before = 0, 0.0
     if resume and last.exists():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        state = checkpoint.load(last, RUN_STATE_FORMAT, what="NFlowNet training state",
+                                hint="start the run again without `resume`")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step, wall_before = int(state["step"]), float(state["wall_s"])
@@ -222,66 +228,76 @@ def train_nflownet(cfg: TrainConfig, run_dir, *, resume: bool = False, on_progre
     real = real_pairs(cfg.real, cfg.train_frames, cfg.init) if cfg.real else []
     val = real_pairs(cfg.real, cfg.val_frames, cfg.init, scales=(1,)) if cfg.real else []
     new_log = not log_path.exists()
-    log_file = open(log_path, "a", newline="")
-    writer = csv.writer(log_file)
-    if new_log:
-        writer.writerow(["step", "wall_s", "loss", "pee", "nll", "val_pee"])
-    t0 = time.monotonic()
-    val_pee = None
+    clock = (time.monotonic(), wall_before)
 
-    def save_state():
-        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                 "wall_s": wall_before + time.monotonic() - t0, "config": _jsonable(asdict(cfg))}
-        from nfvo.io.files import atomic_path
+    def save_state(step: int) -> None:
+        checkpoint.save(last, RUN_STATE_FORMAT, {
+            "model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+            "wall_s": _wall(clock), "config": _jsonable(asdict(cfg))})
 
-        with atomic_path(last) as tmp:
-            torch.save(state, tmp)
-
-    model.train()
-    try:
-        while step < cfg.steps:
-            if cfg.max_minutes is not None and time.monotonic() - t0 > 60.0 * cfg.max_minutes:
-                break
-            g1, g2, init, flow_gt, g, mask = _batch(real, step, cfg)
-            flow, log_b = model(g1, g2, init)
-            loss, pee, nll = nflownet_loss(flow, log_b, flow_gt, g, mask, cfg.nll_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            if cfg.cosine:
-                for group in opt.param_groups:
-                    group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / cfg.steps))
-            opt.step()
-            step += 1
-            row_val = ""
-            if val and (step % cfg.val_every == 0 or step == cfg.steps):
-                val_pee = evaluate(model, val)
-                row_val = f"{val_pee:.4f}"
-            wall = wall_before + time.monotonic() - t0
-            writer.writerow([step, f"{wall:.1f}", f"{loss.item():.4f}", f"{pee.item():.4f}",
-                             f"{nll.item():.4f}", row_val])
-            if step % cfg.checkpoint_every == 0:
-                log_file.flush()
-                save_state()
-            if on_progress is not None:
-                on_progress(step, cfg.steps, {"loss": loss.item(), "pee": pee.item(), "nll": nll.item(),
-                                              "val_pee": val_pee})
-    finally:
-        log_file.close()
-    save_state()
+    with open(log_path, "a", newline="") as log_file:
+        if new_log:
+            csv.writer(log_file).writerow(["step", "wall_s", "loss", "pee", "nll", "val_pee"])
+        step, val_pee = _train_steps(model, opt, cfg, real, val, step, log_file, save_state, on_progress, clock)
+    save_state(step)
     if val and step % cfg.val_every != 0:
         val_pee = evaluate(model, val)
-    wall = wall_before + time.monotonic() - t0
-    meta = dict(cfg.meta)
+    out, wall = run_dir / "nflownet.pt", _wall(clock)
+    save_checkpoint(out, model, _meta(cfg, step, wall, val_pee, bool(val)))
+    return TrainResult(out, step, wall, val_pee, log_path)
+
+
+def _wall(clock: tuple[float, float]) -> float:
+    """Seconds of training so far: those of earlier invocations plus this one's (``clock`` = (start, earlier))."""
+    return clock[1] + time.monotonic() - clock[0]
+
+
+def _train_steps(model, opt, cfg: TrainConfig, real, val, step: int, log_file, save_state, on_progress, clock):
+    """Optimisation steps from ``step`` to ``cfg.steps`` or the time limit: one CSV row each in ``log_file``,
+    ``save_state(step)`` every ``cfg.checkpoint_every``. Returns (steps done, last validation PEE or None)."""
+    import torch
+
+    writer = csv.writer(log_file)
+    val_pee = None
+    model.train()
+    while step < cfg.steps:
+        if cfg.max_minutes is not None and time.monotonic() - clock[0] > 60.0 * cfg.max_minutes:
+            break
+        g1, g2, init, flow_gt, g, mask = _batch(real, step, cfg)
+        flow, log_b = model(g1, g2, init)
+        loss, pee, nll = nflownet_loss(flow, log_b, flow_gt, g, mask, cfg.nll_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        if cfg.cosine:
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / cfg.steps))
+        opt.step()
+        step += 1
+        row_val = ""
+        if val and (step % cfg.val_every == 0 or step == cfg.steps):
+            val_pee = evaluate(model, val)
+            row_val = f"{val_pee:.4f}"
+        writer.writerow([step, f"{_wall(clock):.1f}", f"{loss.item():.4f}", f"{pee.item():.4f}",
+                         f"{nll.item():.4f}", row_val])
+        if step % cfg.checkpoint_every == 0:
+            log_file.flush()
+            save_state(step)
+        if on_progress is not None:
+            on_progress(step, cfg.steps, {"loss": loss.item(), "pee": pee.item(), "nll": nll.item(),
+                                          "val_pee": val_pee})
+    return step, val_pee
+
+
+def _meta(cfg: TrainConfig, step: int, wall: float, val_pee: float | None, validated: bool) -> dict:
+    """The checkpoint's metadata: the data it saw, steps, wall time (s), validation PEE (px) and the config."""
     data = {"real": f"{cfg.real} pairs in frames {list(cfg.train_frames)} at scales 1 and 1/2"} if cfg.real else {}
     if cfg.synth_fraction > 0:
         data["synthetic"] = f"nfvo.synth.dataset.SynthPairs(seed={cfg.seed}, size={cfg.crop[1]}x{cfg.crop[0]})"
-    meta.update({"data": data, "synth_fraction": cfg.synth_fraction, "steps": step, "wall_s": round(wall, 1), "train_config": _jsonable(asdict(cfg)),
-                 "val_pee": None if val_pee is None or math.isnan(val_pee) else round(val_pee, 4),
-                 "val_frames": list(cfg.val_frames) if val else None})
-    out = run_dir / "nflownet.pt"
-    save_checkpoint(out, model, meta)
-    return TrainResult(out, step, wall, val_pee, log_path)
+    return {**cfg.meta, "data": data, "synth_fraction": cfg.synth_fraction, "steps": step, "wall_s": round(wall, 1),
+            "train_config": _jsonable(asdict(cfg)),
+            "val_pee": None if val_pee is None or math.isnan(val_pee) else round(val_pee, 4),
+            "val_frames": list(cfg.val_frames) if validated else None}
 
 
 def _jsonable(d: dict) -> dict:

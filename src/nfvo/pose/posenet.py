@@ -21,13 +21,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from nfvo import checkpoint
 from nfvo.errors import ModelError
 
 ARCHS = ("nfnet", "paper")
 GRID = (96, 128)  # H, W of the nfnet input
 FLOW_GAIN = 20.0  # calibrated normal flow (~0.005-0.1 per frame) -> O(1) inputs
 OMEGA_UNIT = 0.01  # the nets predict Omega in units of 0.01 rad (O(1) outputs)
-SHIPPED = Path(__file__).resolve().parents[1] / "weights" / "posenet.pt"
+CHECKPOINT_FORMAT = "nfvo-posenet"
+SHIPPED = checkpoint.shipped("posenet.pt")
 
 
 def _conv(cin, cout, stride):
@@ -142,25 +144,24 @@ class PoseNetPredictor:
 
 def save_posenet(model: nn.Module, path, meta: dict) -> None:
     """Checkpoint {arch, state (float16), meta} written atomically (float16 halves the shipped size)."""
-    from nfvo.io.files import atomic_path
-
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    with atomic_path(path) as tmp:
-        torch.save({"kind": "nfvo-posenet", "arch": model.arch, "state": state, "meta": meta}, tmp)
+    checkpoint.save(path, CHECKPOINT_FORMAT, {"arch": model.arch, "state": state, "meta": meta})
 
 
 def load_posenet(path=None, device: str = "cpu") -> PoseNetPredictor:
-    """Load a PoseNet checkpoint (default: the shipped one). Raises ModelError if missing or not a PoseNet."""
+    """Load a PoseNet checkpoint (default: the shipped one) onto ``device``.
+
+    Raises:
+        ModelError: the file is missing, unreadable, not a PoseNet checkpoint or does not fit the network.
+    """
     path = Path(path) if path is not None else SHIPPED
-    if not path.is_file():
-        hint = "train one with `nfvo train pose`" if path == SHIPPED else "check --posenet-weights"
-        raise ModelError(f"{path}: no PoseNet checkpoint; {hint}, or pass --init search --scale none|gt")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the user's to fix
-        raise ModelError(f"{path}: not a readable PoseNet checkpoint ({type(exc).__name__}); check --posenet-weights") from None
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != "nfvo-posenet":
-        raise ModelError(f"{path}: not a PoseNet checkpoint (wrong kind of weights file); check --posenet-weights")
-    model = build(ckpt["arch"], **ckpt["meta"].get("arch_kwargs", {}))
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state"].items()})
-    return PoseNetPredictor(model, ckpt["meta"], device)
+    hint = ("train one with `nfvo train pose`, or pass `init` search and `scale` none or gt" if path == SHIPPED
+            else "check `posenet_weights`")
+    ckpt = checkpoint.load(path, CHECKPOINT_FORMAT, what="PoseNet", hint=hint)
+
+    def make():
+        model = build(ckpt["arch"], **ckpt["meta"].get("arch_kwargs", {}))
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state"].items()})
+        return model
+
+    return PoseNetPredictor(checkpoint.restore(path, "PoseNet", make), ckpt["meta"], device)
