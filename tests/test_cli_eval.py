@@ -203,3 +203,52 @@ def test_time_association_dropping_most_poses_is_refused(kitti_run, tmp_path):
     err = r.stderr.strip()
     assert err.startswith("nfvo: error: only ") and "\n" not in err and "--gt-times" in err, err
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------------------- EuRoC frames
+
+
+def test_euroc_gt_sensor_scores_what_track_scores(tmp_path):
+    """`nfvo eval EST data.csv --gt-sensor sensor.yaml` scores against the camera-frame ground truth that
+    `nfvo track --gt data.csv` uses (body poses times T_BS); without it, the body frame (evo's default)."""
+    from scipy.spatial.transform import Rotation
+
+    from nfvo.io.sequences import open_sequence
+    from nfvo.io.trajectory import from_poses, read_trajectory, write_trajectory
+    from nfvo.metrics.evaluate import EvalOptions, evaluate
+
+    root = shared_path("euroc", "micro")
+    gt_csv = root / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    sensor = root / "mav0" / "cam0" / "sensor.yaml"
+    seq = open_sequence(root, gt=gt_csv)
+    # an estimate that walks 2 cm/frame along the camera's x and yaws 1 deg/frame, with 2 mm noise, half scale
+    P = seq.ground_truth.poses.copy()
+    for i in range(len(P)):
+        D = np.eye(4)
+        D[:3, :3] = Rotation.from_rotvec([0.0, np.radians(1.0) * i, 0.0]).as_matrix()
+        D[0, 3] = 0.02 * i
+        P[i] = P[i] @ D
+    P[:, :3, 3] += np.random.default_rng(0).normal(scale=0.002, size=(len(P), 3))
+    P[:, :3, 3] *= 0.5
+    est = tmp_path / "est.txt"
+    write_trajectory(est, from_poses(seq.timestamps, P), "tum")
+    for align in ("sim3", "none"):
+        track_side = evaluate(read_trajectory(est, "tum"), seq.ground_truth, EvalOptions(align=align))
+        cam = json.loads(_run(est, gt_csv, "--gt-sensor", sensor, "--align", align, "--json").stdout)
+        body = json.loads(_run(est, gt_csv, "--align", align, "--json").stdout)
+        assert cam["matched"] == track_side.matched == 30
+        for key, stats in (("ate", track_side.ate), ("rpe_trans", track_side.rpe.trans),
+                           ("rpe_rot", track_side.rpe.rot)):
+            assert cam[key]["rmse"] == pytest.approx(stats.rmse, rel=1e-12, abs=1e-15), key
+        assert abs(body["rpe_rot"]["rmse"] - cam["rpe_rot"]["rmse"]) > 1e-4
+    # unaligned, the body frame lies T_BS's 6.8 cm away from the camera
+    assert abs(body["ate"]["rmse"] - cam["ate"]["rmse"]) > 0.03
+
+
+def test_gt_sensor_errors(tmp_path):
+    est, gt = _fr1()
+    r = _run(est, gt, "--gt-sensor", tmp_path / "nope.yaml")
+    assert r.exit_code == 2 and "no such sensor.yaml" in r.stderr
+    (tmp_path / "s.yaml").write_text("rate_hz: 20\n")
+    r = _run(est, gt, "--gt-sensor", tmp_path / "s.yaml")
+    assert r.exit_code == 2 and "no T_BS" in r.stderr and "\n" not in r.stderr.strip()

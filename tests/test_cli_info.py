@@ -75,6 +75,9 @@ def test_info_euroc_json():
     assert (out["layout"], out["frames"], out["width"], out["height"]) == ("euroc", 30, 752, 480)
     assert out["fps"] == pytest.approx(20.0, rel=1e-4) and out["has_gt"] and out["undistorted"]
     assert out["gt_length_m"] < 0.01  # the drone stands still in this piece
+    sensor = shared_path("euroc", "micro", "mav0", "cam0", "sensor.yaml")
+    assert out["gt_frame"] == f"camera frame (body poses times T_BS of {sensor})"
+    assert _info_json(shared_path("kitti", "s1"))["gt_frame"] == "camera frame"
 
 
 def _folder(tmp_path, n=4, size=(32, 24)):

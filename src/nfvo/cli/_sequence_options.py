@@ -32,7 +32,8 @@ _OPTIONS = [
     click.option("--fov", type=float, default=None, help="Horizontal field of view in degrees, instead of --fx."),
     click.option("--gt", "gt", type=click.Path(dir_okay=False), default=None,
                  help="Ground-truth trajectory file (TUM, KITTI, TartanAir or EuRoC csv) replacing the layout's. "
-                      "For EuRoC it is read as body (IMU) poses and moved into the camera with T_BS."),
+                      "Scored in the camera frame: for EuRoC it is read as body (IMU) poses and moved into the "
+                      "camera with sensor.yaml's T_BS (nfvo eval --gt-sensor SENSOR.yaml does the same)."),
     click.option("--resize", type=click.IntRange(min=1), default=None,
                  help="Resample frames to this width in pixels (aspect kept; intrinsics scaled)."),
     click.option("--max-width", type=click.IntRange(min=1), default=None,

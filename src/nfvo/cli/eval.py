@@ -40,6 +40,14 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option("--est-times", type=click.Path(), help="KITTI times file of EST (one timestamp per line, s).")
 @click.option("--gt-times", type=click.Path(), help="KITTI times file of GT.")
 @click.option(
+    "--gt-sensor",
+    type=click.Path(dir_okay=False),
+    metavar="YAML",
+    help="Move GT from the body into the camera frame with this sensor.yaml's T_BS (GT_cam = GT_body T_BS), "
+    "as nfvo track --gt does for EuRoC (e.g. mav0/cam0/sensor.yaml). Without it GT is scored as given "
+    "(evo's default: the body frame for EuRoC data.csv).",
+)
+@click.option(
     "--fps", type=float, default=10.0, show_default=True, help="Frame rate of files without timestamps."
 )
 @click.option("--max-diff", type=float, default=0.01, show_default=True, help="Association window (s).")
@@ -84,6 +92,8 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     kitti = o["kitti"] or o["max_t_rel"] is not None
     est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
     gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
+    if o["gt_sensor"]:
+        gt_traj = _in_camera_frame(gt_traj, o["gt_sensor"])
     options = EvalOptions(
         align=o["align"],
         align_first=o["align_first"],
@@ -124,6 +134,20 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     if failures:
         click.echo(f"nfvo: gate failed: {'; '.join(failures)}", err=True)
         ctx.exit(1)
+
+
+def _in_camera_frame(gt_traj, sensor_yaml: str):
+    """GT body poses moved into the camera of ``sensor_yaml`` (the same transform ``nfvo track --gt`` applies)."""
+    from nfvo.errors import CalibrationError
+    from nfvo.io.groundtruth import body_to_camera
+    from nfvo.io.layouts.euroc import read_sensor
+
+    if not Path(sensor_yaml).is_file():
+        raise CalibrationError(f"{sensor_yaml}: no such sensor.yaml; check --gt-sensor")
+    sensor = read_sensor(sensor_yaml)
+    if not sensor.has_T_BS:
+        raise CalibrationError(f"{sensor_yaml}: no T_BS in it; pass the camera's sensor.yaml (mav0/camN/sensor.yaml)")
+    return body_to_camera(gt_traj, sensor.T_BS)
 
 
 def _gate_failures(result, o) -> list[str]:

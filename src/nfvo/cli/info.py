@@ -68,7 +68,7 @@ def _print_table(s: dict) -> None:
     ]
     if s["has_gt"]:
         rows.append(("ground truth", f"{s['gt_path']}: {s['gt_frames']} of {s['frames']} frames, "
-                                     f"{s['gt_length_m']:.3f} m"))
+                                     f"{s['gt_length_m']:.3f} m, {s['gt_frame']}"))
     else:
         rows.append(("ground truth", "no"))
     for key, value in rows:

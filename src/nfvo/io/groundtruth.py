@@ -26,12 +26,27 @@ class GroundTruth:
     Attributes:
         poses: (N, 4, 4) float64 camera-to-world poses, metres, NaN for frames without one.
         path: the file they came from.
-        frame: which frame the poses are of, in words (``camera`` or how body poses were moved into it).
+        frame: which frame the poses are of, in words (``camera frame``, and how body poses were moved into it).
     """
 
     poses: np.ndarray
     path: str | None
     frame: str
+
+
+def body_to_camera(traj, T_BS: np.ndarray):
+    """``traj`` (body-to-world poses ``T_WB`` (N, 4, 4), metres) as camera-to-world poses ``T_WB T_BS``.
+
+    Args:
+        traj: a ``Trajectory`` of body poses (EuRoC ground truth).
+        T_BS: (4, 4) camera-to-body transform in metres (``sensor.yaml``'s ``T_BS``).
+    Returns:
+        A ``Trajectory`` with the same timestamps, frames, format and path.
+    """
+    from nfvo.io.trajectory import Trajectory
+
+    return Trajectory(traj.timestamps.copy(), traj.poses @ T_BS, traj.format, traj.path,
+                      None if traj.frames is None else traj.frames.copy())
 
 
 def _by_row(traj, n_all: int, selection: np.ndarray, name: str, note) -> np.ndarray:
@@ -102,13 +117,11 @@ def attach_ground_truth(src: Source, selection: np.ndarray, *, gt: str | os.Path
         path = str(traj.path) if getattr(traj, "path", None) else None
     if traj is None:
         return None
-    frame = "camera"
+    frame = "camera frame"
     if src.T_BS is not None:
-        from nfvo.io.trajectory import from_poses
-
-        traj = from_poses(traj.timestamps, traj.poses @ src.T_BS, format=traj.format)
-        frame = (f"camera (body poses moved by T_BS of {src.T_BS_from})" if src.T_BS_from
-                 else "body (no T_BS in the sensor's sensor.yaml: taken as the camera)")
+        traj = body_to_camera(traj, src.T_BS)
+        frame = (f"camera frame (body poses times T_BS of {src.T_BS_from})" if src.T_BS_from
+                 else "body frame (no sensor.yaml with a T_BS: taken as the camera's)")
     poses = _associate(src, traj, selection, by_index, path or "", note)
     if not np.isfinite(poses[:, 0, 0]).any():
         return None
