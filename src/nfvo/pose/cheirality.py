@@ -21,13 +21,13 @@ reach n, the per-pixel weights, g and xy. The start (V0, Omega0) only picks the 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import torch
 
 from nfvo.choices import PENALTIES
 from nfvo.geometry.motion import gradient_rows, tangent_basis
+from nfvo.pose.penalties import get_penalty
 
 METHODS = ("lm", "paper")
 MIN_PIXELS = 30
@@ -80,46 +80,14 @@ class PoseResult:
 
 # ----------------------------------------------------------------------------------------------- penalties
 def penalty_terms(z: torch.Tensor, penalty: str, tau: float):
-    """Penalty phi(z), phi'(z) and a non-negative curvature c(z) ~ phi''(z) for the LM normal equations.
-
-    z = -rho / s (positive = violated). ``smooth_hinge2``: (tau softplus(z/tau))^2; ``hinge2``: max(0, z)^2;
-    ``l1_hinge``: tau softplus(z/tau) (a smooth L1 hinge); ``cauchy_hinge``: log(1 + h^2) with h the smooth
-    hinge; ``gelu``: GELU(z), the paper's "negative GELU" of rho taken literally.
-    """
-    if penalty == "hinge2":
-        zp = z.clamp(min=0)
-        return zp * zp, 2 * zp, 2.0 * (z > 0).to(z.dtype)
-    if penalty == "gelu":
-        cdf = 0.5 * (1 + torch.erf(z / math.sqrt(2)))
-        pdf = torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
-        return z * cdf, cdf + z * pdf, (pdf * (2 - z * z)).abs() + 1e-6
-    sig = torch.sigmoid(z / tau)
-    h = tau * torch.nn.functional.softplus(z / tau)
-    dsig = sig * (1 - sig) / tau
-    if penalty == "smooth_hinge2":
-        return h * h, 2 * h * sig, 2 * (sig * sig + h * dsig)
-    if penalty == "l1_hinge":
-        return h, sig, torch.maximum(dsig, sig / z.abs().clamp(min=tau))
-    if penalty == "cauchy_hinge":
-        u = 1 + h * h
-        return torch.log(u), 2 * h * sig / u, 2 * sig * sig / u
-    raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+    """Penalty phi(z), phi'(z) and a non-negative curvature c(z) ~ phi''(z) for the LM normal equations, of
+    z = -rho / s (positive = violated, any shape); the penalties are those of :mod:`nfvo.pose.penalties`."""
+    return get_penalty(penalty).terms(z, tau)
 
 
 def penalty_value(z: torch.Tensor, penalty: str, tau: float) -> torch.Tensor:
     """phi(z) alone, built from differentiable torch ops (used for the implicit backward and L-BFGS)."""
-    if penalty == "hinge2":
-        return z.clamp(min=0).square()
-    if penalty == "gelu":
-        return torch.nn.functional.gelu(z)
-    h = tau * torch.nn.functional.softplus(z / tau)
-    if penalty == "smooth_hinge2":
-        return h * h
-    if penalty == "l1_hinge":
-        return h
-    if penalty == "cauchy_hinge":
-        return torch.log1p(h * h)
-    raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+    return get_penalty(penalty).value(z, tau)
 
 
 # ----------------------------------------------------------------------------------------------- geometry
@@ -187,14 +155,15 @@ class CheiralityModel:
 
     def __init__(self, d: _Data, penalty: str, tau: float):
         self.d, self.penalty, self.tau = d, penalty, tau
-        self.positive = penalty != "gelu"  # log f exists
+        self.phi = get_penalty(penalty)
+        self.positive = self.phi.nonnegative  # log f exists
         self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))  # (B, 1)
 
     def terms(self, z):
-        return penalty_terms(z, self.penalty, self.tau)
+        return self.phi.terms(z, self.tau)
 
     def value(self, z):
-        return penalty_value(z, self.penalty, self.tau)
+        return self.phi.value(z, self.tau)
 
     def z(self, V, Om):
         """z (B, K, N) at K candidates V, Om (B, K, 3), and intermediates (t = a.V, r = n - b.Omega)."""
@@ -218,7 +187,7 @@ class CheiralityModel:
     def objective(self, V, Om):
         """Weighted mean penalty (B,) at V, Om (B, 3); differentiable."""
         z, _ = self.z(V[:, None], Om[:, None])
-        return (self.d.w * penalty_value(z[:, 0], self.penalty, self.tau)).sum(1)
+        return (self.d.w * self.value(z[:, 0])).sum(1)
 
     def orient(self, V, Om):
         """The sign of V is fixed by the objective itself."""

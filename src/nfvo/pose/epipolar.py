@@ -26,18 +26,9 @@ from nfvo.pose.cheirality import (
     solve_pose,
     valid_mask,
 )
+from nfvo.pose.penalties import EPIPOLAR, get_penalty
 
-EPIPOLAR_PENALTIES = ("l2", "cauchy")
-
-
-def epipolar_terms(z: torch.Tensor, penalty: str, tau: float):
-    """phi(z), phi'(z) and a non-negative curvature for ``l2`` (z^2) or ``cauchy`` (tau^2 log(1 + z^2/tau^2))."""
-    if penalty == "l2":
-        return z * z, 2 * z, torch.full_like(z, 2.0)
-    if penalty == "cauchy":
-        u = 1 + (z / tau) ** 2
-        return tau * tau * torch.log(u), 2 * z / u, 2 / u
-    raise ValueError(f"unknown penalty {penalty!r}; choose one of {EPIPOLAR_PENALTIES}")
+EPIPOLAR_PENALTIES = tuple(EPIPOLAR)
 
 
 def _prepare_flow(flow, xy, weights, valid) -> _Data:
@@ -66,17 +57,18 @@ class EpipolarModel:
     """z_i = e_i / s with e = (u - B Omega) x (A V); same interface as CheiralityModel."""
 
     sign_free = True
-    positive = True
 
     def __init__(self, d: _Data, penalty: str, tau: float):
         self.d, self.penalty, self.tau = d, penalty, tau
+        self.phi = get_penalty(penalty, EPIPOLAR)
+        self.positive = self.phi.nonnegative  # log f exists
         self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))
 
     def terms(self, z):
-        return epipolar_terms(z, self.penalty, self.tau)
+        return self.phi.terms(z, self.tau)
 
     def value(self, z):
-        return epipolar_terms(z, self.penalty, self.tau)[0]
+        return self.phi.value(z, self.tau)
 
     def _parts(self, V, Om):
         """m = A V and d = u - B Omega, components (B, K, N) each, for K candidates V, Om (B, K, 3)."""
@@ -108,7 +100,7 @@ class EpipolarModel:
 
     def objective(self, V, Om):
         z, _ = self.z(V[:, None], Om[:, None])
-        return (self.d.w * epipolar_terms(z[:, 0], self.penalty, self.tau)[0]).sum(1)
+        return (self.d.w * self.value(z[:, 0])).sum(1)
 
     def _cheirality(self, V, Om):
         mx, my, dx, dy = self._parts(V[:, None], Om[:, None])
