@@ -112,6 +112,12 @@ def align(
             ``--align_origin``); only with ``none`` or ``scale``.
     Returns:
         The :class:`Alignment`; apply it with ``Alignment.apply``.
+
+    Examples:
+        >>> gt = np.tile(np.eye(4), (3, 1, 1)); gt[:, :3, 3] = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
+        >>> est = gt.copy(); est[:, :3, 3] = 2 * gt[:, :3, 3] + 5
+        >>> a = align(est, gt, "sim3"); round(a.scale, 12), bool(np.allclose(a.apply(est), gt))
+        (0.5, True)
     """
     if mode not in ALIGN_MODES:
         raise TrajectoryError(f"unknown alignment {mode!r}; choose one of {', '.join(ALIGN_MODES)}")

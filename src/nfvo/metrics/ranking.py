@@ -21,6 +21,10 @@ def sparsification(err: np.ndarray, badness: np.ndarray, keep=KEEP_FRACTIONS) ->
         keep: fractions in (0, 1].
     Returns:
         (len(keep),) mean errors.
+
+    Examples:
+        >>> sparsification(np.array([4.0, 1.0, 3.0, 2.0]), np.array([4.0, 1.0, 3.0, 2.0]), [1.0, 0.5]).tolist()
+        [2.5, 1.5]
     """
     err = np.asarray(err, np.float64)
     order = np.argsort(np.asarray(badness), kind="stable")
@@ -30,7 +34,12 @@ def sparsification(err: np.ndarray, badness: np.ndarray, keep=KEEP_FRACTIONS) ->
 
 
 def ause(err: np.ndarray, badness: np.ndarray, keep=KEEP_FRACTIONS) -> float:
-    """Area under the sparsification error: mean over ``keep`` of (curve of ``badness`` - oracle curve), px."""
+    """Area under the sparsification error: mean over ``keep`` of (curve of ``badness`` - oracle curve), px.
+
+    Examples:
+        >>> ause(np.array([4.0, 1.0, 3.0, 2.0]), np.array([1.0, 4.0, 2.0, 3.0]), [1.0, 0.5])  # the worst order
+        1.0
+    """
     return float(np.mean(sparsification(err, badness, keep) - sparsification(err, err, keep)))
 
 
