@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import click
 
-from nfvo.cli._common import console, err_console, print_json
+from nfvo.cli._common import _clean, console, err_console, print_json
 from nfvo.errors import InputError
 
 
@@ -22,6 +24,57 @@ def _preview(normal_flow, valid, gray0, max_flow: float):
     grey = cv2.cvtColor(np.clip(gray0, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR) // 2
     shown = valid & (mag > 0.05)
     return np.where(shown[..., None], colour, grey)
+
+
+def _write_pairs(sequence, folder, pairs, optical: bool, png: bool) -> list[dict]:
+    """Write each pair's files into ``folder``; one row of figures per pair (flows in pixels, grey levels)."""
+    import cv2
+    import numpy as np
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    from nfvo.flow.groundtruth import photometric_check
+
+    rows = []
+    with Progress(TextColumn("ground truth"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  console=err_console(), transient=True) as bar:
+        task = bar.add_task("gt", total=len(pairs))
+        for i in pairs:
+            gt = sequence.pair(i)
+            g0, g1 = sequence.gray(i), sequence.gray(i + 1)
+            check = photometric_check(g0, g1, gt.flow, gt.valid)
+            np.save(folder / f"{i:06d}.npy", gt.normal_flow)
+            cv2.imwrite(str(folder / f"{i:06d}_valid.png"), gt.valid.astype(np.uint8) * 255)
+            if optical:
+                np.save(folder / f"{i:06d}_flow.npy", gt.flow)
+            mag = np.linalg.norm(gt.flow, axis=-1)[gt.valid]
+            if png:
+                top = float(np.percentile(mag, 95)) if mag.size else 1
+                cv2.imwrite(str(folder / f"{i:06d}_preview.png"), _preview(gt.normal_flow, gt.grad_mask, g0, top))
+            rows.append({"pair": i, "valid_fraction": float(gt.valid.mean()),
+                         "mean_flow_px": float(mag.mean()) if mag.size else float("nan"),
+                         "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,
+                         "photometric_median_before": check.median_before,
+                         "photometric_median_after": check.median_after})
+            bar.advance(task)
+    return rows
+
+
+def _summary(sequence, out, rows: list[dict]) -> dict:
+    import numpy as np
+
+    cam = sequence.camera
+    return {
+        "sequence": str(sequence.root), "out": str(out), "pairs": len(rows),
+        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
+                   "height": cam.height},
+        "mean_flow_px": float(np.nanmean([r["mean_flow_px"] for r in rows])),
+        "valid_fraction": float(np.mean([r["valid_fraction"] for r in rows])),
+        "photometric_mean_before": float(np.nanmean([r["photometric_mean_before"] for r in rows])),
+        "photometric_mean_after": float(np.nanmean([r["photometric_mean_after"] for r in rows])),
+        "photometric_median_before": float(np.nanmedian([r["photometric_median_before"] for r in rows])),
+        "photometric_median_after": float(np.nanmedian([r["photometric_median_after"] for r in rows])),
+        "per_pair": rows,
+    }
 
 
 @click.command("gt-flow")
@@ -42,82 +95,25 @@ def gt_flow(seq: str, out_dir: str, start: int, stop: int | None, optical: bool,
     with the photometric check (frame i+1 warped by the flow onto frame i, mean |error| before and after).
     Static scenes only: moving objects get the camera's flow.
     """
-    import contextlib
-    import json
-    import os
-    import shutil
-    import tempfile
-    from pathlib import Path
+    from nfvo.flow.groundtruth import TartanAirSequence
+    from nfvo.io.files import atomic_folder, refuse_non_empty
 
-    import cv2
-    import numpy as np
-
-    from nfvo.flow.groundtruth import TartanAirSequence, photometric_check
-
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-        raise InputError(f"{out} exists and is not empty; choose another folder or pass --force")
+    refuse_non_empty(out_dir, force)
     sequence = TartanAirSequence(seq)
     n_pairs = len(sequence) - 1
     stop = n_pairs if stop is None else min(stop, n_pairs)
     if start >= stop:
         raise InputError(f"--start {start} --stop {stop} selects no pairs of {n_pairs}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    rows = []
-    try:
-        from rich.progress import BarColumn, Progress, TextColumn
-
-        with Progress(TextColumn("ground truth"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      console=err_console(), transient=True) as bar:
-            task = bar.add_task("gt", total=stop - start)
-            for i in range(start, stop):
-                gt = sequence.pair(i)
-                g0, g1 = sequence.gray(i), sequence.gray(i + 1)
-                check = photometric_check(g0, g1, gt.flow, gt.valid)
-                np.save(tmp / f"{i:06d}.npy", gt.normal_flow)
-                cv2.imwrite(str(tmp / f"{i:06d}_valid.png"), gt.valid.astype(np.uint8) * 255)
-                if optical:
-                    np.save(tmp / f"{i:06d}_flow.npy", gt.flow)
-                mag = np.linalg.norm(gt.flow, axis=-1)[gt.valid]
-                if png:
-                    cv2.imwrite(str(tmp / f"{i:06d}_preview.png"),
-                                _preview(gt.normal_flow, gt.grad_mask, g0, float(np.percentile(mag, 95)) if mag.size else 1))
-                rows.append({"pair": i, "valid_fraction": float(gt.valid.mean()),
-                             "mean_flow_px": float(mag.mean()) if mag.size else float("nan"),
-                             "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,
-                             "photometric_median_before": check.median_before,
-                             "photometric_median_after": check.median_after})
-                bar.advance(task)
-        cam = sequence.camera
-        summary = {
-            "sequence": str(sequence.root), "out": str(out), "pairs": len(rows),
-            "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
-                       "height": cam.height},
-            "mean_flow_px": float(np.nanmean([r["mean_flow_px"] for r in rows])),
-            "valid_fraction": float(np.mean([r["valid_fraction"] for r in rows])),
-            "photometric_mean_before": float(np.nanmean([r["photometric_mean_before"] for r in rows])),
-            "photometric_mean_after": float(np.nanmean([r["photometric_mean_after"] for r in rows])),
-            "photometric_median_before": float(np.nanmedian([r["photometric_median_before"] for r in rows])),
-            "photometric_median_after": float(np.nanmedian([r["photometric_median_after"] for r in rows])),
-            "per_pair": rows,
-        }
-        from nfvo.cli._common import _clean
-
+    with atomic_folder(out_dir, force) as tmp:
+        rows = _write_pairs(sequence, tmp, range(start, stop), optical, png)
+        summary = _summary(sequence, out_dir, rows)
         (tmp / "summary.json").write_text(json.dumps(_clean(summary), indent=1) + "\n")
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(tmp, out)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            shutil.rmtree(tmp)
-        raise
     if as_json:
         print_json({k: v for k, v in summary.items() if k != "per_pair"})
         return
     from rich.table import Table
 
-    table = Table(title=f"ground-truth normal flow: {sequence.root} -> {out}", title_justify="left")
+    table = Table(title=f"ground-truth normal flow: {sequence.root} -> {out_dir}", title_justify="left")
     for col in ("pairs", "valid", "mean flow (px)", "photometric |err| before", "after (grey levels, mean/median)"):
         table.add_column(col, justify="right")
     table.add_row(str(len(rows)), f"{summary['valid_fraction']:.1%}", f"{summary['mean_flow_px']:.2f}",

@@ -16,11 +16,8 @@ leaves nothing half-written; the same arguments give byte-identical files.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,13 +28,10 @@ from nfvo.choices import SYNTH_LAYOUTS as LAYOUTS
 from nfvo.errors import InputError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
-from nfvo.io.sequences import (
-    SYNTH_METADATA,
-    TARTANAIR_INTRINSICS,
-    TARTANAIR_SIZE,
-    TUM_CAMERAS,
-    TUM_DEPTH_FACTOR,
-)
+from nfvo.io.files import atomic_folder, refuse_non_empty
+from nfvo.io.layouts.base import SYNTH_METADATA
+from nfvo.io.layouts.tartanair import TARTANAIR_INTRINSICS, TARTANAIR_SIZE
+from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, render
 from nfvo.synth.scenes import SCENE_KINDS, make_scene
@@ -130,6 +124,34 @@ def _finish(root: Path, layout: str, cam: Camera, poses: np.ndarray, stamps: np.
         write_trajectory(root / "poses" / f"{seq}.txt", from_poses(stamps, rel, "kitti"), "kitti")
 
 
+def _render_frames(root: Path, layout: str, seq: str, world, bank, cam: Camera, poses: np.ndarray,
+                   stamps: np.ndarray, nuisance: Nuisance | None, seed: int, progress) -> list[str]:
+    """Render and write every frame into ``root``; returns the TUM timestamp strings of the frames.
+
+    ``poses``: (N, 4, 4) camera-to-world, metres; ``stamps``: (N,) seconds.
+    """
+    frame_dir = {"tartanair": None, "tum": None, "kitti": root / "sequences" / seq / "image_0"}[layout]
+    subdirs = {"tartanair": ["image_left", "depth_left"], "tum": ["rgb", "depth"], "kitti": []}[layout]
+    for d in subdirs:
+        (root / d).mkdir(parents=True)
+    if frame_dir is not None:
+        frame_dir.mkdir(parents=True)
+    nrng = np.random.default_rng([seed, 0x0F7])
+    names = []
+    for i in range(len(poses)):
+        view = render(world, bank, cam, poses[i])
+        img = view.image
+        if nuisance is not None:
+            g = nuisance.gain ** float(nrng.uniform(-1.0, 1.0))
+            img = Nuisance(nuisance.noise, nuisance.blur, g, nuisance.bias * float(nrng.uniform(-1, 1)),
+                           nuisance.vignette).apply(img, nrng, True)
+        img8 = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        names.append(_write_frame(frame_dir or root, layout, i, stamps[i], img8, view.depth))
+        if progress is not None:
+            progress(i + 1, len(poses))
+    return names
+
+
 def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: str = "drone", frames: int = 200,
                size: tuple[int, int] = (640, 480), seed: int = 7, scene: str | None = None,
                speed: float | None = None, rot_rate: float | None = None, nuisance: Nuisance | None = None,
@@ -158,13 +180,12 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
     if scene not in SCENE_KINDS:
         raise InputError(f"unknown scene {scene!r}; choose one of {', '.join(SCENE_KINDS)}")
     if frames < 2:
-        raise InputError(f"--frames must be at least 2, got {frames}")
+        raise InputError(f"`frames` must be at least 2, got {frames}")
     width, height = size
     if width < 16 or height < 16:
-        raise InputError(f"--size must be at least 16x16, got {width}x{height}")
+        raise InputError(f"`size` must be at least 16x16, got {width}x{height}")
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-        raise InputError(f"{out} exists and is not empty; choose another folder or pass --force")
+    refuse_non_empty(out, force)
 
     path = make_path(profile, frames, seed, speed=speed, rot_rate=rot_rate)
     rng = np.random.default_rng([seed, 0x5CE])
@@ -184,39 +205,10 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
         "textures": bank.metadata(), "nuisance": vars(nuisance) if nuisance else None,
         "poses": "camera-to-world; world axes x right, y down, z forward (first frame's gravity-aligned axes)",
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        seq = kitti_sequence
-        frame_dir = {"tartanair": None, "tum": None, "kitti": tmp / "sequences" / seq / "image_0"}[layout]
-        subdirs = {"tartanair": ["image_left", "depth_left"], "tum": ["rgb", "depth"], "kitti": []}[layout]
-        for d in subdirs:
-            (tmp / d).mkdir(parents=True)
-        if frame_dir is not None:
-            frame_dir.mkdir(parents=True)
-        nrng = np.random.default_rng([seed, 0x0F7])
-        names = []
-        for i in range(frames):
-            view = render(world, bank, cam, path.poses[i])
-            img = view.image
-            if nuisance is not None:
-                g = nuisance.gain ** float(nrng.uniform(-1.0, 1.0))
-                img = Nuisance(nuisance.noise, nuisance.blur, g, nuisance.bias * float(nrng.uniform(-1, 1)),
-                               nuisance.vignette).apply(img, nrng, True)
-            img8 = np.clip(np.rint(img), 0, 255).astype(np.uint8)
-            names.append(_write_frame(frame_dir or tmp, layout, i, stamps[i], img8, view.depth))
-            if progress is not None:
-                progress(i + 1, frames)
-        _finish(tmp, layout, cam, path.poses, stamps, names, f"nfvo-synth-{profile}-{scene}-seed{seed}", seq)
+    with atomic_folder(out, force) as tmp:
+        names = _render_frames(tmp, layout, kitti_sequence, world, bank, cam, path.poses, stamps, nuisance, seed,
+                               progress)
+        _finish(tmp, layout, cam, path.poses, stamps, names, f"nfvo-synth-{profile}-{scene}-seed{seed}",
+                kitti_sequence)
         (tmp / METADATA).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-        if out.exists():
-            if out.is_dir():
-                shutil.rmtree(out)
-            else:
-                out.unlink()
-        os.replace(tmp, out)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            shutil.rmtree(tmp)
-        raise
     return SynthResult(out, frames, cam, meta)
