@@ -95,7 +95,10 @@ def _tum(n, dt=0.1, t0=0.0, static=False):
         (_tum(2), _tum(10), (), "only 2 matched"),
         (_tum(10, static=True), _tum(10), ("--align", "sim3"), "does not move"),
         (_tum(10), _tum(10), ("--align", "se3", "--align-origin"), "cannot be combined"),
-        (_tum(10), _tum(10), ("--kitti",), "shorter than the shortest KITTI segment"),
+        (_tum(10), _tum(10), ("--max-ate", "-1"), "--max-ate must be >= 0, got -1"),
+        (_tum(10), _tum(10), ("--max-rpe-rot", "-0.5"), "--max-rpe-rot must be >= 0"),
+        (_tum(10), _tum(10), ("--max-t-rel", "-2"), "--max-t-rel must be >= 0"),
+        (_tum(10), _tum(10), ("--max-diff", "-0.01"), "--max-diff must be >= 0"),
     ],
 )
 def test_bad_input_exit_2_one_line_nothing_written(tmp_path, est_text, gt_text, extra, match):
@@ -112,6 +115,38 @@ def test_bad_input_exit_2_one_line_nothing_written(tmp_path, est_text, gt_text, 
     assert re.search(match, err), err
     assert not out_png.exists() and not out_txt.exists()
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_kitti_on_a_short_path_gives_ate_rpe_and_says_why_there_is_no_kitti_figure(tmp_path):
+    est, gt = _write(tmp_path / "e.txt", _tum(10)), _write(tmp_path / "g.txt", _tum(10))
+    length = sum(np.hypot(1.0, (2 * i + 1) / 10) for i in range(9))  # x = i, y = i^2 / 10: 12.6 m of path
+    r = _run(est, gt, "--kitti", "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["kitti"] is None and f"({length:.1f} m over" in d["kitti_absent"]
+    assert "shortest KITTI segment (100 m)" in d["kitti_absent"]
+    assert d["matched"] == 10 and d["ate"]["rmse"] < 1e-9
+    table = _run(est, gt, "--kitti")
+    assert table.exit_code == 0 and "ATE (m)" in table.output and "KITTI: no figure" in table.output
+    gate = _run(est, gt, "--max-t-rel", "5")
+    assert gate.exit_code == 1 and "KITTI t_rel not computed" in gate.stderr
+
+
+def test_save_aligned_as_kitti(tmp_path):
+    """The aligned estimate as KITTI rows: 12 numbers, the 3x4 block of the TUM file's poses."""
+    from nfvo.io.trajectory import read_trajectory
+
+    est = shared_path("trajectories", "kitti_odom", "example_1", "10.txt")
+    gt = shared_path("trajectories", "kitti_odom", "gt_poses", "10.txt")
+    k, t = tmp_path / "a_kitti.txt", tmp_path / "a_tum.txt"
+    assert _run(est, gt, "--save-aligned", k, "--aligned-format", "kitti").exit_code == 0
+    assert _run(est, gt, "--save-aligned", t).exit_code == 0
+    rows = np.loadtxt(k)
+    assert rows.shape == (1201, 12)
+    np.testing.assert_allclose(rows.reshape(-1, 3, 4), read_trajectory(t, "tum").poses[:, :3, :], atol=1e-9)
+    d = json.loads(_run(k, gt, "--align", "none", "--json").stdout)
+    aligned = json.loads(_run(est, gt, "--json").stdout)
+    assert d["matched"] == 1201 and d["ate"]["rmse"] == pytest.approx(aligned["ate"]["rmse"], rel=1e-9)
 
 
 def test_usage_error_is_exit_2():

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from nfvo.choices import TRAJECTORY_FORMATS
+from nfvo.choices import OUTPUT_FORMATS, TRAJECTORY_FORMATS
 from nfvo.cli._common import console, print_json, warn
+from nfvo.errors import InputError
 
 _HELP = """Score the estimated trajectory EST against the ground truth GT.
 
@@ -83,12 +84,21 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option(
     "--plot", type=click.Path(dir_okay=False), help="Write a picture: top view and ATE over time (PNG)."
 )
-@click.option("--save-aligned", type=click.Path(dir_okay=False), help="Write the aligned, matched EST (TUM).")
+@click.option("--save-aligned", type=click.Path(dir_okay=False), help="Write the aligned, matched EST.")
+@click.option(
+    "--aligned-format",
+    type=click.Choice(OUTPUT_FORMATS),
+    default="tum",
+    show_default=True,
+    help="Format of --save-aligned: tum (t tx ty tz qx qy qz qw) or kitti (12 numbers of the 3x4 pose per "
+    "line, a leading frame index when the matched frames are not 0..N-1).",
+)
 @click.pass_context
 def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     from nfvo.io.trajectory import read_trajectory, write_trajectory
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
+    _check_numbers(o)
     kitti = o["kitti"] or o["max_t_rel"] is not None
     est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
     gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
@@ -117,7 +127,7 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         )
 
     if o["save_aligned"]:
-        write_trajectory(o["save_aligned"], result.est_aligned, "tum")
+        write_trajectory(o["save_aligned"], result.est_aligned, o["aligned_format"])
     if o["plot"]:
         from nfvo.io.files import atomic_path
         from nfvo.metrics.plots import plot_eval
@@ -134,6 +144,20 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     if failures:
         click.echo(f"nfvo: gate failed: {'; '.join(failures)}", err=True)
         ctx.exit(1)
+
+
+_NON_NEGATIVE = ("max_ate", "max_rpe_trans", "max_rpe_rot", "max_t_rel", "max_diff")
+
+
+def _check_numbers(o: dict) -> None:
+    """Refuse gates, windows and rates that cannot mean anything (a negative --max-ate would always fail)."""
+    for name in _NON_NEGATIVE:
+        if o[name] is not None and not o[name] >= 0:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 0, got {o[name]:g}")
+    if not o["fps"] > 0:
+        raise InputError(f"--fps must be positive, got {o['fps']:g}")
+    if o["align_first"] is not None and o["align_first"] < 1:
+        raise InputError(f"--align-first must be at least 1, got {o['align_first']}")
 
 
 def _in_camera_frame(gt_traj, sensor_yaml: str):
@@ -155,13 +179,18 @@ def _gate_failures(result, o) -> list[str]:
         ("ATE RMSE", result.ate.rmse, o["max_ate"], "m"),
         ("RPE translation RMSE", result.rpe.trans.rmse, o["max_rpe_trans"], "m"),
         ("RPE rotation RMSE", result.rpe.rot.rmse, o["max_rpe_rot"], "deg"),
-        ("KITTI t_rel", result.kitti.t_rel if result.kitti else None, o["max_t_rel"], "%"),
     ]
-    return [
+    failures = [
         f"{name} {value:.6g} {unit} > {limit:g} {unit}"
         for name, value, limit, unit in checks
         if limit is not None and value > limit
     ]
+    if o["max_t_rel"] is not None:
+        if result.kitti is None:
+            failures.append(f"KITTI t_rel not computed: {result.kitti_absent}")
+        elif result.kitti.t_rel > o["max_t_rel"]:
+            failures.append(f"KITTI t_rel {result.kitti.t_rel:.6g} % > {o['max_t_rel']:g} %")
+    return failures
 
 
 def _print_table(result, est: str, gt: str) -> None:
@@ -189,6 +218,8 @@ def _print_table(result, est: str, gt: str) -> None:
         d = s.as_dict()
         table.add_row(name, *(f"{d[k]:.6f}" for k in ("rmse", "mean", "median", "std", "min", "max")))
     console().print(table)
+    if result.kitti_absent:
+        console().print(f"KITTI: no figure, {result.kitti_absent}")
     if result.kitti is not None:
         k = result.kitti
         per = "  ".join(f"{L} m: {t:.2f}%" for L, (t, _) in k.per_length.items())

@@ -26,7 +26,7 @@ from nfvo.io.association import Association, associate, matchable
 from nfvo.io.trajectory import Trajectory
 from nfvo.metrics.align import Alignment, align
 from nfvo.metrics.ate_rpe import RPE, Stats, ate_errors, rpe
-from nfvo.metrics.kitti import KittiResult, kitti_metric
+from nfvo.metrics.kitti import KittiResult, NoSegment, kitti_metric
 
 MIN_MATCHED = 3
 # A time association pairing fewer than this share of the poses that could pair (those inside the other's
@@ -55,7 +55,8 @@ class EvalResult:
     """Everything ``nfvo eval`` reports; errors in metres and degrees.
 
     ``est_aligned`` and ``gt_matched`` are the matched poses (estimate after alignment), with the
-    estimate's timestamps; ``ate_errors`` (N,) the per-pose translation errors in metres.
+    estimate's timestamps (and frame indices when it has them); ``ate_errors`` (N,) the per-pose translation
+    errors in metres.
     """
 
     options: EvalOptions
@@ -69,6 +70,7 @@ class EvalResult:
     gt_matched: Trajectory
     est_poses_total: int
     gt_poses_total: int
+    kitti_absent: str = ""  # why ``kitti`` is None although it was asked for
 
     @property
     def matched(self) -> int:
@@ -99,6 +101,7 @@ class EvalResult:
             },
             "rpe_trans": self.rpe.trans.as_dict(),
             "rpe_rot": self.rpe.rot.as_dict(),
+            "kitti_absent": self.kitti_absent or None,
             "kitti": None
             if self.kitti is None
             else {
@@ -147,8 +150,9 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
         :class:`EvalResult`.
     Raises:
         TrajectoryError: no common timestamps/frames, fewer than 3 matches, a time association pairing fewer
-            than half the poses that could pair, degenerate alignment, a delta selecting no pair, or ``kitti``
-            on a path shorter than 100 m. Messages name ``est_times``/``gt_times``: the times files the
+            than half the poses that could pair, degenerate alignment, or a delta selecting no pair. (A path
+            too short for the KITTI metric is no error: ``kitti`` is None and ``kitti_absent`` says why.)
+            Messages name ``est_times``/``gt_times``: the times files the
             trajectories were read with (``read_trajectory(times_path=...)``).
 
     Examples:
@@ -172,12 +176,15 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
     P_aligned = alignment.apply(P)
     errors = ate_errors(P_aligned, Q)
     rel = rpe(P_aligned, Q, o.delta, o.delta_unit, o.all_pairs)
-    kitti = None
+    kitti, kitti_absent = None, ""
     if o.kitti:
         frames = None
         if a.by == "index":
             frames = a.gt_idx if gt.frames is None else gt.frames[a.gt_idx]
-        kitti = kitti_metric(P, Q, frames=frames, align=o.align)
+        try:
+            kitti = kitti_metric(P, Q, frames=frames, align=o.align)
+        except NoSegment as exc:
+            kitti_absent = str(exc)
     return EvalResult(
         options=o,
         association=a,
@@ -186,8 +193,10 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
         ate_errors=errors,
         rpe=rel,
         kitti=kitti,
-        est_aligned=Trajectory(est.timestamps[a.est_idx], P_aligned, est.format, est.path),
+        est_aligned=Trajectory(est.timestamps[a.est_idx], P_aligned, est.format, est.path,
+                               None if est.frames is None else est.frames[a.est_idx]),
         gt_matched=gt.subset(a.gt_idx),
         est_poses_total=len(est),
         gt_poses_total=len(gt),
+        kitti_absent=kitti_absent,
     )

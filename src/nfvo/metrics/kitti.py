@@ -23,6 +23,10 @@ from nfvo.metrics.align import ALIGN_MODES, umeyama
 KITTI_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
 
 
+class NoSegment(TrajectoryError):
+    """The ground-truth path is too short for any KITTI segment: there is no KITTI figure to give."""
+
+
 @dataclass
 class KittiResult:
     """t_rel (%), r_rel (deg/100 m), the number of segments, and (t_rel, r_rel) per segment length."""
@@ -88,7 +92,7 @@ def kitti_metric(
             devkit starts them on the sequence's own frame numbers); None: 0..N-1.
         align: see :func:`kitti_align`.
     Raises:
-        TrajectoryError: when the ground-truth path is shorter than the shortest segment.
+        NoSegment: when the ground-truth path is shorter than the shortest segment.
     """
     est, gt, s = kitti_align(est_poses, gt_poses, align)
     n = len(gt)
@@ -105,8 +109,8 @@ def kitti_metric(
         len_l.append(np.full(int(ok.sum()), float(length)))
     i, j, seg_len = np.concatenate(first_l), np.concatenate(last_l), np.concatenate(len_l)
     if len(i) == 0:
-        raise TrajectoryError(
-            f"--kitti: the ground-truth path ({dist[-1]:.1f} m over the matched poses) is shorter than the "
+        raise NoSegment(
+            f"the ground-truth path ({dist[-1]:.1f} m over the matched poses) is shorter than the "
             f"shortest KITTI segment ({lengths[0]} m)"
         )
     d_gt = np.linalg.inv(gt[i]) @ gt[j]
