@@ -6,19 +6,35 @@ import click
 
 from nfvo.cli._common import err_console, print_json
 
+REAL_WITH_DEPTH = "TartanAir-layout folder with depth and poses (ground truth from depth + pose)."
+
 
 @click.group()
 def train() -> None:
     """Train nfvo's networks (CPU is fine; a GPU is used when present)."""
 
 
+def run_options(out: str, out_help: str, real_help: str, train_frames: tuple[int, int], frames_help: str):
+    """The --out (run folder), --real (a sequence with ground truth) and --train-frames options of every
+    ``nfvo train`` command, with each command's defaults and help."""
+    options = [
+        click.option("--out", "run_dir", type=click.Path(file_okay=False), default=out, show_default=True,
+                     help=out_help),
+        click.option("--real", type=click.Path(exists=True, file_okay=False), default=None, help=real_help),
+        click.option("--train-frames", type=(int, int), default=train_frames, show_default=True, help=frames_help),
+    ]
+
+    def apply(command):
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return apply
+
+
 @train.command("nflow")
-@click.option("--out", "run_dir", type=click.Path(file_okay=False), default="runs/nflow", show_default=True,
-              help="Run folder: last.pt (resumable state), log.csv (loss per step), nflownet.pt (the model).")
-@click.option("--real", type=click.Path(exists=True, file_okay=False), default=None,
-              help="TartanAir-layout folder with depth and poses (ground truth from depth + pose).")
-@click.option("--train-frames", type=(int, int), default=(0, 80), show_default=True,
-              help="Frames [A, B) of --real used for training (pairs with both frames inside).")
+@run_options("runs/nflow", "Run folder: last.pt (resumable state), log.csv (loss per step), nflownet.pt (the model).",
+             REAL_WITH_DEPTH, (0, 80), "Frames [A, B) of --real used for training (pairs with both frames inside).")
 @click.option("--val-frames", type=(int, int), default=(80, 100), show_default=True,
               help="Frames [A, B) of --real used only to report validation PEE.")
 @click.option("--synth-fraction", type=click.FloatRange(0.0, 1.0), default=None,

@@ -8,17 +8,13 @@ from __future__ import annotations
 import click
 
 from nfvo.cli._common import err_console, print_json
-from nfvo.cli.train import train
+from nfvo.cli.train import REAL_WITH_DEPTH, run_options, train
 from nfvo.flow.registry import scorable_methods
 
 
 @train.command("confidence")
-@click.option("--out", "run_dir", type=click.Path(file_okay=False), default="runs/confidence", show_default=True,
-              help="Run folder: confidence.pt (the scorer) and log.csv (loss per step).")
-@click.option("--real", type=click.Path(exists=True, file_okay=False), default=None,
-              help="TartanAir-layout folder with depth and poses (ground truth from depth + pose).")
-@click.option("--train-frames", type=(int, int), default=(0, 64), show_default=True,
-              help="Frames [A, B) of --real to train on.")
+@run_options("runs/confidence", "Run folder: confidence.pt (the scorer) and log.csv (loss per step).",
+             REAL_WITH_DEPTH, (0, 64), "Frames [A, B) of --real to train on.")
 @click.option("--calib-frames", type=(int, int), default=(64, 80), show_default=True,
               help="Frames [A, B) of --real held out for the calibration (expected error in px).")
 @click.option("--synth-pairs", type=click.IntRange(min=0), default=64, show_default=True,

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import click
 
+from nfvo.choices import FLOW_METHODS
 from nfvo.cli._common import err_console, print_json
-from nfvo.cli.train import train
+from nfvo.cli.train import run_options, train
 
 
 @train.command("pose")
@@ -19,15 +20,12 @@ from nfvo.cli.train import train
               help="--stage refine: the supervised checkpoint to refine [default: shipped].")
 @click.option("--pixels", type=click.IntRange(min=100), default=800, show_default=True,
               help="--stage refine: pixels per pair for the layer and the loss.")
-@click.option("--out", "run_dir", type=click.Path(file_okay=False), default="runs/pose", show_default=True,
-              help="Run folder: posenet.pt (the model) and log.csv (loss per epoch).")
-@click.option("--real", type=click.Path(exists=True, file_okay=False), default=None,
-              help="TartanAir-layout folder with poses (P000): its --train-frames are added to the data.")
-@click.option("--train-frames", type=(int, int), default=(0, 80), show_default=True,
-              help="Frames [A, B) of --real used for training (never the validation frames 80-99).")
+@run_options("runs/pose", "Run folder: posenet.pt (the model) and log.csv (loss per epoch).",
+             "TartanAir-layout folder with poses (P000): its --train-frames are added to the data.", (0, 80),
+             "Frames [A, B) of --real used for training (never the validation frames 80-99).")
 @click.option("--synth-pairs", type=click.IntRange(min=0), default=None,
               help="Synthetic pairs rendered on the fly (nfvo.synth) [default: 1500 supervised, 500 refine].")
-@click.option("--flow", type=click.Choice(["dis-medium", "dis-fast", "nflownet", "classical"]), default="dis-medium",
+@click.option("--flow", type=click.Choice(FLOW_METHODS), default="dis-medium",
               show_default=True, help="Normal-flow method that makes the network's input.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="[default: 30 supervised, 6 refine]")
 @click.option("--batch", type=click.IntRange(min=1), default=32, show_default=True)

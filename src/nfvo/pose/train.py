@@ -104,13 +104,9 @@ def train_posenet(cfg: PoseTrainConfig, run_dir, log: Callable[[str], None] = la
     """Train :class:`~nfvo.pose.posenet.NFPoseNet`; writes run_dir/posenet.pt and run_dir/log.csv."""
     import torch
 
-    from nfvo.pose.posenet import OMEGA_UNIT, NFPoseNet, save_posenet
+    from nfvo.pose.posenet import OMEGA_UNIT, NFPoseNet
 
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    run, t0 = _start(cfg, run_dir)
     X, Y, src = build_examples(cfg, log)
     log(f"{len(X)} examples built in {time.perf_counter() - t0:.0f} s")
     X = torch.from_numpy(X)
@@ -146,12 +142,31 @@ def train_posenet(cfg: PoseTrainConfig, run_dir, log: Callable[[str], None] = la
         log(lines[-1])
         if cfg.max_minutes is not None and time.perf_counter() - t0 > 60 * cfg.max_minutes:
             break
-    (run / "log.csv").write_text("\n".join(lines) + "\n")
     meta = {**cfg.meta, "config": {k: v for k, v in asdict(cfg).items() if k != "meta"}, "epochs_done": epoch,
             "examples": {"synth": int((src == "synth").sum()), "real": int((src == "real").sum())},
             "omega_unit": OMEGA_UNIT, "train_loss": loss_value}
+    return _finish(run, model, meta, lines, epoch, loss_value, t0)
+
+
+def _start(cfg, run_dir) -> tuple[Path, float]:
+    """Seed torch, set its threads, make ``run_dir``; returns it and the start time (perf_counter s)."""
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    return run, time.perf_counter()
+
+
+def _finish(run: Path, model, meta: dict, lines: list[str], epoch: int, loss_value: float,
+            t0: float) -> PoseTrainResult:
+    """Write run/log.csv (``lines``) and run/posenet.pt (``model`` in eval mode, JSON-safe ``meta``)."""
+    from nfvo.pose.posenet import save_posenet
+
+    (run / "log.csv").write_text("\n".join(lines) + "\n")
     ckpt = run / "posenet.pt"
-    save_posenet(model.eval(), ckpt, json.loads(json.dumps(meta)))
+    save_posenet(model.eval(), ckpt, json.loads(json.dumps(meta, default=str)))
     return PoseTrainResult(ckpt, epoch, time.perf_counter() - t0, loss_value, run / "log.csv")
 
 
@@ -334,13 +349,9 @@ def refine_posenet(cfg: RefineConfig, run_dir, log: Callable[[str], None] = lamb
     """Self-supervised refinement of a supervised PoseNet; writes run_dir/posenet.pt and run_dir/log.csv."""
     import torch
 
-    from nfvo.pose.posenet import OMEGA_UNIT, load_posenet, save_posenet
+    from nfvo.pose.posenet import OMEGA_UNIT, load_posenet
 
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    run, t0 = _start(cfg, run_dir)
     pred = load_posenet(cfg.init_weights)
     model = pred.model
     if data is None:
@@ -385,14 +396,11 @@ def refine_posenet(cfg: RefineConfig, run_dir, log: Callable[[str], None] = lamb
         log(lines[-1])
         if cfg.max_minutes is not None and time.perf_counter() - t0 > 60 * cfg.max_minutes:
             break
-    (run / "log.csv").write_text("\n".join(lines) + "\n")
     meta = {**pred.meta, **cfg.meta, "stage": "refine",
             "refine_config": {k: v for k, v in asdict(cfg).items() if k != "meta"}, "refine_epochs_done": epoch,
             "refine_examples": {"synth": int((data.src == "synth").sum()), "real": int((data.src == "real").sum())},
             "omega_unit": OMEGA_UNIT, "refine_loss": loss_value}
-    ckpt = run / "posenet.pt"
-    save_posenet(model.eval(), ckpt, json.loads(json.dumps(meta, default=str)))
-    return PoseTrainResult(ckpt, epoch, time.perf_counter() - t0, loss_value, run / "log.csv")
+    return _finish(run, model, meta, lines, epoch, loss_value, t0)
 
 
 def heldout_errors(predictor, data: PairSet, *, max_iter: int = 40, limit_deg: float = 2.0) -> dict:
