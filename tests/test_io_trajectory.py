@@ -175,3 +175,29 @@ def test_untimed_kitti_meets_a_timed_trajectory_of_equal_length_row_by_row(tmp_p
     # fewer poses: back to the nominal frame / 10 Hz clock, which only meets where the two clocks agree
     b = associate(from_poses(timed.timestamps[5:], T[5:]), gt)
     assert b.by == "time" and len(b) < 10
+
+
+@pytest.mark.parametrize("t0", [0.0, 1305031229.0, 1403715274.0])
+def test_tenth_of_a_second_timestamps_are_written_and_read_back_exactly(tmp_path, t0):
+    """At epoch scale a float64 holds 1403715274.1 as ...0999999046; it must print as .100000000."""
+    t = t0 + np.arange(30) / 10
+    T = np.tile(np.eye(4), (30, 1, 1))
+    tum, euroc = tmp_path / "t.txt", tmp_path / "e.csv"
+    write_trajectory(tum, from_poses(t, T), "tum")
+    write_trajectory(euroc, from_poses(t, T), "euroc")
+    stamps = [line.split()[0] for line in tum.read_text().splitlines()[1:]]
+    assert stamps[1] == f"{t0 + 0.1:.1f}00000000" and all(s.endswith("00000000") for s in stamps)
+    ns = [line.split(",")[0] for line in euroc.read_text().splitlines()[1:]]
+    assert ns[1] == str(int(t0) * 10**9 + 10**8)
+    np.testing.assert_array_equal(read_trajectory(tum).timestamps, t)
+    np.testing.assert_array_equal(read_trajectory(euroc).timestamps, t)
+
+
+def test_euroc_nanoseconds_become_the_nearest_float64_seconds():
+    from fractions import Fraction
+
+    path = shared_path("trajectories", "V102_groundtruth.csv")
+    ns = [int(line.split(",")[0]) for line in path.read_text().splitlines() if line[:1].isdigit()]
+    tr = read_trajectory(path)
+    assert len(tr) == len(ns)
+    assert [float(Fraction(n, 10**9)) for n in ns] == tr.timestamps.tolist()

@@ -22,6 +22,7 @@ import numpy as np
 from nfvo.choices import TRAJECTORY_FORMATS as FORMATS
 from nfvo.errors import TrajectoryError
 from nfvo.geometry.lie import matrix_to_quat, quat_to_matrix
+from nfvo.io.timestamps import format_timestamp, ns_to_seconds, seconds_to_ns
 
 # |q| within this of 1 is print rounding, normalised silently; up to _QUAT_WARN it is normalised with a
 # warning; beyond that (or zero) the line is rejected: it is most likely a wrong column order.
@@ -262,6 +263,15 @@ def _read_tartanair(path: Path, fps: float, warn) -> Trajectory:
     )
 
 
+def _euroc_ns(rows, ns_float: np.ndarray) -> np.ndarray:
+    """The nanosecond column as int64 when it is integral (a float64 holds 1.4e18 ns only to ~256 ns), else
+    as the floats read."""
+    try:
+        return np.asarray([int(r[0]) for r in rows], dtype=np.int64)
+    except ValueError:
+        return ns_float
+
+
 def _read_euroc(path: Path, warn) -> Trajectory:
     rows, lines = _read_rows(path, ",")
     width = len(rows[0])
@@ -271,9 +281,10 @@ def _read_euroc(path: Path, warn) -> Trajectory:
             f"(t_ns, p_RS_R xyz, q_RS wxyz, ...)"
         )
     m = _to_matrix(path, [r[:8] for r in rows], lines, (8,), "EuRoC")
-    keep = _drop_repeats(path, m[:, 0], lines, warn)
-    m, lines = m[keep], [n for n, k in zip(lines, keep, strict=True) if k]
-    t = m[:, 0] / 1e9
+    ns = _euroc_ns(rows, m[:, 0])
+    keep = _drop_repeats(path, ns, lines, warn)
+    m, ns, lines = m[keep], ns[keep], [n for n, k in zip(lines, keep, strict=True) if k]
+    t = ns_to_seconds(ns) if ns.dtype == np.int64 else ns / 1e9
     q = _quaternions(path, m[:, [5, 6, 7, 4]], lines, warn)
     return Trajectory(t, _poses_tq(m[:, 1:4], q), "euroc", str(path))
 
@@ -380,7 +391,7 @@ def write_trajectory(path, traj: Trajectory, fmt: str = "tum") -> None:
     poses = np.asarray(traj.poses, dtype=np.float64)
     if fmt == "tum":
         t, q = _tq(poses)
-        stamps = [f"{s:.9f}" for s in traj.timestamps]
+        stamps = [format_timestamp(s) for s in traj.timestamps]
         body = _fmt_rows(t, q).splitlines()
         text = "# timestamp tx ty tz qx qy qz qw\n" + "".join(
             f"{s} {b}\n" for s, b in zip(stamps, body, strict=True)
@@ -402,7 +413,7 @@ def write_trajectory(path, traj: Trajectory, fmt: str = "tum") -> None:
         text = _fmt_rows(t, q)
     else:
         t, q = _tq(poses)
-        ns = np.round(np.asarray(traj.timestamps) * 1e9).astype(np.int64)
+        ns = [seconds_to_ns(s) for s in traj.timestamps]
         body = _fmt_rows(t, q[:, [3, 0, 1, 2]]).splitlines()
         text = (
             _EUROC_HEADER

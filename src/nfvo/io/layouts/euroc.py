@@ -15,6 +15,7 @@ import numpy as np
 
 from nfvo.errors import CalibrationError, SequenceError
 from nfvo.io.layouts.base import CALIBRATION_HINT, Request, Source, read_ground_truth
+from nfvo.io.timestamps import ns_to_seconds
 
 _RADTAN = ("radial-tangential", "radtan", "plumb_bob")
 _EQUIDISTANT = ("equidistant", "fisheye")
@@ -137,7 +138,7 @@ def _image_list(cam_dir: Path) -> tuple[np.ndarray, list[str]]:
         except (ValueError, IndexError):
             raise SequenceError(f"{cam_dir / 'data.csv'}:{n}: expected 'timestamp_ns,filename'") from None
     order = np.argsort(stamps_ns, kind="stable")
-    return np.asarray(stamps_ns, dtype=np.int64)[order] * 1e-9, [str(cam_dir / "data" / names[i]) for i in order]
+    return ns_to_seconds(np.asarray(stamps_ns, dtype=np.int64)[order]), [str(cam_dir / "data" / names[i]) for i in order]
 
 
 def read_euroc(root: Path, request: Request) -> Source:
