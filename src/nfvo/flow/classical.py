@@ -69,10 +69,7 @@ def classical_flow(
     if presmooth > 0:
         i1 = cv2.GaussianBlur(i1, (0, 0), presmooth)
         i2 = cv2.GaussianBlur(i2, (0, 0), presmooth)
-    pyr1, pyr2 = [i1], [i2]
-    while min(pyr1[-1].shape) // 2 >= min_size:
-        pyr1.append(cv2.pyrDown(pyr1[-1]))
-        pyr2.append(cv2.pyrDown(pyr2[-1]))
+    pyr1, pyr2 = _pyramid(i1, min_size), _pyramid(i2, min_size)
     flow = np.zeros((*pyr1[-1].shape, 2), np.float32)
     for a, b in zip(reversed(pyr1), reversed(pyr2), strict=True):
         h, w = a.shape
@@ -92,22 +89,40 @@ def classical_flow(
             else:
                 bw = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REPLICATE)
-            mean = 0.5 * (a + bw)
-            ix = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-            iy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-            it = bw - a
-
-            def win(x):
-                return cv2.GaussianBlur(x, (0, 0), window_sigma)
-
-            sxx, sxy, syy = win(ix * ix) + regularisation, win(ix * iy), win(iy * iy) + regularisation
-            bx, by = win(ix * it), win(iy * it)
-            det = sxx * syy - sxy * sxy
-            du = -(syy * bx - sxy * by) / det
-            dv = -(sxx * by - sxy * bx) / det
-            flow = flow + np.stack([du, dv], axis=-1)
+            flow = flow + _update(a, bw, window_sigma, regularisation)
             flow = np.stack([cv2.medianBlur(flow[..., k], 5) for k in range(2)], axis=-1)
     return flow.astype(np.float32)
+
+
+def _pyramid(image: np.ndarray, min_size: int) -> list[np.ndarray]:
+    """Gaussian pyramid of ``image``, finest first, halved while the smaller side stays >= ``min_size`` px."""
+    import cv2
+
+    pyr = [image]
+    while min(pyr[-1].shape) // 2 >= min_size:
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return pyr
+
+
+def _update(a: np.ndarray, bw: np.ndarray, window_sigma: float, regularisation: float) -> np.ndarray:
+    """(H, W, 2) float32 flow update (px) of frame ``a`` to the warped frame ``bw`` (both (H, W) grey levels):
+    the linearised brightness constancy solved by Tikhonov-regularised least squares in a Gaussian window."""
+    import cv2
+
+    mean = 0.5 * (a + bw)
+    ix = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    iy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    it = bw - a
+
+    def win(x):
+        return cv2.GaussianBlur(x, (0, 0), window_sigma)
+
+    sxx, sxy, syy = win(ix * ix) + regularisation, win(ix * iy), win(iy * iy) + regularisation
+    bx, by = win(ix * it), win(iy * it)
+    det = sxx * syy - sxy * sxy
+    du = -(syy * bx - sxy * by) / det
+    dv = -(sxx * by - sxy * bx) / det
+    return np.stack([du, dv], axis=-1)
 
 
 def classical_normal_flow(gray1: np.ndarray, gray2: np.ndarray, **kwargs) -> np.ndarray:
