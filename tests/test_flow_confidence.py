@@ -201,3 +201,13 @@ def test_ranking_metrics_need_neither_torch_nor_the_flow_package():
             "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('nfvo.flow')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_with_confidence_refuses_a_flow_without_optical_flow():
+    from nfvo.errors import NfvoError
+    from nfvo.flow.infer import NormalFlowEstimator
+
+    g1 = np.random.default_rng(5).uniform(0, 255, (32, 40)).astype(np.float32)
+    nf = NormalFlowEstimator("derivative")(g1, np.roll(g1, 1, axis=1))
+    with pytest.raises(NfvoError, match="derivative yields no optical flow to score"):
+        C.with_confidence(nf, g1, np.roll(g1, 1, axis=1), _scorer(shipped=False))

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo import checkpoint
-from nfvo.errors import ModelError
+from nfvo.errors import ModelError, NfvoError
 from nfvo.flow.confidence_calibration import Calibration
 from nfvo.flow.confidence_features import FEATURES, flow_features
 from nfvo.flow.registry import compute_flow
@@ -98,10 +98,14 @@ def load_confidence(path=None) -> ConfidenceScorer:
 def with_confidence(nf, gray1: np.ndarray, gray2: np.ndarray, scorer: ConfidenceScorer, flow_bw=None):
     """A copy of :class:`~nfvo.flow.infer.NormalFlow` ``nf`` (which must carry its optical ``flow``) with
     ``confidence`` and ``expected_error`` (px) from ``scorer``; gray1, gray2 the (H, W) frames it came from.
-    ``flow_bw`` (H, W, 2 px), the same method's flow of frame 2 to 1, is computed when not given (an external
-    method only: classical, dis-*, farneback)."""
+    ``flow_bw`` (H, W, 2 px), the same method's flow of frame 2 to 1, is computed when not given (with the
+    method's shipped weights, if it has any).
+
+    Raises:
+        NfvoError: ``nf`` has no optical flow (a method that yields normal flow only).
+    """
     if nf.flow is None:
-        raise ValueError(f"method {nf.method} returns no optical flow to score")
+        raise NfvoError(f"normal-flow method {nf.method} yields no optical flow to score")
     if flow_bw is None:
         flow_bw = compute_flow(nf.method, gray2, gray1)
     expected, conf = scorer(gray1, gray2, nf.flow, flow_bw)
