@@ -201,3 +201,24 @@ def test_euroc_nanoseconds_become_the_nearest_float64_seconds():
     tr = read_trajectory(path)
     assert len(tr) == len(ns)
     assert [float(Fraction(n, 10**9)) for n in ns] == tr.timestamps.tolist()
+
+
+@pytest.mark.parametrize("name", ["gt.txt", "gt.csv"])
+def test_comma_separated_tum_is_tum_not_euroc(tmp_path, name):
+    src = shared_path("trajectories", "freiburg1_xyz-groundtruth.txt")
+    lines = src.read_text().splitlines()
+    commas = tmp_path / name
+    commas.write_text("\n".join(ln if ln.startswith("#") else ",".join(ln.split()) for ln in lines) + "\n")
+    assert detect_format(commas) == "tum"
+    a, b = read_trajectory(commas), read_trajectory(src)
+    assert a.format == "tum" and len(a) == len(b) == 3000
+    np.testing.assert_array_equal(a.timestamps, b.timestamps)
+    np.testing.assert_array_equal(a.poses, b.poses)
+
+
+def test_euroc_detection_keeps_real_and_written_files(tmp_path):
+    assert detect_format(shared_path("trajectories", "V102_groundtruth.csv")) == "euroc"
+    assert detect_format(shared_path("euroc", "micro", "mav0", "state_groundtruth_estimate0", "data.csv")) == "euroc"
+    written = tmp_path / "small.txt"  # nfvo's EuRoC writer from 0 s: small nanoseconds, but its header says so
+    write_trajectory(written, from_poses(np.arange(5) / 10, np.tile(np.eye(4), (5, 1, 1))), "euroc")
+    assert detect_format(written) == "euroc"

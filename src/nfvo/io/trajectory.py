@@ -89,8 +89,7 @@ class Trajectory:
 # ----------------------------------------------------------------------------------------------- reading
 
 
-def _read_rows(path: Path, sep: str | None) -> tuple[list[list[str]], list[int]]:
-    """Non-comment, non-blank lines split on ``sep`` (None: any whitespace), with their 1-based line numbers."""
+def _read_text(path: Path) -> str:
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -100,14 +99,27 @@ def _read_rows(path: Path, sep: str | None) -> tuple[list[list[str]], list[int]]
     except OSError as exc:
         raise TrajectoryError(f"{path}: cannot read ({exc.strerror})") from None
     try:
-        text = data.decode("utf-8-sig")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise TrajectoryError(f"{path}: not a text file") from None
+
+
+def _is_comment(line: str) -> bool:
+    s = line.strip()
+    return not s or s.startswith("#") or s.startswith("//")
+
+
+def _read_rows(path: Path, sep: str | None = "auto", text: str | None = None) -> tuple[list[list[str]], list[int]]:
+    """Non-comment, non-blank lines split on ``sep`` (None: any whitespace; ``"auto"``: commas when the first
+    such line has one, else whitespace), with their 1-based line numbers."""
+    text = _read_text(path) if text is None else text
     rows, lines = [], []
     for n, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#") or s.startswith("//"):
+        if _is_comment(line):
             continue
+        s = line.strip()
+        if sep == "auto":
+            sep = "," if "," in s else None
         rows.append([c.strip() for c in s.split(sep)] if sep else s.split())
         lines.append(n)
     if not rows:
@@ -202,7 +214,7 @@ def _poses_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 
 def _read_times(times_path, n_needed: int) -> np.ndarray:
     path = Path(times_path)
-    rows, lines = _read_rows(path, None)
+    rows, lines = _read_rows(path)
     t = _to_matrix(path, rows, lines, (1,), "times")[:, 0]
     _check_increasing(path, t, lines)
     if len(t) < n_needed:
@@ -211,7 +223,7 @@ def _read_times(times_path, n_needed: int) -> np.ndarray:
 
 
 def _read_tum(path: Path, warn) -> Trajectory:
-    rows, lines = _read_rows(path, None)
+    rows, lines = _read_rows(path)
     m = _to_matrix(path, rows, lines, (8,), "TUM (t tx ty tz qx qy qz qw)")
     keep = _drop_repeats(path, m[:, 0], lines, warn)
     m, lines = m[keep], [n for n, k in zip(lines, keep, strict=True) if k]
@@ -220,7 +232,7 @@ def _read_tum(path: Path, warn) -> Trajectory:
 
 
 def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
-    rows, lines = _read_rows(path, None)
+    rows, lines = _read_rows(path)
     m = _to_matrix(
         path, rows, lines, (12, 13), "KITTI (12 numbers of a 3x4 pose, optionally after a frame index)"
     )
@@ -254,7 +266,7 @@ def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
 def _read_tartanair(path: Path, fps: float, warn) -> Trajectory:
     from nfvo.geometry.ned import ned_to_camera
 
-    rows, lines = _read_rows(path, None)
+    rows, lines = _read_rows(path)
     m = _to_matrix(path, rows, lines, (7,), "TartanAir (tx ty tz qx qy qz qw, NED)")
     q = _quaternions(path, m[:, 3:7], lines, warn)
     frames = np.arange(len(m), dtype=np.int64)
@@ -289,22 +301,32 @@ def _read_euroc(path: Path, warn) -> Trajectory:
     return Trajectory(t, _poses_tq(m[:, 1:4], q), "euroc", str(path))
 
 
-def detect_format(path) -> str:
-    """The format of a trajectory file, from its name and its first pose line.
+def _euroc_like(header: str, first: list[str]) -> bool:
+    """Whether a comma-separated file is EuRoC ground truth: its header names nanoseconds or ``p_RS_R``, it has
+    the velocity and bias columns, or its first field is an integer nanosecond timestamp."""
+    if any(key in header for key in ("[ns]", "(ns)", "p_RS_R")) or len(first) > 8:
+        return True
+    return first[0].isdigit() and int(first[0]) >= 10**12
 
-    ``.csv`` or commas: euroc; ``pose_left.txt`` or 7 columns: tartanair; 8 columns: tum; 12 or 13: kitti.
+
+def detect_format(path) -> str:
+    """The format of a trajectory file, from its name, its header comments and its first pose line.
+
+    EuRoC: comma-separated with a nanosecond header, more than 8 columns, or integer nanoseconds first;
+    ``pose_left.txt`` or 7 columns: tartanair; 8 columns: tum; 12 or 13: kitti (any of these also
+    comma-separated).
     Raises TrajectoryError when the file is missing, empty or of no known shape.
     """
     path = Path(path)
-    if path.suffix.lower() == ".csv":
+    text = _read_text(path)
+    rows, lines = _read_rows(path, "auto", text)
+    all_lines = text.splitlines()
+    header = " ".join(all_lines[: lines[0] - 1])
+    if "," in all_lines[lines[0] - 1] and _euroc_like(header, rows[0]):
         return "euroc"
-    rows, lines = _read_rows(path, None)
-    first = " ".join(rows[0])
-    if "," in first:
-        return "euroc"
-    if path.name.startswith("pose_") or len(rows[0]) == 7:
-        return "tartanair"
     width = len(rows[0])
+    if path.name.startswith("pose_") or width == 7:
+        return "tartanair"
     if width == 8:
         return "tum"
     if width in (12, 13):
