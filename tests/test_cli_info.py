@@ -132,3 +132,28 @@ def test_library_parameters_are_shown_as_flags():
     from nfvo.errors import as_flags
 
     assert as_flags("pass `skip_bad` or `max_width` (not `3`)") == "pass --skip-bad or --max-width (not `3`)"
+
+
+def _noise_folder(tmp_path, suffix: str, n: int = 4):
+    """Noise frames (large files, so a cut lands inside the image data), the third cut to 60 %."""
+    folder = tmp_path / f"noise_{suffix[1:]}"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"{i:03d}{suffix}"), rng.integers(0, 256, (240, 320), dtype=np.uint8))
+    cut = folder / f"002{suffix}"
+    data = cut.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    return folder
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_truncated_image_gives_nfvo_s_line_only(tmp_path, suffix):
+    """No decoder line (libpng's 'Read Error', libjpeg's 'Premature end') beside nfvo's own, in a real process."""
+    folder = _noise_folder(tmp_path, suffix)
+    for extra, rc, kind in (([], 2, "error"), (["--skip-bad"], 0, "warning")):
+        args = ["info", str(folder), "--fov", "60", "--fps", "10", "--check", *extra]
+        p = subprocess.run([sys.executable, "-m", "nfvo", *args], capture_output=True, text=True, timeout=120)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == rc and len(lines) == 1, p.stderr
+        assert lines[0].startswith(f"nfvo: {kind}: ") and f"002{suffix}" in lines[0] and "truncated" in lines[0]

@@ -100,3 +100,26 @@ def test_synth_into_an_unwritable_folder(tmp_path):
     target = _blocked(tmp_path) / "seq"
     r = CliRunner().invoke(cli, ["synth", str(target), "--frames", "2", "--size", "32x24"])
     _one_line_exit_2(r, str(target))
+
+
+def test_image_file_checks_find_truncation_and_corruption(tmp_path):
+    import cv2
+
+    from nfvo.io.imagefile import header_size, problem, read_image
+
+    img = np.random.default_rng(1).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    png, jpg = tmp_path / "a.png", tmp_path / "a.jpg"
+    cv2.imwrite(str(png), img)
+    cv2.imwrite(str(jpg), img)
+    data = png.read_bytes()
+    assert problem(data) is None and problem(jpg.read_bytes()) is None
+    assert header_size(str(png)) == header_size(str(jpg)) == (80, 60)
+    assert problem(data[:-12]) == "truncated PNG file"  # IEND cut off
+    flipped = bytearray(data)
+    flipped[60] ^= 0xFF  # inside IDAT
+    assert "CRC error in its 'IDAT' chunk" in problem(bytes(flipped))
+    assert "no IHDR" in problem(data[:8] + b" garbage")
+    assert "truncated JPEG" in problem(jpg.read_bytes()[:-100])
+    decoded, why = read_image(str(png))
+    assert why == "" and np.array_equal(decoded, cv2.imread(str(png), cv2.IMREAD_UNCHANGED))
+    assert read_image(str(tmp_path / "none.png")) == (None, "file is missing")
