@@ -40,20 +40,20 @@ def header_size(path: str) -> tuple[int, int] | None:
 
 def _png_problem(data: bytes) -> str | None:
     """Why a PNG file is broken (a chunk cut short or failing its CRC, no IHDR first, no IEND), or None."""
-    pos, first = 8, True
+    if len(data) >= 16 and data[12:16] != b"IHDR":
+        return "not a PNG image (no IHDR header)"
+    pos = 8
     while pos + 12 <= len(data):
         length = int.from_bytes(data[pos : pos + 4], "big")
         kind = data[pos + 4 : pos + 8]
         end = pos + 12 + length
-        if first and kind != b"IHDR":
-            return "not a PNG image (no IHDR header)"
         if end > len(data):
             return "truncated PNG file"
         if zlib.crc32(data[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
             return f"corrupt PNG file (CRC error in its {kind.decode('latin-1')!r} chunk)"
         if kind == b"IEND":
             return None
-        pos, first = end, False
+        pos = end
     return "truncated PNG file"
 
 
