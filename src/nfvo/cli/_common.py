@@ -55,8 +55,10 @@ def print_json(obj) -> None:
 
 
 def warn(message: str) -> None:
-    """One warning line on stderr."""
-    click.echo(f"nfvo: warning: {message}", err=True)
+    """One warning line on stderr (library parameters in backticks shown as their flags, as errors are)."""
+    from nfvo.errors import as_flags
+
+    click.echo(f"nfvo: warning: {as_flags(message)}", err=True)
 
 
 class _PlainProgress:
