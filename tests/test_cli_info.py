@@ -134,6 +134,13 @@ def test_library_parameters_are_shown_as_flags():
     assert as_flags("pass `skip_bad` or `max_width` (not `3`)") == "pass --skip-bad or --max-width (not `3`)"
 
 
+def test_warnings_and_json_name_flags(tmp_path):
+    folder = _folder(tmp_path)
+    r = _run(folder, "--fov", "60")
+    assert r.exit_code == 0 and "assuming 10 Hz (pass --fps)" in r.stderr and "`" not in r.stderr, r.stderr
+    assert _info_json(folder, "--fov", "60")["warnings"] == [f"{folder}: no timestamps; assuming 10 Hz (pass --fps)"]
+
+
 def _noise_folder(tmp_path, suffix: str, n: int = 4):
     """Noise frames (large files, so a cut lands inside the image data), the third cut to 60 %."""
     folder = tmp_path / f"noise_{suffix[1:]}"

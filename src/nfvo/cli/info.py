@@ -6,6 +6,7 @@ import click
 
 from nfvo.cli._common import console, err_console, print_json, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
+from nfvo.errors import as_flags
 
 
 @click.command()
@@ -38,6 +39,7 @@ def info(path: str, check: bool, as_json: bool, **options) -> None:
                     decoded += 1
                     progress.advance(task)
     summary = seq.describe()
+    summary["warnings"] = [as_flags(w) for w in summary["warnings"]]
     summary["headers_checked"] = header_checked
     summary["frames_decoded"] = decoded
     if as_json:
