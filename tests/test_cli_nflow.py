@@ -103,3 +103,35 @@ def test_train_nflow_runs_and_resumes_on_synthetic_pairs(tmp_path):
     assert rows[0].startswith("step,") and len(rows) == 6
     _, meta = load_nflownet(tmp_path / "run" / "nflownet.pt")
     assert meta["steps"] == 5
+
+
+def test_non_empty_folder_is_refused_unless_forced(folder, tmp_path):
+    """A second run into the same folder: refused (exit 2, one line, nothing touched); with --force the folder
+    holds exactly the new run's files, none of the earlier run's pictures and confidences."""
+    out = tmp_path / "nf"
+    first = run("nflow", folder, "--out", out, "--method", "dis-fast", "--png", "--confidence", "--fov", "60",
+                "--fps", "10", "--json")
+    assert first.exit_code == 0, first.output
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert len(before) == 9
+    r = CliRunner().invoke(cli, ["nflow", str(folder), "--out", str(out), "--method", "derivative", "--stop", "2",
+                                 "--fov", "60", "--fps", "10"])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    err = r.stderr.strip()
+    assert err.startswith("nfvo: error:") and "\n" not in err and "not empty" in err and "--force" in err, err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    forced = run("nflow", folder, "--out", out, "--method", "dis-fast", "--stop", "2", "--fov", "60", "--force",
+                 "--json")
+    assert forced.exit_code == 0, forced.output
+    assert sorted(p.name for p in out.iterdir()) == ["000000.npy"]
+    assert (out / "000000.npy").read_bytes() == before["000000.npy"]  # same method, same first pair
+    assert not list(tmp_path.glob(".nf*"))  # no temporary folder left behind
+
+
+def test_unwritable_output_folder_is_one_line_exit_2(folder, tmp_path):
+    (tmp_path / "blocker").write_text("a file")
+    r = CliRunner().invoke(cli, ["nflow", str(folder), "--out", str(tmp_path / "blocker" / "nf"), "--method",
+                                 "derivative", "--fov", "60", "--fps", "10"])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    err = r.stderr.strip()
+    assert err.startswith("nfvo: error:") and "\n" not in err and "cannot write there" in err, err

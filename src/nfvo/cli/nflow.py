@@ -12,7 +12,8 @@ from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 @click.command()
 @click.argument("path", type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Output folder: DIR/%06d.npy per pair (float32 H x W x 2, pixels, zeros where undefined).")
+              help="Output folder (must not exist or be empty): DIR/%06d.npy per pair (float32 H x W x 2, "
+                   "pixels, zeros where undefined).")
 @click.option("--method", type=click.Choice(FLOW_METHODS), default="nflownet", show_default=True,
               help="nflownet (shipped network), classical (coarse-to-fine derivative normal flow), derivative "
                    "(one-step -I_t grad I/|grad I|^2), or an OpenCV optical flow projected on the gradient.")
@@ -28,86 +29,100 @@ from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 @click.option("--max-flow", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="Magnitude (px) shown at full brightness in the png (default: 99th percentile of each pair).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch/OpenCV threads (default: all).")
+@click.option("--force", is_flag=True,
+              help="Replace DIR if it exists and is not empty (every file in it goes, stale pairs included).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary instead of a progress bar.")
 @sequence_options
-def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flow, threads, as_json, **options):
+def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flow, threads, force, as_json,
+          **options):
     """Write the normal flow of each consecutive pair (i, i+1) of the sequence at PATH into DIR.
 
     Files are named by i, the position of the pair's first frame in the selection (zero-based), at the
-    sequence's input resolution (after --resize/--max-width).
+    sequence's input resolution (after --resize/--max-width). DIR must not exist or be empty (--force
+    replaces it); it appears only when complete.
     """
-    from pathlib import Path
-
-    import numpy as np
-
-    from nfvo.errors import CalibrationError, NfvoError
+    from nfvo.errors import NfvoError
     from nfvo.flow.infer import NormalFlowEstimator
-    from nfvo.io.files import atomic_path
-    from nfvo.io.sequences import open_sequence
+    from nfvo.io.files import atomic_folder, refuse_non_empty
 
+    refuse_non_empty(out_dir, force)
     if threads is not None:
         import cv2
         import torch
 
         torch.set_num_threads(threads)
         cv2.setNumThreads(threads)
-    seq_kwargs = sequence_kwargs(options)
-    try:
-        seq = open_sequence(path, **seq_kwargs, warn=warn)
-    except CalibrationError:
-        # normal flow in pixels needs no intrinsics: a plain folder or video without them is fine here
-        if any(seq_kwargs.get(k) is not None for k in ("fx", "fy", "cx", "cy", "fov")):
-            raise
-        seq = open_sequence(path, **{**seq_kwargs, "fov": 60.0}, warn=warn)
+    seq = _open(path, sequence_kwargs(options))
     if len(seq) < 2:
         raise NfvoError(f"{path}: need at least 2 frames for a pair, the selection has {len(seq)}")
     estimator = NormalFlowEstimator(method, weights, min_gradient)
     scorer = None
     if confidence and method != "nflownet":
-        from nfvo.flow.confidence import load_confidence, with_confidence
+        from nfvo.flow.confidence import load_confidence
 
         scorer = load_confidence()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = 0
-
-    def run(advance):
-        nonlocal written
-        prev = None
-        for pos, frame in enumerate(seq):
-            if prev is not None:
-                nf = estimator(prev.gray, frame.gray)
-                if scorer is not None:
-                    nf = with_confidence(nf, prev.gray, frame.gray, scorer)
-                i = pos - 1
-                with atomic_path(out / f"{i:06d}.npy") as tmp:
-                    np.save(tmp, nf.n)
-                if confidence:
-                    with atomic_path(out / f"{i:06d}_conf.npy") as tmp:
-                        np.save(tmp, nf.confidence)
-                if png:
-                    _write_png(out / f"{i:06d}.png", nf, max_flow, confidence)
-                written += 1
-                advance()
-            prev = frame
-
-    if as_json:
-        run(lambda: None)
-    else:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-        with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                      TimeRemainingColumn(), console=err_console(), transient=True) as progress:
-            task = progress.add_task(f"normal flow ({method})", total=len(seq) - 1)
-            run(lambda: progress.advance(task))
-    summary = {"out": str(out), "pairs": written, "method": method, "width": seq.camera.width,
+    with atomic_folder(out_dir, force) as tmp:
+        written = _with_progress(not as_json, f"normal flow ({method})", len(seq) - 1,
+                                 lambda advance: _write_pairs(seq, estimator, scorer, tmp, confidence, png,
+                                                              max_flow, advance))
+    summary = {"out": str(out_dir), "pairs": written, "method": method, "width": seq.camera.width,
                "height": seq.camera.height, "png": png, "confidence": confidence}
     if method == "nflownet":
         summary["weights"] = str(weights) if weights else "shipped"
     if as_json:
         print_json(summary)
     else:
-        err_console().print(f"wrote {written} normal-flow fields ({method}) to {out}")
+        err_console().print(f"wrote {written} normal-flow fields ({method}) to {out_dir}")
+
+
+def _open(path: str, seq_kwargs: dict):
+    from nfvo.errors import CalibrationError
+    from nfvo.io.sequences import open_sequence
+
+    try:
+        return open_sequence(path, **seq_kwargs, warn=warn)
+    except CalibrationError:
+        # normal flow in pixels needs no intrinsics: a plain folder or video without them is fine here
+        if any(seq_kwargs.get(k) is not None for k in ("fx", "fy", "cx", "cy", "fov")):
+            raise
+        return open_sequence(path, **{**seq_kwargs, "fov": 60.0}, warn=warn)
+
+
+def _with_progress(shown: bool, label: str, total: int, work):
+    """``work(advance)`` under a progress bar on stderr when ``shown``; returns what it returns."""
+    if not shown:
+        return work(lambda: None)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), console=err_console(), transient=True) as progress:
+        task = progress.add_task(label, total=total)
+        return work(lambda: progress.advance(task))
+
+
+def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, max_flow, advance) -> int:
+    """Normal flow (H, W, 2 float32 pixels) of each consecutive pair into ``folder``; returns how many."""
+    import numpy as np
+
+    written = 0
+    prev = None
+    for pos, frame in enumerate(seq):
+        if prev is not None:
+            nf = estimator(prev.gray, frame.gray)
+            if scorer is not None:
+                from nfvo.flow.confidence import with_confidence
+
+                nf = with_confidence(nf, prev.gray, frame.gray, scorer)
+            i = pos - 1
+            np.save(folder / f"{i:06d}.npy", nf.n)
+            if confidence:
+                np.save(folder / f"{i:06d}_conf.npy", nf.confidence)
+            if png:
+                _write_png(folder / f"{i:06d}.png", nf, max_flow, confidence)
+            written += 1
+            advance()
+        prev = frame
+    return written
 
 
 def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
@@ -116,7 +131,7 @@ def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
     import cv2
     import numpy as np
 
-    from nfvo.io.files import atomic_path
+    from nfvo.errors import InputError
 
     mag = np.linalg.norm(nf.n, axis=-1)
     scale = max_flow or (float(np.percentile(mag[nf.mask], 99)) if nf.mask.any() else 1.0) or 1.0
@@ -125,9 +140,8 @@ def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
     val = np.sqrt(np.clip(mag / scale, 0.0, 1.0))  # square root: small motions stay visible
     hsv = np.stack([hue, sat * 255.0, val * 255.0], axis=-1)
     hsv = np.where(nf.mask[..., None], hsv, 0.0).astype(np.uint8)
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)):
-            raise OSError(f"could not write {path}")
+    if not cv2.imwrite(str(path), cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)):
+        raise InputError(f"{path}: cannot write the picture; check the disk and the folder's permissions")
 
 
 COMMANDS = [nflow]
