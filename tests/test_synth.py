@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -277,7 +278,7 @@ def _digest(root: Path) -> dict:
 def test_same_seed_same_bytes_and_the_reader_reads_it_back(tmp_path, layout):
     from nfvo.io.sequences import open_sequence
 
-    kw = dict(profile="drone", frames=4, size=(96, 72), seed=11, data_dir=None)
+    kw = dict(profile="drone", frames=4, size=(96, 72), seed=11)
     a = synthesize(tmp_path / "a_freiburg3", layout, **kw)
     b = synthesize(tmp_path / "b_freiburg3", layout, **kw)
     assert _digest(a.path) == _digest(b.path)
@@ -297,7 +298,7 @@ def test_same_seed_same_bytes_and_the_reader_reads_it_back(tmp_path, layout):
 def test_tum_depth_png_round_trip(tmp_path):
     import cv2
 
-    res = synthesize(tmp_path / "t", "tum", profile="handheld", frames=2, size=(96, 72), seed=3, data_dir=None)
+    res = synthesize(tmp_path / "t", "tum", profile="handheld", frames=2, size=(96, 72), seed=3)
     path = make_path("handheld", 2, 3)
     name = sorted((res.path / "depth").iterdir())[0]
     d = cv2.imread(str(name), cv2.IMREAD_UNCHANGED)
@@ -314,7 +315,7 @@ def test_tum_depth_png_round_trip(tmp_path):
 def test_tartanair_poses_round_trip_through_ned(tmp_path):
     from nfvo.io.trajectory import read_trajectory
 
-    res = synthesize(tmp_path / "ta", "tartanair", profile="drone", frames=5, size=(64, 48), seed=2, data_dir=None)
+    res = synthesize(tmp_path / "ta", "tartanair", profile="drone", frames=5, size=(64, 48), seed=2)
     raw = np.loadtxt(res.path / "pose_left.txt")
     truth = make_path("drone", 5, 2).poses
     from nfvo.geometry import tq_to_matrix
@@ -338,7 +339,7 @@ def test_interrupted_run_leaves_nothing(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        synthesize(tmp_path / "x", "tartanair", frames=5, size=(48, 32), data_dir=None, progress=stop)
+        synthesize(tmp_path / "x", "tartanair", frames=5, size=(48, 32), progress=stop)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -348,7 +349,7 @@ def test_cli_refuses_a_non_empty_out_and_forces(tmp_path):
     out = tmp_path / "seq"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    args = ["synth", str(out), "--frames", "3", "--size", "48x32", "--textures", "procedural", "--json"]
+    args = ["synth", str(out), "--frames", "3", "--size", "48x32", "--json"]
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 2 and "not empty" in r.output and (out / "keep.txt").exists()
     r = CliRunner().invoke(cli, args + ["--force"])
@@ -356,6 +357,49 @@ def test_cli_refuses_a_non_empty_out_and_forces(tmp_path):
     assert not (out / "keep.txt").exists() and len(list((out / "image_left").iterdir())) == 3
     r = CliRunner().invoke(cli, ["synth", str(tmp_path / "y"), "--size", "big"])
     assert r.exit_code == 2 and "--size" in r.output
+
+
+def _image_dir(path: Path, n: int = 3) -> Path:
+    import cv2
+
+    path.mkdir(parents=True)
+    rng = np.random.default_rng(5)
+    for i in range(n):
+        cv2.imwrite(str(path / f"img{i}.png"), rng.integers(0, 256, (96, 128), dtype=np.uint8))
+    return path
+
+
+def test_synth_output_does_not_depend_on_a_data_folder_nearby(tmp_path, monkeypatch):
+    """Without --textures the bytes are the same whether or not a data folder lies beside the checkout."""
+    import nfvo.synth.textures as textures
+    from nfvo.cli import cli
+
+    fake_data = tmp_path / "shared_data"  # laid out like the real one: KITTI s1 frames
+    _image_dir(fake_data / "kitti" / "s1" / "image_0")
+    runs = {}
+    for name, data in (("without", None), ("with", fake_data)):
+        monkeypatch.setattr(textures, "default_data_dir", lambda data=data: data)
+        r = CliRunner().invoke(cli, ["synth", str(tmp_path / name), "--frames", "3", "--size", "48x32", "--json"])
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.stdout)["textures"]["real_images"] is False
+        runs[name] = _digest(tmp_path / name)
+    assert runs["with"] == runs["without"]
+
+
+def test_textures_folder_is_used_when_given(tmp_path):
+    from nfvo.cli import cli
+
+    images = _image_dir(tmp_path / "imgs")
+    args = ["synth", "--frames", "3", "--size", "48x32", "--json"]
+    r = CliRunner().invoke(cli, [args[0], str(tmp_path / "real"), *args[1:], "--textures", str(images)])
+    assert r.exit_code == 0, r.output
+    meta = json.loads(r.stdout)["textures"]
+    assert meta["real_images"] and set(meta["real_sources"]) <= {"img0.png", "img1.png", "img2.png"}
+    assert CliRunner().invoke(cli, [args[0], str(tmp_path / "proc"), *args[1:]]).exit_code == 0
+    assert _digest(tmp_path / "real") != _digest(tmp_path / "proc")
+    for bad, needle in ((tmp_path / "none", "no such folder"), (tmp_path / "proc" / "depth_left", "no PNG or JPEG")):
+        r = CliRunner().invoke(cli, [args[0], str(tmp_path / "x"), *args[1:], "--textures", str(bad)])
+        assert r.exit_code == 2 and needle in r.stderr and "\n" not in r.stderr.strip(), r.stderr
 
 
 def test_default_profiles_give_sub_pixel_to_tens_of_pixels():

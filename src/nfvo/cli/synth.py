@@ -40,36 +40,30 @@ def _size(value: str) -> tuple[int, int]:
 @click.option("--exposure", type=click.FloatRange(min=1), default=1.0,
               help="Per-frame exposure gain varies in [1/E, E].")
 @click.option("--vignette", type=click.FloatRange(0, 1), default=0.0, help="Darkening at the corners (0-1).")
-@click.option("--textures", default="auto", show_default=True,
-              help="'auto' (crops of ../shared/data images when present), 'procedural', or a data folder.")
+@click.option("--textures", "textures", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Also crop textures from the real images of DIR (a folder of PNG/JPEG images, or a data "
+                   "folder with tartanair/P000, kitti/s1, euroc/micro: their training frames only). "
+                   "Default: procedural textures only, the same bytes on every machine.")
 @click.option("--kitti-sequence", default="00", show_default=True, help="KITTI sequence number XX.")
 @click.option("--force", is_flag=True, help="Replace OUT if it exists and is not empty.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (the metadata) instead of a table.")
 def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, size_text: str, seed: int,
           speed: float | None, rot_rate: float | None, noise: float, blur: float, exposure: float,
-          vignette: float, textures: str, kitti_sequence: str, force: bool, as_json: bool) -> None:
+          vignette: float, textures: str | None, kitti_sequence: str, force: bool, as_json: bool) -> None:
     """Render a synthetic sequence into OUT with exact depth and camera poses.
 
     OUT gets the real dataset's layout (TartanAir, TUM RGB-D or KITTI odometry) plus nfvo_synth.json
-    (seed, camera, whether real-image textures were used), so `nfvo info` and every reader can read it back.
+    (seed, camera, the real-image textures used, if any), so `nfvo info` and every reader can read it back.
     The folder appears only when complete.
     """
     from pathlib import Path
 
     from nfvo.synth.layouts import METADATA, synthesize
     from nfvo.synth.render import Nuisance
-    from nfvo.synth.textures import default_data_dir
-
     if not re.fullmatch(r"\d{2}", kitti_sequence):
         raise InputError(f"--kitti-sequence must be two digits like 00, got {kitti_sequence!r}")
-    if textures == "auto":
-        data_dir = default_data_dir()
-    elif textures == "procedural":
-        data_dir = None
-    else:
-        data_dir = Path(textures)
-        if not data_dir.is_dir():
-            raise InputError(f"--textures {textures}: no such folder; pass auto, procedural or a data folder")
+    if textures is not None and not Path(textures).is_dir():
+        raise InputError(f"--textures {textures}: no such folder; pass a folder of images")
     nuisance = None
     if noise or blur or exposure != 1.0 or vignette:
         nuisance = Nuisance(noise=noise, blur=blur, gain=exposure, bias=0.0, vignette=vignette)
@@ -80,7 +74,7 @@ def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, s
                   TimeRemainingColumn(), console=err_console(), transient=True) as bar:
         task = bar.add_task("render", total=frames)
         result = synthesize(out, layout, profile=profile, frames=frames, size=_size(size_text), seed=seed,
-                            scene=scene, speed=speed, rot_rate=rot_rate, nuisance=nuisance, data_dir=data_dir,
+                            scene=scene, speed=speed, rot_rate=rot_rate, nuisance=nuisance, textures=textures,
                             force=force, kitti_sequence=kitti_sequence,
                             progress=lambda done, total: bar.update(task, completed=done))
     seq_path = result.path / "sequences" / kitti_sequence if layout == "kitti" else result.path

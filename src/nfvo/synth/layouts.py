@@ -9,8 +9,8 @@
 - ``kitti``: ``sequences/XX/image_0/NNNNNN.png`` (grey), ``calib.txt`` (``P0:`` .. ``P3:``, ``Tr:``),
   ``times.txt``, ``poses/XX.txt`` (first pose identity, as in KITTI); camera KITTI 00-02's at 1241x376, scaled.
 
-Every layout also gets ``nfvo_synth.json``: seed, profile, scene, camera, whether real-image textures were
-used; the TartanAir and TUM readers take the camera from it. Output is written into a temporary folder beside ``out`` and renamed at the end, so an interrupted run
+Every layout also gets ``nfvo_synth.json``: seed, profile, scene, camera, the real-image textures used (none
+unless a ``textures`` folder is given); the TartanAir and TUM readers take the camera from it. Output is written into a temporary folder beside ``out`` and renamed at the end, so an interrupted run
 leaves nothing half-written; the same arguments give byte-identical files.
 """
 
@@ -35,7 +35,7 @@ from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, render
 from nfvo.synth.scenes import SCENE_KINDS, make_scene
-from nfvo.synth.textures import make_bank
+from nfvo.synth.textures import make_bank, real_image_paths
 
 TUM_T0 = 1300000000.0  # seconds: TUM-like epoch timestamps
 # (fx, fy, cx, cy, width, height) of each layout's real camera (the readers' defaults; KITTI 00-02's P0)
@@ -155,7 +155,7 @@ def _render_frames(root: Path, layout: str, seq: str, world, bank, cam: Camera, 
 def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: str = "drone", frames: int = 200,
                size: tuple[int, int] = (640, 480), seed: int = 7, scene: str | None = None,
                speed: float | None = None, rot_rate: float | None = None, nuisance: Nuisance | None = None,
-               data_dir: str | os.PathLike | None = None, force: bool = False, kitti_sequence: str = "00",
+               textures: str | os.PathLike | None = None, force: bool = False, kitti_sequence: str = "00",
                progress: Callable[[int, int], None] | None = None) -> SynthResult:
     """Render a synthetic sequence and write it at ``out`` in ``layout``.
 
@@ -167,10 +167,13 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
         speed, rot_rate: metres/frame and degrees/frame (profile defaults when None).
         nuisance: photometric nuisances (noise, blur, vignetting each frame; exposure ``gain`` varies per frame
             between 1/gain and gain).
-        data_dir: real images for textures (``shared/data``); None: procedural textures only.
+        textures: a folder of real images to crop textures from (see
+            :func:`nfvo.synth.textures.real_image_paths`); None: procedural textures only, the same output on
+            every machine.
         progress: called with (frames done, total) after each frame.
     Raises:
-        InputError: bad arguments or an existing non-empty ``out`` without ``force``.
+        InputError: bad arguments, a ``textures`` folder without images, or an existing non-empty ``out``
+            without ``force``.
     """
     if layout not in LAYOUTS:
         raise InputError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
@@ -186,10 +189,12 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
         raise InputError(f"`size` must be at least 16x16, got {width}x{height}")
     out = Path(out)
     refuse_non_empty(out, force)
+    if textures is not None and not real_image_paths(textures):
+        raise InputError(f"{textures}: no PNG or JPEG images to take textures from; check `textures`")
 
     path = make_path(profile, frames, seed, speed=speed, rot_rate=rot_rate)
     rng = np.random.default_rng([seed, 0x5CE])
-    bank = make_bank(seed, data_dir=data_dir)
+    bank = make_bank(seed, data_dir=textures)
     world = make_scene(scene, path.poses[:, :3, 3], rng, len(bank), path.focus)
     cam = layout_camera(layout, width, height)
     stamps = path.timestamps + (TUM_T0 if layout == "tum" else 0.0)

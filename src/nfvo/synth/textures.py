@@ -1,10 +1,9 @@
 """Periodic grey texture tiles with real-image statistics, and the mip-mapped atlas the renderer samples.
 
-Kinds: multi-scale (1/f) noise, step edges, bricks, text-like strokes, smooth shading and, when the real
-data is present, crops of real frames (TartanAir P000 frames 0-79 only - the training split - and the KITTI
-and EuRoC frames). Every tile is periodic (real crops are mirrored 2x2) so surfaces can repeat them without
-seams. A bank is deterministic given its seed and whether real images were used; ``TextureBank.sources``
-records which.
+Kinds: multi-scale (1/f) noise, step edges, bricks, text-like strokes, smooth shading and, when the caller
+names a folder of real images, crops of real frames. Every tile is periodic (real crops are mirrored 2x2) so
+surfaces can repeat them without seams. A bank is deterministic given its seed and the real images it was given
+(none unless asked: nothing here looks for data on its own); ``TextureBank.sources`` records which.
 """
 
 from __future__ import annotations
@@ -114,9 +113,11 @@ def _procedural(kind: str, rng: np.random.Generator) -> np.ndarray:
 
 
 def real_image_paths(data_dir: str | Path | None) -> list[Path]:
-    """Real frames allowed as texture sources under ``data_dir`` (shared/data), sorted; [] when absent.
+    """Real frames allowed as texture sources under ``data_dir``, sorted; [] when None.
 
-    TartanAir P000 frames 0-79 only (80-99 are the validation split), all KITTI ``s1`` and EuRoC ``micro`` frames.
+    A folder laid out like the project's real test data gives its training frames only: TartanAir P000 frames
+    0-79 (80-99 are the validation split), all KITTI ``s1`` and EuRoC ``micro`` frames. Any other folder gives
+    the PNG/JPEG images directly in it.
     """
     if data_dir is None:
         return []
@@ -127,11 +128,17 @@ def real_image_paths(data_dir: str | Path | None) -> list[Path]:
     paths = [p for p in paths if p.is_file()]
     paths += sorted((root / "kitti" / "s1" / "image_0").glob("*.png"))
     paths += sorted((root / "euroc" / "micro" / "mav0" / "cam0" / "data").glob("*.png"))
+    if not paths:
+        paths = sorted(p for p in root.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg") and p.is_file())
     return paths
 
 
 def default_data_dir() -> Path | None:
-    """``../shared/data`` beside the project checkout, or None when it is not there."""
+    """``../shared/data`` beside the project checkout, or None when it is not there.
+
+    Only :class:`~nfvo.synth.dataset.SynthPairs` (the training set, ``data_dir="auto"``) uses it; ``nfvo synth``
+    and :func:`~nfvo.synth.layouts.synthesize` take real textures only when given a folder.
+    """
     path = Path(__file__).resolve().parents[3].parent / "shared" / "data"
     return path if path.is_dir() else None
 
