@@ -18,7 +18,7 @@ from nfvo.synth.textures import make_bank
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
     root = tmp_path_factory.mktemp("gt") / "seq"
-    return synthesize(root, "tartanair", profile="drone", frames=6, size=(128, 96), seed=4, data_dir=None)
+    return synthesize(root, "tartanair", profile="drone", frames=6, size=(128, 96), seed=4)
 
 
 def test_sequence_ground_truth_equals_the_renderers_exact_flow(synthetic):
