@@ -6,7 +6,7 @@ iterations of warping frame 2 by the current flow and solving the linearised bri
 Gaussian window with Tikhonov regularisation (where the window sees one gradient direction, the solution is
 exactly the normal flow; where it sees two, the full flow, which the next warp needs). A global gain/offset
 match of frame 2 to frame 1 removes exposure jumps first, and a median filter between iterations removes
-outliers. The result is projected onto the gradient of frame 1 (EVALUATION.md protocol).
+outliers. The result is projected onto the gradient of frame 1 (docs/EVALUATION.md protocol).
 """
 
 from __future__ import annotations

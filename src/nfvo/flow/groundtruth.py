@@ -1,7 +1,7 @@
 """Normal-flow ground truth of real sequences with depth and poses (TartanAir layout): the accuracy reference.
 
 For a pair (i, i+1): optical flow from frame i's depth and the relative pose ``T_wc(i)^{-1} T_wc(i+1)`` with
-the occlusion test against frame i+1's depth (:func:`nfvo.geometry.warp.flow_from_depth`, EVALUATION.md),
+the occlusion test against frame i+1's depth (:func:`nfvo.geometry.warp.flow_from_depth`, docs/EVALUATION.md),
 then the normal flow n = (u.g) g on the gradient of frame i and the masks, by the same code the synthetic
 generator uses (:func:`nfvo.synth.render.normal_flow_truth`). Exact for static scenes with exact depth.
 """
@@ -27,7 +27,7 @@ from nfvo.synth.render import MIN_GRADIENT, normal_flow_truth
 class PairGroundTruth:
     """Ground truth of pair (index, index+1).
 
-    flow, normal_flow: (H, W, 2) float32 pixels; grad: (H, W, 2) float32 grey levels/px of frame i (EVALUATION.md
+    flow, normal_flow: (H, W, 2) float32 px; grad: (H, W, 2) float32 grey levels/px of frame i (docs/EVALUATION.md
     gradient); grad_mag: (H, W) float32; valid / grad_mask (|grad| >= 10) / eval_mask (top 30 % of valid
     |grad|): (H, W) bool; T_rel: (4, 4) pose of camera i+1 in camera i.
     """
@@ -62,7 +62,7 @@ def pair_ground_truth(gray0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray,
 @dataclass
 class Photometric:
     """|I1 - I0| without warping ("before") and |I1(x + u) - I0(x)| with the flow ("after"), grey levels, over
-    the valid pixels of one pair (EVALUATION.md's sanity check of the ground truth quotes the means)."""
+    the valid pixels of one pair (docs/EVALUATION.md's sanity check of the ground truth quotes the means)."""
 
     mean_before: float
     mean_after: float

@@ -27,7 +27,7 @@ class NormalFlow:
 
     Attributes:
         n: (H, W, 2) float32 normal-flow vectors, pixels, along g; zero where ``mask`` is False.
-        g: (H, W, 2) float32 unit gradient direction of frame i (EVALUATION.md gradient).
+        g: (H, W, 2) float32 unit gradient direction of frame i (docs/EVALUATION.md gradient).
         grad_mag: (H, W) float32 |grad I| of frame i, grey levels per pixel.
         mask: (H, W) bool, where the normal flow is defined (|grad I| >= min_gradient).
         confidence: (H, W) float32 in (0, 1], higher = more reliable, ``1 / (1 + expected_error)``; None for

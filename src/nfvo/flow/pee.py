@@ -1,4 +1,4 @@
-"""Projection endpoint error (PEE, pixels) of normal flow, the protocol of shared/design/EVALUATION.md.
+"""Projection endpoint error (PEE, pixels) of normal flow, the protocol of docs/EVALUATION.md.
 
 Per pixel |n.g - n_hat.g| with g the unit gradient of frame i (Gaussian 5x5 sigma 1, Sobel / 8), n = (u.g) g
 the ground-truth normal flow and n_hat the estimate (normal-flow vectors, or an optical flow projected on g).
@@ -14,7 +14,7 @@ import numpy as np
 
 from nfvo.geometry.warp import evaluation_mask, gradient_direction
 
-STRONG_GRADIENT = 10.0  # grey levels / px, the second mask of EVALUATION.md
+STRONG_GRADIENT = 10.0  # grey levels / px, the second mask of docs/EVALUATION.md
 
 
 def projection_error(normal_est: np.ndarray, flow_gt: np.ndarray, grad: np.ndarray) -> np.ndarray:
