@@ -37,7 +37,7 @@ MIN_MATCHED_SHARE = 0.5
 
 @dataclass
 class EvalOptions:
-    """Settings of :func:`evaluate` (defaults: Sim(3) on all poses, 1-frame RPE, as EVALUATION.md says)."""
+    """Settings of :func:`evaluate` (defaults: Sim(3) on all poses, 1-frame RPE; docs/EVALUATION.md)."""
 
     align: str = "sim3"
     align_first: int | None = None
