@@ -1,6 +1,6 @@
 """Normal-flow accuracy (the paper's Table 1 protocol on real frames) and speed, NFlowNet beside its peers.
 
-PEE (projection endpoint error, pixels; shared/design/EVALUATION.md) against ground truth from depth + pose
+PEE (projection endpoint error, pixels; docs/EVALUATION.md) against ground truth from depth + pose
 (nfvo.flow.groundtruth), pixel-weighted over all consecutive pairs, on valid pixels with |grad I| in the pair's
 top 30 % and on |grad I| > 10. Two sequences:
 
