@@ -11,7 +11,6 @@ trajectory meets a timed one.
 
 from __future__ import annotations
 
-import itertools
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,12 +21,9 @@ import numpy as np
 from nfvo.choices import TRAJECTORY_FORMATS as FORMATS
 from nfvo.errors import TrajectoryError
 from nfvo.geometry.lie import matrix_to_quat, quat_to_matrix
+from nfvo.io.parsing import check_increasing, drop_repeats, read_rows, read_text, to_matrix, unit_quaternions
 from nfvo.io.timestamps import format_timestamp, ns_to_seconds, seconds_to_ns
 
-# |q| within this of 1 is print rounding, normalised silently; up to _QUAT_WARN it is normalised with a
-# warning; beyond that (or zero) the line is rejected: it is most likely a wrong column order.
-_QUAT_SILENT = 1e-3
-_QUAT_WARN = 0.1
 # Rotation blocks of KITTI lines must be orthonormal to this (files print 6-9 digits).
 _ROT_TOL = 1e-3
 
@@ -89,121 +85,6 @@ class Trajectory:
 # ----------------------------------------------------------------------------------------------- reading
 
 
-def _read_text(path: Path) -> str:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise TrajectoryError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise TrajectoryError(f"{path}: is a directory, expected a trajectory file") from None
-    except OSError as exc:
-        raise TrajectoryError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise TrajectoryError(f"{path}: not a text file") from None
-
-
-def _is_comment(line: str) -> bool:
-    s = line.strip()
-    return not s or s.startswith("#") or s.startswith("//")
-
-
-def _read_rows(path: Path, sep: str | None = "auto", text: str | None = None) -> tuple[list[list[str]], list[int]]:
-    """Non-comment, non-blank lines split on ``sep`` (None: any whitespace; ``"auto"``: commas when the first
-    such line has one, else whitespace), with their 1-based line numbers."""
-    text = _read_text(path) if text is None else text
-    rows, lines = [], []
-    for n, line in enumerate(text.splitlines(), start=1):
-        if _is_comment(line):
-            continue
-        s = line.strip()
-        if sep == "auto":
-            sep = "," if "," in s else None
-        rows.append([c.strip() for c in s.split(sep)] if sep else s.split())
-        lines.append(n)
-    if not rows:
-        raise TrajectoryError(f"{path}: empty (no pose lines)")
-    return rows, lines
-
-
-def _to_matrix(path: Path, rows, lines, ncols: tuple[int, ...], what: str) -> np.ndarray:
-    """Float64 matrix of the rows, checking the column count, numbers and finiteness line by line."""
-    width = len(rows[0])
-    if width not in ncols:
-        raise TrajectoryError(
-            f"{path}:{lines[0]}: {width} columns, a {what} line has {' or '.join(map(str, ncols))}"
-        )
-    for row, n in zip(rows, lines, strict=True):
-        if len(row) != width:
-            raise TrajectoryError(f"{path}:{n}: {len(row)} columns where the file's first line has {width}")
-    try:
-        mat = np.fromiter(map(float, itertools.chain.from_iterable(rows)), np.float64).reshape(
-            len(rows), width
-        )
-    except ValueError:
-        for row, n in zip(rows, lines, strict=True):
-            for tok in row:
-                try:
-                    float(tok)
-                except ValueError:
-                    raise TrajectoryError(f"{path}:{n}: not a number: {tok!r}") from None
-        raise
-    bad = ~np.isfinite(mat).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise TrajectoryError(f"{path}:{lines[i]}: NaN or infinite value")
-    return mat
-
-
-def _check_increasing(path: Path, t: np.ndarray, lines, what: str = "timestamp", strict: bool = True) -> None:
-    d = np.diff(t)
-    bad = d <= 0 if strict else d < 0
-    if bad.any():
-        i = int(np.argmax(bad)) + 1
-        raise TrajectoryError(
-            f"{path}:{lines[i]}: {what} {t[i]:.6f} is {'not after' if strict else 'before'} the previous one "
-            f"({t[i - 1]:.6f}); sort the file by time"
-        )
-
-
-def _drop_repeats(path: Path, t: np.ndarray, lines, warn) -> np.ndarray:
-    """Rows to keep: of poses sharing a timestamp only the last (evo's matching also picks the last);
-    a decreasing timestamp is an error."""
-    _check_increasing(path, t, lines, strict=False)
-    d = np.diff(t)
-    keep = np.ones(len(t), dtype=bool)
-    keep[:-1] = d != 0
-    if not keep.all() and warn is not None:
-        i = int(np.argmin(keep))
-        warn(
-            f"{path}: {int((~keep).sum())} pose(s) repeat the timestamp of the next line (first at line "
-            f"{lines[i]}); kept the later one"
-        )
-    return keep
-
-
-def _quaternions(path: Path, q_xyzw: np.ndarray, lines, warn) -> np.ndarray:
-    """Unit quaternions (N, 4) scalar-last: zero or far-from-unit ones are errors, near-unit ones normalised."""
-    norm = np.linalg.norm(q_xyzw, axis=1)
-    dev = np.abs(norm - 1.0)
-    far = dev > _QUAT_WARN
-    if far.any():
-        i = int(np.argmax(far))
-        kind = "zero" if norm[i] < 1e-12 else f"non-unit (norm {norm[i]:.6g})"
-        raise TrajectoryError(
-            f"{path}:{lines[i]}: {kind} quaternion; expected qx qy qz qw of norm 1 (check the column order)"
-        )
-    loud = dev > _QUAT_SILENT
-    if loud.any() and warn is not None:
-        i = int(np.argmax(dev))
-        warn(
-            f"{path}: {int(loud.sum())} quaternion(s) not of unit norm (worst {norm[i]:.6g} at line "
-            f"{lines[i]}); normalised"
-        )
-    return q_xyzw / norm[:, None]
-
-
 def _poses_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     T = np.zeros((len(t), 4, 4))
     T[:, :3, :3] = quat_to_matrix(q_xyzw)
@@ -214,26 +95,26 @@ def _poses_tq(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
 
 def _read_times(times_path, n_needed: int) -> np.ndarray:
     path = Path(times_path)
-    rows, lines = _read_rows(path)
-    t = _to_matrix(path, rows, lines, (1,), "times")[:, 0]
-    _check_increasing(path, t, lines)
+    rows, lines = read_rows(path)
+    t = to_matrix(path, rows, lines, (1,), "times")[:, 0]
+    check_increasing(path, t, lines)
     if len(t) < n_needed:
         raise TrajectoryError(f"{path}: {len(t)} timestamps for {n_needed} poses")
     return t
 
 
 def _read_tum(path: Path, warn) -> Trajectory:
-    rows, lines = _read_rows(path)
-    m = _to_matrix(path, rows, lines, (8,), "TUM (t tx ty tz qx qy qz qw)")
-    keep = _drop_repeats(path, m[:, 0], lines, warn)
+    rows, lines = read_rows(path)
+    m = to_matrix(path, rows, lines, (8,), "TUM (t tx ty tz qx qy qz qw)")
+    keep = drop_repeats(path, m[:, 0], lines, warn)
     m, lines = m[keep], [n for n, k in zip(lines, keep, strict=True) if k]
-    q = _quaternions(path, m[:, 4:8], lines, warn)
+    q = unit_quaternions(path, m[:, 4:8], lines, warn)
     return Trajectory(m[:, 0].copy(), _poses_tq(m[:, 1:4], q), "tum", str(path))
 
 
 def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
-    rows, lines = _read_rows(path)
-    m = _to_matrix(
+    rows, lines = read_rows(path)
+    m = to_matrix(
         path, rows, lines, (12, 13), "KITTI (12 numbers of a 3x4 pose, optionally after a frame index)"
     )
     if m.shape[1] == 13:
@@ -241,7 +122,7 @@ def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
         if np.any(frames != np.round(frames)) or np.any(frames < 0):
             raise TrajectoryError(f"{path}: the first of 13 columns must be a frame index (integer >= 0)")
         frames = frames.astype(np.int64)
-        _check_increasing(path, frames, lines, "frame index")
+        check_increasing(path, frames, lines, "frame index")
         m = m[:, 1:]
     else:
         frames = np.arange(len(m), dtype=np.int64)
@@ -266,9 +147,9 @@ def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
 def _read_tartanair(path: Path, fps: float, warn) -> Trajectory:
     from nfvo.geometry.ned import ned_to_camera
 
-    rows, lines = _read_rows(path)
-    m = _to_matrix(path, rows, lines, (7,), "TartanAir (tx ty tz qx qy qz qw, NED)")
-    q = _quaternions(path, m[:, 3:7], lines, warn)
+    rows, lines = read_rows(path)
+    m = to_matrix(path, rows, lines, (7,), "TartanAir (tx ty tz qx qy qz qw, NED)")
+    q = unit_quaternions(path, m[:, 3:7], lines, warn)
     frames = np.arange(len(m), dtype=np.int64)
     return Trajectory(
         frames / float(fps), ned_to_camera(_poses_tq(m[:, 0:3], q)), "tartanair", str(path), frames
@@ -285,19 +166,19 @@ def _euroc_ns(rows, ns_float: np.ndarray) -> np.ndarray:
 
 
 def _read_euroc(path: Path, warn) -> Trajectory:
-    rows, lines = _read_rows(path, ",")
+    rows, lines = read_rows(path, ",")
     width = len(rows[0])
     if width < 8:
         raise TrajectoryError(
             f"{path}:{lines[0]}: {width} columns, a EuRoC ground-truth line has at least 8 "
             f"(t_ns, p_RS_R xyz, q_RS wxyz, ...)"
         )
-    m = _to_matrix(path, [r[:8] for r in rows], lines, (8,), "EuRoC")
+    m = to_matrix(path, [r[:8] for r in rows], lines, (8,), "EuRoC")
     ns = _euroc_ns(rows, m[:, 0])
-    keep = _drop_repeats(path, ns, lines, warn)
+    keep = drop_repeats(path, ns, lines, warn)
     m, ns, lines = m[keep], ns[keep], [n for n, k in zip(lines, keep, strict=True) if k]
     t = ns_to_seconds(ns) if ns.dtype == np.int64 else ns / 1e9
-    q = _quaternions(path, m[:, [5, 6, 7, 4]], lines, warn)
+    q = unit_quaternions(path, m[:, [5, 6, 7, 4]], lines, warn)
     return Trajectory(t, _poses_tq(m[:, 1:4], q), "euroc", str(path))
 
 
@@ -318,8 +199,8 @@ def detect_format(path) -> str:
     Raises TrajectoryError when the file is missing, empty or of no known shape.
     """
     path = Path(path)
-    text = _read_text(path)
-    rows, lines = _read_rows(path, "auto", text)
+    text = read_text(path)
+    rows, lines = read_rows(path, "auto", text)
     all_lines = text.splitlines()
     header = " ".join(all_lines[: lines[0] - 1])
     if "," in all_lines[lines[0] - 1] and _euroc_like(header, rows[0]):

@@ -152,6 +152,22 @@ def _render_frames(root: Path, layout: str, seq: str, world, bank, cam: Camera, 
     return names
 
 
+def _metadata(layout: str, profile: str, scene: str, frames: int, seed: int, path, size: tuple[int, int],
+              cam: Camera, speed: float | None, rot_rate: float | None, faces: int, textures: dict,
+              nuisance: Nuisance | None) -> dict:
+    """What ``nfvo_synth.json`` records: how the sequence was made and its camera (pixels)."""
+    return {
+        "generator": "nfvo synth", "layout": layout, "profile": profile, "scene": scene, "frames": frames,
+        "seed": seed, "fps": path.fps, "width": size[0], "height": size[1],
+        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
+        "speed_m_per_frame": speed if speed is not None else DEFAULTS[profile].speed,
+        "rot_rate_deg_per_frame": rot_rate if rot_rate is not None else DEFAULTS[profile].rot_rate,
+        "segments": [list(s) for s in path.segments], "faces": faces,
+        "textures": textures, "nuisance": vars(nuisance) if nuisance else None,
+        "poses": "camera-to-world; world axes x right, y down, z forward (first frame's gravity-aligned axes)",
+    }
+
+
 def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: str = "drone", frames: int = 200,
                size: tuple[int, int] = (640, 480), seed: int = 7, scene: str | None = None,
                speed: float | None = None, rot_rate: float | None = None, nuisance: Nuisance | None = None,
@@ -200,16 +216,8 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
     stamps = path.timestamps + (TUM_T0 if layout == "tum" else 0.0)
     if layout == "tum":
         stamps = np.round(stamps, 6)
-    meta = {
-        "generator": "nfvo synth", "layout": layout, "profile": profile, "scene": scene, "frames": frames,
-        "seed": seed, "fps": path.fps, "width": width, "height": height,
-        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
-        "speed_m_per_frame": speed if speed is not None else DEFAULTS[profile].speed,
-        "rot_rate_deg_per_frame": rot_rate if rot_rate is not None else DEFAULTS[profile].rot_rate,
-        "segments": [list(s) for s in path.segments], "faces": len(world),
-        "textures": bank.metadata(), "nuisance": vars(nuisance) if nuisance else None,
-        "poses": "camera-to-world; world axes x right, y down, z forward (first frame's gravity-aligned axes)",
-    }
+    meta = _metadata(layout, profile, scene, frames, seed, path, size, cam, speed, rot_rate, len(world),
+                     bank.metadata(), nuisance)
     with atomic_folder(out, force) as tmp:
         names = _render_frames(tmp, layout, kitti_sequence, world, bank, cam, path.poses, stamps, nuisance, seed,
                                progress)
