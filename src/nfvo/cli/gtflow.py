@@ -11,7 +11,8 @@ from nfvo.errors import InputError
 
 
 def _preview(normal_flow, valid, gray0, max_flow: float):
-    """BGR uint8 picture: frame i in grey, valid normal flow coloured by direction (hue) and length (value)."""
+    """BGR uint8 picture: frame i in grey, valid normal flow ((H, W, 2) pixels of frame i) coloured by direction
+    (hue) and length (value, full at ``max_flow`` px)."""
     import cv2
     import numpy as np
 

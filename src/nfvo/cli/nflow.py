@@ -126,8 +126,9 @@ def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, ma
 
 
 def _write_png(path, nf, max_flow, with_confidence: bool) -> None:
-    """Direction as hue, sqrt(magnitude / max) as brightness, saturation = confidence when asked; black =
-    undefined."""
+    """Picture of ``nf`` (normal flow n (H, W, 2) in pixels of the pair's first frame, its mask and confidence):
+    direction as hue, sqrt(magnitude / ``max_flow`` px) as brightness, saturation = confidence when asked;
+    black = undefined."""
     import cv2
     import numpy as np
 

@@ -40,6 +40,7 @@ class KittiResult:
 
 
 def _relative_to_first(T: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) camera-to-world, metres, expressed in the first pose's frame (the first is identity)."""
     T0inv = np.linalg.inv(T[0])
     return T0inv @ T
 

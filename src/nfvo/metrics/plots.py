@@ -13,7 +13,8 @@ import numpy as np
 
 
 def _plane(points: np.ndarray) -> tuple[int, int]:
-    """The two axes of largest spread (the top view whatever the world's up axis: z for TUM, -y for KITTI)."""
+    """The two axes of largest spread of ``points`` ((N, 3) world positions, metres): the top view whatever
+    the world's up axis (z for TUM, -y for KITTI)."""
     spread = points.max(axis=0) - points.min(axis=0)
     a, b = sorted(np.argsort(spread)[1:])
     return int(a), int(b)

@@ -75,7 +75,8 @@ def _tum_header(kind: str, name: str) -> str:
 
 
 def _write_frame(root: Path, layout: str, i: int, stamp: float, image: np.ndarray, depth: np.ndarray) -> str:
-    """Write frame ``i``; returns its TUM timestamp string (unused for other layouts)."""
+    """Write frame ``i`` (grey uint8 (H, W) image, float32 (H, W) z-depth in metres, ``stamp`` in seconds);
+    returns its TUM timestamp string (unused for other layouts)."""
     if layout == "tartanair":
         _imwrite(root / "image_left" / f"{i:06d}_left.png", np.repeat(image[..., None], 3, axis=2))
         np.save(root / "depth_left" / f"{i:06d}_left_depth.npy", depth.astype(np.float32))
@@ -93,6 +94,8 @@ def _write_frame(root: Path, layout: str, i: int, stamp: float, image: np.ndarra
 
 def _finish(root: Path, layout: str, cam: Camera, poses: np.ndarray, stamps: np.ndarray, tum_names: list[str],
             name: str, seq: str) -> None:
+    """The layout's calibration, timestamp lists and ground truth: ``poses`` (N, 4, 4) camera-to-world in
+    metres (camera axes x right, y down, z forward), ``stamps`` (N,) seconds."""
     from nfvo.io.files import atomic_write
     from nfvo.io.trajectory import from_poses, write_trajectory
 
