@@ -22,11 +22,12 @@ PENALTIES = ("smooth_hinge2", "hinge2", "l1_hinge", "cauchy_hinge", "gelu")
 DEVICES = ("cpu", "cuda")
 
 # the step lengths of the trajectory
-SCALES = ("posenet", "gt", "none")
+SCALES = ("window", "posenet", "gt", "none")
 
 # rendered sequences (``nfvo synth``)
 SYNTH_LAYOUTS = ("tartanair", "tum", "kitti")
 PROFILES = ("driving", "handheld", "drone")
+SPEED_PROFILES = ("constant", "stop-and-go")  # stop-and-go: the speed changes 10x and stops within a sequence
 SCENE_KINDS = ("room", "corridor", "canyon", "clutter", "desk")
 
 # reading and writing

@@ -23,9 +23,14 @@ _PIPELINE = [
                       "over translation directions, the previous pair's solution, or the five-point essential "
                       "matrix of the flow estimator's own optical flow (+ the previous pair's; best on road "
                       "footage such as KITTI)."),
-    click.option("--scale", type=click.Choice(SCALES), default="posenet", show_default=True,
-                 help="Step length: PoseNet's |V|, the ground truth's step length (evaluation protocol: "
-                      "needs ground truth), or unit steps."),
+    click.option("--scale", type=click.Choice(SCALES), default="window", show_default=True,
+                 help="Step lengths: window = measured against each other through patch depths shared by the "
+                      "last --window frames (the first step is PoseNet's, so the unit is roughly metres where "
+                      "PoseNet is right); posenet = PoseNet's |V| pair by pair; gt = the ground truth's "
+                      "(evaluation protocol: needs ground truth); none = unit steps."),
+    click.option("--window", type=click.IntRange(min=2), default=6, show_default=True,
+                 help="Frames whose step lengths are solved together with --scale window; a pose is written "
+                      "once it leaves the window."),
     click.option("--work-width", type=click.IntRange(min=32), default=640, show_default=True,
                  help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
                       "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),
@@ -71,7 +76,7 @@ def config_from(o: dict):
     weights = o.pop("weights")
     if weights is not None and flow == "auto":
         flow = "nflownet"
-    names = ("init", "scale", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
+    names = ("init", "scale", "window", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
              "weighting", "refine", "refine_keep", "refine_pixels", "device", "prefetch")
     return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
 

@@ -1,7 +1,10 @@
 """Poses from the frontend's pairs: how each pair's step length is decided and when a pose is final.
 
 :class:`ChainBackend` chains every pair with its own step length (``scale`` = ``posenet``, ``gt`` or ``none``)
-and hands each pose out at once. Where to change the window: :func:`make_backend`.
+and hands each pose out at once. :class:`WindowBackend` (``scale=window``) measures the step lengths of the
+last ``window`` frames against each other through shared patch depths (:mod:`nfvo.pose.steps`) and hands a
+pose out once its pair leaves the window. Where to change the window: :class:`WindowBackend` and its
+constants; which backend a setting gets: :func:`make_backend`.
 """
 
 from __future__ import annotations
@@ -71,5 +74,9 @@ class ChainBackend:
 
 
 def make_backend(config: TrackConfig, work_camera):
-    """The backend for ``config.scale``."""
+    """The backend for ``config.scale``: the window for ``window``, else per-pair chaining."""
+    if config.scale == "window":
+        from nfvo.pipeline.window import WindowBackend
+
+        return WindowBackend(config, work_camera)
     return ChainBackend()

@@ -20,8 +20,12 @@ class TrackConfig:
             for evaluation only).
         flow_weights: NFlowNet checkpoint (None: shipped).
         init: start of the cheirality layer (:data:`nfvo.choices.INITS`, :mod:`nfvo.pose.init`).
-        scale: step lengths (:data:`nfvo.choices.SCALES`): ``posenet`` (|V| of PoseNet), ``gt`` (from ground
-            truth: evaluation protocol), ``none`` (unit steps).
+        scale: step lengths (:data:`nfvo.choices.SCALES`): ``window`` (measured against each other through
+            patch depths shared over the last ``window`` frames, :mod:`nfvo.pipeline.backend`; the first step is
+            PoseNet's where PoseNet is loaded, else 1), ``posenet`` (|V| of PoseNet, pair by pair), ``gt`` (from
+            ground truth: evaluation protocol), ``none`` (unit steps).
+        window: frames solved together for ``scale=window`` (2 = each new pair against the patches of the pairs
+            before it only); poses are written once they leave the window.
         posenet_weights: PoseNet checkpoint (None: shipped).
         work_width, work_height: flow and pose run on the frames shrunk (area, aspect kept, intrinsics scaled) to
             fit in this box, never enlarged: 640x480 -> 320x240, KITTI's 1241x376 -> 640x194. A height box keeps
@@ -47,7 +51,8 @@ class TrackConfig:
     flow: str = "auto"
     flow_weights: str | None = None
     init: str = "posenet"
-    scale: str = "posenet"
+    scale: str = "window"
+    window: int = 6
     posenet_weights: str | None = None
     work_width: int = 640
     work_height: int = 240
@@ -79,9 +84,10 @@ class TrackConfig:
         for name in ("keep", "refine_keep"):
             if not 0 < getattr(self, name) <= 1:
                 raise NfvoError(f"`{name}` must be in (0, 1], got {getattr(self, name)}")
-        for name in ("max_pixels", "refine_pixels", "work_width", "work_height", "threads"):
-            if getattr(self, name) < 1:
-                raise NfvoError(f"`{name}` must be at least 1, got {getattr(self, name)}")
+        for name, low in (("max_pixels", 1), ("refine_pixels", 1), ("work_width", 1), ("work_height", 1),
+                          ("threads", 1), ("window", 2)):
+            if getattr(self, name) < low:
+                raise NfvoError(f"`{name}` must be at least {low}, got {getattr(self, name)}")
 
     def fingerprint(self) -> str:
         """Hash of the settings that change the output (a resumed run must use the same)."""

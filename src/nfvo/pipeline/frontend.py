@@ -22,7 +22,7 @@ region's reference) and :func:`select_in_trust_region` (which solution is kept).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -83,6 +83,18 @@ class PairResult:
     def row(self) -> dict:
         """Flat dict for CSV / JSON (keys :data:`CSV_COLUMNS`)."""
         return {name: get(self) for name, get in _COLUMNS.items()}
+
+    def to_state(self) -> dict:
+        """Every field, JSON-ready (arrays as lists), for a resume checkpoint."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {**d, "V": self.V.tolist(), "Omega": self.Omega.tolist(), "T_rel": self.T_rel.tolist(),
+                "flags": list(self.flags)}
+
+    @classmethod
+    def from_state(cls, d: dict) -> PairResult:
+        """Inverse of :meth:`to_state`."""
+        arrays = {k: np.array(d[k], np.float64) for k in ("V", "Omega", "T_rel")}
+        return cls(**{**d, **arrays, "flags": tuple(d["flags"])})
 
 
 _COLUMNS = {
@@ -253,15 +265,16 @@ def refine_pose(cfg: TrackConfig, nf, work: Camera, V: np.ndarray, Om: np.ndarra
 
 
 def step_length(scale: str, f0, f1, prior, prev) -> float:
-    """Metres per frame of a pair: PoseNet's |V| (``posenet``), the ground truth's (``gt``; the previous step,
-    else 1, where a frame has none), or 1 (``none``). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
+    """Metres per frame of a pair: PoseNet's |V| (``posenet``; for ``window`` the prior the window starts from),
+    the ground truth's (``gt``; the previous step, else 1, where a frame has none), or 1 (``none``, and
+    ``window`` without PoseNet). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
     None; prev: the previous pair's (t, Omega) or None."""
     if scale == "gt":
         if f0.gt_pose is None or f1.gt_pose is None:
             step = 0.0 if prev is None else float(np.linalg.norm(prev[0]))
             return step if step > 0 else 1.0
         return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
-    if scale == "posenet" and prior is not None:
+    if scale in ("posenet", "window") and prior is not None:
         return float(np.linalg.norm(prior[0]))
     return 1.0
 

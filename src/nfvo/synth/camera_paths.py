@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from nfvo.choices import PROFILES
+from nfvo.choices import PROFILES, SPEED_PROFILES
 
 HANDHELD_TARGET = np.array([0.0, 0.45, 1.2])  # the handheld camera looks down at a desk about 1 m ahead
 
@@ -82,6 +82,27 @@ def _envelopes(rng, n: int, stretches: bool) -> tuple[np.ndarray, np.ndarray, np
     return soft[0], soft[1], soft[2], segments
 
 
+def stop_and_go(rng, n: int) -> np.ndarray:
+    """A per-frame speed factor (n,) that drives, stops and changes speed tenfold: smooth steps between random
+    targets in [0.1, 1] of 12-30 frames each, always including a full stop, the slowest (0.1) and the fastest
+    (1.0) speed after the first few frames."""
+    targets, lengths = [1.0, 0.1, 0.0], []
+    while len(targets) < max(4, n // 15):
+        targets.append(float(rng.uniform(0.1, 1.0)))
+    order = [0, *(1 + rng.permutation(len(targets) - 1))]
+    factor = np.zeros(n)
+    i = 0
+    for k in order * (1 + n // (12 * len(targets))):
+        length = int(rng.integers(12, 31))
+        lengths.append(length)
+        factor[i : i + length] = targets[k]
+        i += length
+        if i >= n:
+            break
+    kernel = np.hanning(11)[1:-1]  # accelerations over ~8 frames
+    return np.convolve(np.pad(factor, 4, mode="edge"), kernel / kernel.sum(), mode="valid")[:n]
+
+
 def _curve(profile: str, rng, sigma: np.ndarray) -> np.ndarray:
     """A smooth curve (M, 3) sampled at parameter ``sigma`` (roughly metres)."""
     if profile == "driving":
@@ -99,7 +120,7 @@ def _curve(profile: str, rng, sigma: np.ndarray) -> np.ndarray:
 
 
 def make_path(profile: str, n_frames: int, seed: int | np.random.Generator, *, speed: float | None = None,
-              rot_rate: float | None = None, stretches: bool = True) -> CameraPath:
+              rot_rate: float | None = None, stretches: bool = True, speed_profile: str = "constant") -> CameraPath:
     """A random smooth trajectory of ``n_frames`` camera-to-world poses for ``profile``.
 
     Args:
@@ -108,15 +129,21 @@ def make_path(profile: str, n_frames: int, seed: int | np.random.Generator, *, s
         speed: metres/frame while moving (profile default if None).
         rot_rate: degrees/frame of the rotational jitter (profile default if None).
         stretches: include pure-rotation and near-static stretches.
+        speed_profile: ``constant`` (the speed of the profile while moving) or ``stop-and-go`` (the moving
+            speed scaled by :func:`stop_and_go`: stops, and changes of 10x within the sequence).
     """
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; choose from {', '.join(PROFILES)}")
+    if speed_profile not in SPEED_PROFILES:
+        raise ValueError(f"unknown speed profile {speed_profile!r}; choose from {', '.join(SPEED_PROFILES)}")
     d = DEFAULTS[profile]
     speed = d.speed if speed is None else float(speed)
     rot_rate = np.radians(d.rot_rate if rot_rate is None else float(rot_rate))
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng([int(seed), 0xCA])
     n = int(n_frames)
     trans, rot, pan, segments = _envelopes(rng, n, stretches)
+    if speed_profile == "stop-and-go":
+        trans = trans * stop_and_go(np.random.default_rng([int(rng.integers(2**62)), 0x5A]), n)
     # arc length travelled at each frame, then the curve re-parameterised by arc length
     s = np.concatenate([[0.0], np.cumsum(speed * trans[:-1])])
     curve_seed = int(rng.integers(2**63))

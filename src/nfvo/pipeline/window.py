@@ -1,0 +1,391 @@
+"""The sliding window of ``scale=window``: patches hosted, tracked and observed frame by frame, the window's step
+lengths solved together (:func:`nfvo.pose.steps.solve_steps`), and poses handed out as pairs leave it.
+
+Each moving pair hosts up to :data:`HOST_PATCHES` patches (its refinement's best pixels, :data:`PATCH_PIXELS`
+per patch). A patch's centre is carried into the next frame by the flow estimator's own optical flow, and the
+pixels around it are observed in every later pair's normal flow while it stays in the image (at most
+:data:`MAX_PATCH_AGE` frames). A patch's depth is solved while its host pair is in the window; when the host
+leaves, its 3D point is frozen and keeps measuring the steps of the pairs that still see it, which is what
+carries the scale from one window to the next.
+
+Gauge and degenerate stretches: the first moving pair's step is the frontend's (PoseNet's first step, or 1).
+A pair that shares no patch with a pair of known step (after a stop longer than the patches live, a
+textureless stretch, a failed pair) cannot be measured against the trajectory: its step is re-anchored to the
+last measured one and the pose is flagged ``scale_reset``. Static and pure-rotation pairs have no step; a
+failed pair (``repeat-previous``) repeats the previous step and ends every patch (its motion is a guess).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from nfvo.geometry.lie import so3_exp
+from nfvo.geometry.motion import discrete_from_velocity
+from nfvo.pipeline.backend import FramePose
+from nfvo.pipeline.frontend import PairResult
+from nfvo.pose.steps import StepPrior, StepRows, host_inverse_depth, pair_rotations, scan_step, solve_steps
+
+HOST_PATCHES = 48  # patches a moving pair hosts
+PATCH_PIXELS = 6  # pixels observed per patch
+MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that pair
+MAX_PATCH_AGE = 15  # frames a patch is tracked at most (chained flow drifts)
+MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
+BORDER = 4  # px: observed pixels stay this far inside the image
+SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls one sigma
+MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
+STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 31))  # a new pair's step relative to the last one, scanned first
+
+_PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_rho", "frozen", "solved", "alive", "center",
+                 "offsets")
+
+
+def _empty_patches() -> dict:
+    return {"uid": np.zeros(0, np.int64), "host": np.zeros(0, np.int64), "anchor": np.zeros(0, np.int64),
+            "B": np.zeros((0, 3)), "log_d": np.zeros(0), "log_rho": np.zeros(0), "frozen": np.zeros(0, bool),
+            "solved": np.zeros(0, bool), "alive": np.zeros(0, bool), "center": np.zeros((0, 2)),
+            "offsets": np.zeros((0, PATCH_PIXELS, 2))}
+
+
+@dataclasses.dataclass
+class _Pair:
+    """A pair in the window: the frontend's result, its rotation, direction, log step and status."""
+
+    serial: int
+    pair: PairResult
+    kind: str  # "moving" (step measured), "still" (no step), "repeat" (the previous step, unmeasured)
+    log_s: float
+    fixed: bool = False
+    anchored: bool = False  # its step has been measured against the gauge
+    reset: bool = False
+    solved: bool = False
+    cost: float = float("nan")
+    obs: dict = dataclasses.field(default_factory=dict)  # uid, xy, g, n, inv_sigma (one row per pixel)
+
+    @property
+    def R(self) -> np.ndarray:
+        return so3_exp(self.pair.Omega[None])[0]
+
+    @property
+    def V(self) -> np.ndarray:
+        return self.pair.V if self.kind != "still" else np.zeros(3)
+
+    def to_state(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["pair"] = self.pair.to_state()
+        d["obs"] = {k: v.tolist() for k, v in self.obs.items()}
+        return d
+
+    @classmethod
+    def from_state(cls, d: dict) -> _Pair:
+        obs = {k: np.array(v, np.int64 if k == "uid" else np.float64) for k, v in d["obs"].items()}
+        return cls(**{**d, "pair": PairResult.from_state(d["pair"]), "obs": obs})
+
+
+class WindowBackend:
+    """Step lengths of the last ``config.window`` frames solved together (see the module docstring)."""
+
+    def __init__(self, config, work_camera):
+        self.config, self.work = config, work_camera
+        self.size = config.window
+        self.lag = self.size - 2  # pairs a pose waits for before it is final
+        self.T = np.eye(4)  # pose of the oldest frame in the window
+        self.pairs: list[_Pair] = []
+        self.patches = _empty_patches()
+        self.serial = 0
+        self.next_uid = 0
+        self.last_log_s: float | None = None  # of the last measured step that left the window
+
+    # --- the backend interface ---------------------------------------------------------------------
+    def start(self, index: int, timestamp: float) -> FramePose:
+        self.T = np.eye(4)
+        return FramePose(index, timestamp, self.T.copy(), None, {})
+
+    def push(self, pair: PairResult, nf) -> list[FramePose]:
+        rec = self._admit(pair)
+        grid = _Sampler(nf, self.work)
+        if rec.kind == "repeat":  # a guessed motion: no point can be carried through it
+            self.patches["alive"][:] = False
+        elif rec.kind == "moving":
+            self._observe(rec, grid)
+            self._start_step(rec)
+            self._host(rec, grid)
+        self._track(nf)
+        self.pairs.append(rec)
+        self._solve()
+        out = []
+        while len(self.pairs) >= self.size - 1:
+            out.append(self._leave())
+        return out
+
+    def flush(self) -> list[FramePose]:
+        return [self._leave() for _ in range(len(self.pairs))]
+
+    def state(self) -> dict:
+        return {"T": self.T.tolist(), "pairs": [p.to_state() for p in self.pairs],
+                "patches": {k: v.tolist() for k, v in self.patches.items()}, "serial": self.serial,
+                "next_uid": self.next_uid, "last_log_s": self.last_log_s}
+
+    def restore(self, state: dict) -> None:
+        self.T = np.array(state["T"], np.float64)
+        self.pairs = [_Pair.from_state(p) for p in state["pairs"]]
+        empty = _empty_patches()
+        self.patches = {k: np.array(v, empty[k].dtype).reshape((-1, *empty[k].shape[1:]))
+                        for k, v in state["patches"].items()}
+        self.serial, self.next_uid, self.last_log_s = state["serial"], state["next_uid"], state["last_log_s"]
+
+    # --- steps of one push ------------------------------------------------------------------------
+    def _admit(self, pair: PairResult) -> _Pair:
+        translates = np.linalg.norm(pair.V) > 0 and pair.scale > 0
+        kind = "still" if not translates else "moving" if pair.policy in MOVING else "repeat"
+        previous = self._previous_log_s()
+        log_s = float("-inf") if kind == "still" else previous if previous is not None else float(np.log(pair.scale))
+        rec = _Pair(self.serial, pair, kind, log_s, fixed=kind != "moving")
+        self.serial += 1
+        return rec
+
+    def _previous_log_s(self) -> float | None:
+        for rec in reversed(self.pairs):
+            if rec.kind != "still":
+                return rec.log_s
+        return self.last_log_s
+
+    def _observe(self, rec: _Pair, grid) -> None:
+        """Rows of the alive patches in this pair's normal flow, at their tracked positions."""
+        live = np.flatnonzero(self.patches["alive"])
+        pos = self.patches["center"][live, None, :] + self.patches["offsets"][live]
+        rec.obs = grid.rows(self.patches["uid"][live], pos)
+
+    def _start_step(self, rec: _Pair) -> None:
+        """This pair's step from the patches it sees whose depths are known (depths fixed), before they are
+        solved together: a good start keeps the joint solve in the right basin."""
+        self.pairs.append(rec)
+        try:
+            rows, idx = self._rows(only_last=True)
+            if rows is None:
+                return
+            free_s = np.zeros(len(self.pairs), bool)
+            free_s[-1] = True
+            log_s = np.array([p.log_s if p.kind != "still" else 0.0 for p in self.pairs])
+            log_d = self.patches["log_d"][idx]
+            log_s[-1] = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
+            sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
+            if np.isfinite(sol.log_s[-1]):
+                rec.log_s = float(sol.log_s[-1])
+        finally:
+            self.pairs.pop()
+
+    def _host(self, rec: _Pair, grid) -> None:
+        """New patches at this pair's first frame: its best pixels, grouped on the refinement's patch grid."""
+        from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
+        from nfvo.pose.sampling import sample_pixels
+
+        cfg = self.config
+        s = sample_pixels(grid.nf, self.work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score,
+                          seed=rec.pair.index0)
+        if len(s) == 0:
+            return
+        label = grid_patches(s.uv, PATCH_FRACTION * self.work.width)
+        counts = np.bincount(label)
+        order = np.argsort(-counts, kind="stable")
+        chosen = order[counts[order] >= MIN_PATCH_PIXELS][:HOST_PATCHES]
+        if len(chosen) == 0:
+            return
+        offsets = np.full((len(chosen), PATCH_PIXELS, 2), np.nan)
+        centers = np.zeros((len(chosen), 2))
+        for i, lab in enumerate(chosen):
+            uv = s.uv[label == lab][:PATCH_PIXELS].astype(np.float64)
+            centers[i] = uv.mean(0)
+            offsets[i, : len(uv)] = uv - centers[i]
+        uids = np.arange(self.next_uid, self.next_uid + len(chosen))
+        self.next_uid += len(chosen)
+        rows = grid.rows(uids, centers[:, None, :] + offsets)
+        index = np.searchsorted(uids, rows["uid"])
+        rho = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], index, len(uids),
+                                 rec.pair.V, rec.pair.Omega, 1.0)  # rho = s / Z at s = 1
+        log_rho = np.log(rho)
+        B = np.concatenate([self.work.to_calibrated(centers), np.ones((len(uids), 1))], 1)
+        new = {"uid": uids, "host": np.full(len(uids), rec.serial), "anchor": np.full(len(uids), rec.serial),
+               "B": B, "log_d": log_rho - rec.log_s, "log_rho": log_rho, "frozen": np.zeros(len(uids), bool),
+               "solved": np.zeros(len(uids), bool), "alive": np.ones(len(uids), bool), "center": centers,
+               "offsets": offsets}
+        self.patches = {k: np.concatenate([self.patches[k], new[k]]) for k in _PATCH_FIELDS}
+        rec.obs = {k: np.concatenate([rec.obs[k], rows[k]]) if rec.obs else rows[k] for k in rows}
+
+    def _track(self, nf) -> None:
+        """Carry the alive patches' centres into the next frame with the pair's optical flow."""
+        p = self.patches
+        live = np.flatnonzero(p["alive"])
+        if nf.flow is None:
+            p["alive"][:] = False
+            return
+        H, W = nf.mask.shape
+        pos = np.rint(p["center"][live, None, :] + p["offsets"][live])
+        inside = np.isfinite(pos).all(-1) & (pos[..., 0] >= 0) & (pos[..., 0] < W) & (pos[..., 1] >= 0) & (
+            pos[..., 1] < H)
+        cols = np.where(inside, pos[..., 0], 0).astype(np.intp)
+        rows = np.where(inside, pos[..., 1], 0).astype(np.intp)
+        flow = np.where(inside[..., None], nf.flow[rows, cols], np.nan)
+        with np.errstate(all="ignore"):
+            step = np.nanmean(flow, axis=1)
+        p["center"][live] += np.nan_to_num(step)
+        c = p["center"][live]
+        lost = ~np.isfinite(step).all(1) | (c[:, 0] < BORDER) | (c[:, 0] > W - 1 - BORDER) | (c[:, 1] < BORDER) | (
+            c[:, 1] > H - 1 - BORDER) | (self.serial - p["host"][live] >= MAX_PATCH_AGE)
+        p["alive"][live[lost]] = False
+        live = np.flatnonzero(p["alive"])
+        p["alive"][live[: max(0, len(live) - MAX_ALIVE)]] = False  # uids grow with age: the first are the oldest
+
+    # --- the joint solve ---------------------------------------------------------------------------
+    def _motions(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.stack([p.R for p in self.pairs]), np.stack([p.V for p in self.pairs])
+
+    def _rows(self, only_last: bool = False):
+        """(StepRows, patch-table index of each solve patch) of the window's observations, or (None, None).
+
+        Rows count where they can measure a step: those of frozen patches, and those of patches seen by at
+        least two pairs (a depth seen once only restates its own pair's step). only_last: the newest pair's
+        rows of the patches whose depths are already known."""
+        first, K = self.pairs[0].serial, len(self.pairs)
+        use = [k for k, p in enumerate(self.pairs) if p.kind == "moving" and p.obs and len(p.obs["uid"])]
+        if only_last:
+            use = [k for k in use if k == K - 1]
+        if not use:
+            return None, None
+        uid = np.concatenate([self.pairs[k].obs["uid"] for k in use])
+        pair = np.concatenate([np.full(len(self.pairs[k].obs["uid"]), k) for k in use])
+        p = self.patches
+        table = np.minimum(np.searchsorted(p["uid"], uid), max(len(p["uid"]) - 1, 0))
+        keep = (len(p["uid"]) > 0) & (p["uid"][table] == uid) if len(p["uid"]) else np.zeros(len(uid), bool)
+        keep &= p["anchor"][table] - first <= pair
+        if only_last:
+            keep &= p["frozen"][table] | p["solved"][table]
+        else:
+            seen = np.zeros((len(p["uid"]), K), bool)
+            seen[table[keep], pair[keep]] = True
+            keep &= p["frozen"][table] | (seen.sum(1)[table] >= 2)
+        if not keep.any():
+            return None, None
+        idx, patch = np.unique(table[keep], return_inverse=True)
+        pair = pair[keep]
+        j = p["anchor"][idx] - first
+        Rjt = pair_rotations(self._motions()[0])
+        e = np.einsum("ri,ri->r", p["B"][idx][patch], Rjt[j[patch], pair][:, :, 2])
+        cat = {k: np.concatenate([self.pairs[m].obs[k] for m in use])[keep] for k in ("xy", "g", "n", "inv_sigma")}
+        return StepRows(patch, pair, cat["xy"], cat["g"], cat["n"], cat["inv_sigma"], e, j), idx
+
+    def _solve(self) -> None:
+        rows, idx = self._rows()
+        if rows is None:
+            self._anchor_unlinked(set())
+            return
+        links, anchored = self._links(rows, idx)
+        self._anchor_unlinked(anchored, links)
+        K = len(self.pairs)
+        free_s = np.array([p.kind == "moving" and not p.fixed for p in self.pairs])
+        log_s = np.array([p.log_s if p.kind != "still" else 0.0 for p in self.pairs])
+        free_d = ~self.patches["frozen"][idx]
+        moving = [k for k in range(K) if self.pairs[k].kind == "moving"]
+        smooth = [StepPrior((a, b), (-1.0, 1.0), 0.0, SMOOTH_SIGMA)
+                  for a, b in zip(moving, moving[1:], strict=False) if b == a + 1]
+        sol = solve_steps(rows, *self._motions(), log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth)
+        for k, p in enumerate(self.pairs):
+            if free_s[k]:
+                p.log_s, p.solved, p.cost = float(sol.log_s[k]), sol.success, sol.cost
+        self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
+        self.patches["solved"][idx[free_d]] = True
+
+    def _links(self, rows: StepRows, idx: np.ndarray):
+        """Pairs linked by a free patch seen in both (union-find roots), and the pairs a frozen patch sees."""
+        parent = list(range(len(self.pairs)))
+
+        def root(k):
+            while parent[k] != k:
+                parent[k] = parent[parent[k]]
+                k = parent[k]
+            return k
+
+        frozen = self.patches["frozen"][idx][rows.patch]
+        host = rows.anchor[rows.patch]
+        for h, t in set(zip(host[~frozen].tolist(), rows.pair[~frozen].tolist(), strict=True)):
+            parent[root(t)] = root(h)
+        anchored = {root(int(t)) for t in np.unique(rows.pair[frozen])}
+        anchored |= {root(k) for k, p in enumerate(self.pairs) if p.kind == "moving" and p.fixed}
+        return root, anchored
+
+    def _anchor_unlinked(self, anchored: set, root=None) -> None:
+        """Fix the first step of every group of moving pairs that nothing ties to the gauge."""
+        root = root or (lambda k: k)
+        for k, p in enumerate(self.pairs):
+            if p.kind != "moving" or root(k) in anchored:
+                continue
+            previous = next((q.log_s for q in reversed(self.pairs[:k]) if q.kind != "still"), self.last_log_s)
+            p.fixed = True
+            if not p.anchored and previous is not None:
+                p.log_s, p.reset = previous, True
+            anchored.add(root(k))
+        for p in self.pairs:
+            if p.kind == "moving":
+                p.anchored = True
+
+    def _leave(self) -> FramePose:
+        """The oldest pair leaves the window: its pose is final; its patches' points are frozen."""
+        rec = self.pairs.pop(0)
+        s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0
+        T_rel = discrete_from_velocity(s * rec.V, rec.pair.Omega)[0]
+        self.T = self.T @ T_rel
+        if rec.kind != "still":
+            self.last_log_s = rec.log_s
+        self._freeze(rec, s)
+        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel)
+        info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
+                "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}
+        return FramePose(pair.index1, pair.t1, self.T.copy(), pair, info)
+
+    def _freeze(self, rec: _Pair, s: float) -> None:
+        """Points anchored at the leaving pair move to the next pair's frame and stay fixed from now on."""
+        p = self.patches
+        at = np.flatnonzero(p["anchor"] == rec.serial)
+        if rec.kind == "moving":  # a depth never solved keeps its host estimate at the final step
+            unsolved = at[~p["solved"][at] & ~p["frozen"][at]]
+            p["log_d"][unsolved] = p["log_rho"][unsolved] - rec.log_s
+        X = p["B"][at] / np.exp(p["log_d"][at])[:, None]
+        p["B"][at] = (X - s * rec.V) @ rec.R  # R^T (X - s V), row by row
+        p["log_d"][at] = 0.0
+        p["frozen"][at] = True
+        p["anchor"][at] = rec.serial + 1
+        used = np.concatenate([q.obs["uid"] for q in self.pairs if q.obs] or [np.zeros(0, np.int64)])
+        keep = (p["alive"] | np.isin(p["uid"], used)) & np.isfinite(p["B"]).all(1) & (p["B"][:, 2] > 0)
+        self.patches = {k: v[keep] for k, v in p.items()}
+
+
+class _Sampler:
+    """Normal flow of one pair read at given pixels, in calibrated units (the rows of :class:`StepRows`)."""
+
+    def __init__(self, nf, work):
+        self.nf, self.work = nf, work
+        self.magnitude = nf.magnitude
+
+    def rows(self, uids: np.ndarray, positions: np.ndarray) -> dict:
+        """Rows of patches ``uids`` (P,) at pixel positions (P, M, 2) (column, row; NaN = no pixel): the pixels
+        inside the image and the flow's mask, for patches with at least MIN_PATCH_PIXELS of them."""
+        from nfvo.pose.sampling import sigma_calibrated, to_calibrated
+
+        nf = self.nf
+        H, W = nf.mask.shape
+        pos = np.rint(positions)
+        ok = np.isfinite(pos).all(-1) & (pos[..., 0] >= BORDER) & (pos[..., 0] < W - BORDER) & (
+            pos[..., 1] >= BORDER) & (pos[..., 1] < H - BORDER)
+        cols = np.where(ok, pos[..., 0], 0).astype(np.intp)
+        rows = np.where(ok, pos[..., 1], 0).astype(np.intp)
+        ok &= nf.mask[rows, cols] & np.isfinite(self.magnitude[rows, cols])
+        ok &= (ok.sum(1) >= MIN_PATCH_PIXELS)[:, None]
+        c, r = cols[ok], rows[ok]
+        g_px = nf.g[r, c]
+        n, g = to_calibrated(self.magnitude[r, c].astype(np.float64), g_px.astype(np.float64), self.work)
+        expected = None if nf.expected_error is None else nf.expected_error[r, c]
+        sigma = sigma_calibrated(expected, g_px.astype(np.float64), self.work)
+        xy = self.work.to_calibrated(np.stack([c, r], -1).astype(np.float64))
+        uid = np.broadcast_to(np.asarray(uids)[:, None], ok.shape)[ok]
+        return {"uid": uid.astype(np.int64), "xy": xy, "g": g, "n": n, "inv_sigma": 1.0 / sigma}

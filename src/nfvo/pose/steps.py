@@ -1,0 +1,284 @@
+"""Step lengths of several consecutive frame pairs at once, from normal flow seen by shared patch depths.
+
+A patch is a small image region with one inverse depth d, given in the frame it is anchored in (its 3D point
+is X = B / d there: B = (x, y, 1) is the calibrated ray of its centre when it is anchored where it was first
+seen, a fixed 3D point with d = 1 once that frame has left the window). Pair t (frames t -> t+1) has the unit
+translation direction V_t, the rotation R_t = exp(Omega_t) and the step length s_t, in camera t's frame (x right,
+y down, z forward); its relative pose is (R_t, s_t V_t) as everywhere in nfvo. The patch's depth in camera t is
+
+    Z = e / d - sum_{k = j..t-1} s_k W[k, t],      e = [R_jt^T B]_z,   W[k, t] = [R_kt^T V_k]_z
+
+(j: the anchor's pair position, R_kt: camera t's orientation in camera k). A pixel x of the patch in frame t is
+taken at that depth (one depth per patch, as the pair solver :mod:`nfvo.pose.patchdepth` assumes), and its
+normal flow is predicted exactly, without the first-order motion model:
+
+    n = g . (proj(R_t^T ((x, 1) Z - s_t V_t)) - x).
+
+The directions and rotations come from the pair frontend and stay fixed; the unknowns are log s_t of the free
+pairs and log d of the free patches (both positive by construction: depth positivity stays a constraint).
+Fixed steps, or patches whose points are known, fix the gauge; every other step is measured against them
+through the depths it shares with them.
+
+:func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error with scipy's
+Levenberg-Marquardt and an exact sparse Jacobian, plus linear priors on the log steps (:class:`StepPrior`: a
+weak smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
+MIN_DEPTH_RATIO = 0.05  # a depth below this fraction of the anchor's e / d: the point would pass the camera
+BEHIND_RESIDUAL = 10.0  # expected errors: the residual of such a row (as bad as a clear outlier)
+
+
+@dataclass
+class StepRows:
+    """The observations of one window solve, one row per pixel (calibrated units).
+
+    Attributes:
+        patch: (R,) int index of the row's patch (0..P-1).
+        pair: (R,) int window position t of the pair whose normal flow the row is.
+        xy: (R, 2) calibrated coordinates of the pixel in frame t.
+        g: (R, 2) unit gradient direction there (calibrated).
+        n: (R,) signed normal flow n.g, calibrated units per frame.
+        inv_sigma: (R,) 1 / expected error of n, calibrated units.
+        e: (R,) [R_jt^T B_patch]_z, the patch point's depth factor in camera t.
+        anchor: (P,) int window position j of each patch's anchor (j <= every pair that observes it).
+    """
+
+    patch: np.ndarray
+    pair: np.ndarray
+    xy: np.ndarray
+    g: np.ndarray
+    n: np.ndarray
+    inv_sigma: np.ndarray
+    e: np.ndarray
+    anchor: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.patch)
+
+
+@dataclass(frozen=True)
+class StepPrior:
+    """A residual (sum_i weights_i log s_{pairs_i} - target) / sigma on the log steps of window positions
+    ``pairs``: (k0, k1) with weights (-1, 1) and target 0 is a smoothness prior; a group's positions with
+    weights 1/n and a tight sigma hold the group's mean log step (a gauge)."""
+
+    pairs: tuple[int, ...]
+    weights: tuple[float, ...]
+    target: float
+    sigma: float
+
+
+@dataclass
+class StepSolution:
+    """Result of :func:`solve_steps`: log_s (K,), log_d (P,) (fixed entries as given), the mean robust cost per
+    row at the start and at the solution, the residual evaluations used and whether scipy stopped on a
+    tolerance."""
+
+    log_s: np.ndarray
+    log_d: np.ndarray
+    start_cost: float
+    cost: float
+    evaluations: int
+    success: bool
+
+
+def transfer_weights(R: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """W (K, K): W[k, t] = [R_kt^T V_k]_z for k < t (0 elsewhere), R_kt = R_k ... R_{t-1}.
+
+    Args:
+        R: (K, 3, 3) rotation of each pair (camera t+1's orientation in camera t).
+        V: (K, 3) unit translation direction of each pair, camera t's frame.
+    """
+    K = len(V)
+    W = np.zeros((K, K))
+    for k in range(K):
+        Rk = R[k].copy()
+        for t in range(k + 1, K):
+            W[k, t] = V[k] @ Rk[:, 2]
+            Rk = Rk @ R[t]
+    return W
+
+
+def pair_rotations(R: np.ndarray) -> np.ndarray:
+    """(K, K, 3, 3): [j, t] = R_jt = R_j ... R_{t-1} for j < t (identity on and below the diagonal)."""
+    K = len(R)
+    out = np.tile(np.eye(3), (K, K, 1, 1))
+    for j in range(K):
+        for t in range(j + 1, K):
+            out[j, t] = out[j, t - 1] @ R[t - 1]
+    return out
+
+
+def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: np.ndarray, patch: np.ndarray,
+                       count: int, V: np.ndarray, Omega: np.ndarray, step: float) -> np.ndarray:
+    """(count,) inverse depths (1 / trajectory units) of patches from their host pair alone (a start for
+    :func:`solve_steps`): each patch's least-squares rho = s / Z of the first-order model n = rho (a.V) +
+    b.Omega, clipped to be positive, whose depth after the step, Z - s V_z = s / rho, gives d = 1 / Z. Rows as
+    in :class:`StepRows`; V (3,) unit, Omega (3,) rad/frame."""
+    from nfvo.geometry.motion import gradient_rows
+
+    a, b = gradient_rows(g, xy)
+    alpha, c = a @ V, n - b @ Omega
+    w = inv_sigma * inv_sigma
+    num = np.bincount(patch, w * alpha * c, count)
+    den = np.bincount(patch, w * alpha * alpha, count)
+    rho = np.maximum(num / np.maximum(den, np.finfo(float).tiny), 1e-6)
+    return 1.0 / (step * np.maximum(1.0 / rho + V[2], 1e-3))
+
+
+class _Problem:
+    """Residuals and exact sparse Jacobian of the rows in x = (log s of free pairs, log d of free patches)."""
+
+    def __init__(self, rows: StepRows, R, V, log_s, log_d, free_s, free_d, priors):
+        self.r, self.R, self.V = rows, np.asarray(R, np.float64), np.asarray(V, np.float64)
+        self.W = transfer_weights(self.R, self.V)
+        self.log_s, self.log_d = log_s.astype(np.float64).copy(), log_d.astype(np.float64).copy()
+        self.free_s, self.free_d = np.flatnonzero(free_s), np.flatnonzero(free_d)
+        self.col_s = np.full(len(log_s), -1)
+        self.col_s[self.free_s] = np.arange(len(self.free_s))
+        self.col_d = np.full(len(log_d), -1)
+        self.col_d[self.free_d] = len(self.free_s) + np.arange(len(self.free_d))
+        self.priors = list(priors)
+        self.j = rows.anchor[rows.patch]
+        self.R_row = self.R[rows.pair]  # (R, 3, 3) each row's pair rotation
+        self.V_row = self.V[rows.pair]
+        self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
+
+    def x0(self) -> np.ndarray:
+        return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d]])
+
+    def unpack(self, x):
+        log_s, log_d = self.log_s.copy(), self.log_d.copy()
+        log_s[self.free_s] = x[: len(self.free_s)]
+        log_d[self.free_d] = x[len(self.free_s):]
+        return log_s, log_d
+
+    def _terms(self, x):
+        """Everything the residuals and the Jacobian share at x."""
+        log_s, log_d = self.unpack(x)
+        s, r = np.exp(log_s), self.r
+        M = s[:, None] * self.W  # M[k, t] = s_k W[k, t]
+        S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
+        d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
+        Z = r.e / d - S[self.j, r.pair]
+        ray = self.ray
+        P = ray * Z[:, None] - s[r.pair, None] * self.V_row
+        Q = np.einsum("ri,rij->rj", P, self.R_row)  # R_t^T P, row by row
+        # a point that would pass (nearly) behind the camera is a row the model cannot explain: a fixed bad
+        # residual with no gradient, so that no step can improve the cost by pushing rows there
+        behind = (Z < MIN_DEPTH_RATIO * r.e / d) | (Q[:, 2] < MIN_DEPTH_RATIO * np.abs(Z))
+        Qz = np.where(behind, 1.0, Q[:, 2])
+        pred = np.where(behind, r.n - BEHIND_RESIDUAL / r.inv_sigma, (r.g * (Q[:, :2] / Qz[:, None] - r.xy)).sum(1))
+        # d pred / d P = R_t (d pred / d Q), d pred / d Q = (g_x / Qz, g_y / Qz, -(g . Q_xy) / Qz^2)
+        G = np.concatenate([r.g / Qz[:, None], -((r.g * Q[:, :2]).sum(1) / Qz ** 2)[:, None]], 1)
+        H = np.where(behind[:, None], 0.0, np.einsum("rij,rj->ri", self.R_row, G))
+        return log_s, s, d, Z, ray, pred, H
+
+    def residuals(self, x) -> np.ndarray:
+        log_s, *_, pred, _ = self._terms(x)
+        data = self.r.inv_sigma * (self.r.n - pred)
+        prior = [(np.dot(q.weights, log_s[list(q.pairs)]) - q.target) / q.sigma for q in self.priors]
+        return np.concatenate([data, prior])
+
+    def jacobian(self, x):
+        from scipy.sparse import coo_matrix
+
+        _, s, d, Z, ray, pred, H = self._terms(x)
+        r, n_rows = self.r, len(self.r)
+        Hray = (H * ray).sum(1)  # d pred / d Z
+        HV = (H * self.V_row).sum(1)
+        rows, cols, vals = [], [], []
+        for k in self.free_s:
+            own = np.flatnonzero(r.pair == k)  # d P / d log s_t = -s_t V_t
+            earlier = np.flatnonzero((self.j <= k) & (r.pair > k))  # d Z / d log s_k = -s_k W[k, t]
+            v = np.concatenate([-s[k] * HV[own], -s[k] * self.W[k, r.pair[earlier]] * Hray[earlier]])
+            idx = np.concatenate([own, earlier])
+            rows.append(idx), cols.append(np.full(len(idx), self.col_s[k])), vals.append(-r.inv_sigma[idx] * v)
+        free = np.flatnonzero(self.col_d[r.patch] >= 0)  # d Z / d log d = -e / d
+        rows.append(free), cols.append(self.col_d[r.patch[free]])
+        vals.append(r.inv_sigma[free] * (r.e[free] / d[free]) * Hray[free])
+        for i, q in enumerate(self.priors):
+            free = [(self.col_s[k], w) for k, w in zip(q.pairs, q.weights, strict=True) if self.col_s[k] >= 0]
+            if free:
+                rows.append(np.full(len(free), n_rows + i)), cols.append(np.array([c for c, _ in free]))
+                vals.append(np.array([w / q.sigma for _, w in free]))
+        shape = (n_rows + len(self.priors), len(self.free_s) + len(self.free_d))
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape).tocsr()
+
+
+def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray, k: int,
+              candidates: np.ndarray) -> float:
+    """The log step of pair k among ``candidates`` (log values) whose rows cost least (Cauchy), every other
+    step and every depth held: a global start for :func:`solve_steps` where a step may have changed by orders
+    of magnitude (a car stopping). Arguments as in :func:`solve_steps`."""
+    free_s = np.zeros(len(log_s), bool)
+    free_s[k] = True
+    prob = _Problem(rows, R, V, log_s, log_d, free_s, np.zeros(len(log_d), bool), ())
+    costs = [np.sum(np.log1p(prob.residuals(np.array([c])) ** 2)) for c in candidates]
+    return float(candidates[int(np.argmin(costs))])
+
+
+def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray,
+                free_s: np.ndarray, free_d: np.ndarray, *, priors=(),
+                max_iterations: int = 6, tol: float = 1e-3) -> StepSolution:
+    """Step lengths and patch depths of a window that explain its rows best (see the module docstring).
+
+    Levenberg-Marquardt on the normal equations of the window (a few hundred unknowns: the patches' depths
+    and the steps; each row sees one depth, so they are sparse and scipy's sparse direct solver takes them),
+    Cauchy-robust through iteratively reweighted rows. scipy's trust-region solver with its iterative (LSMR)
+    inner solves needed 30+ evaluations for the robust loss on this problem where this needs ~10.
+
+    Args:
+        rows: the observations (:class:`StepRows`).
+        R: (K, 3, 3) rotations and V: (K, 3) unit directions of the window's pairs (camera t's frame).
+        log_s: (K,) log step lengths (trajectory units per frame); the start for free pairs, the value of the
+            others. log_d: (P,) log inverse depths of the patches (1 / trajectory units), likewise.
+        free_s: (K,) bool, pairs whose step is solved. free_d: (P,) bool, patches whose depth is solved.
+        priors: :class:`StepPrior` residuals on the log steps.
+        max_iterations: LM iterations; tol: relative decrease of the robust cost at which it stops.
+    Returns:
+        :class:`StepSolution`; the start unchanged when nothing is free or there are no rows.
+    """
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import spsolve
+
+    prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors)
+    x = prob.x0()
+    if len(x) == 0 or len(rows) == 0:
+        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False)
+    f = prob.residuals(x)
+    cost = start = float(np.sum(np.log1p(f * f)))
+    lam, evaluations, converged = 1e-4, 1, False
+    for _ in range(max_iterations):
+        J = prob.jacobian(x)
+        w = 1.0 / (1.0 + f * f)  # Cauchy: the weight of a residual in units of its expected error
+        grad = J.T @ (w * f)
+        H = (J.T @ J.multiply(w[:, None]).tocsr()).tocsc()  # an arrow: each row sees one depth and a few steps
+        diag = H.diagonal()
+        damp = diags(np.maximum(diag, 1e-9 * max(float(diag.max()), 1e-300)))
+        while True:
+            step = spsolve((H + lam * damp).tocsc(), -grad)
+            f_new = prob.residuals(x + step)
+            cost_new = float(np.sum(np.log1p(f_new * f_new)))
+            evaluations += 1
+            if cost_new < cost or lam > 1e8:
+                break
+            lam *= 4.0
+        if not cost_new < cost:
+            converged = True  # no step lowers the cost: a minimum
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-300)
+        x, f, cost, lam = x + step, f_new, cost_new, max(lam / 3.0, 1e-7)
+        if decrease < tol:
+            converged = True
+            break
+    log_s_new, log_d_new = prob.unpack(x)
+    n = len(f)
+    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged)
