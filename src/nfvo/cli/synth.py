@@ -8,7 +8,7 @@ import click
 
 # Same as nfvo.synth.{layouts.LAYOUTS, camera_paths.PROFILES, scenes.SCENE_KINDS}: not imported, so --help
 # stays fast.
-from nfvo.choices import PROFILES, SCENE_KINDS, SYNTH_LAYOUTS
+from nfvo.choices import PROFILES, SCENE_KINDS, SPEED_PROFILES, SYNTH_LAYOUTS
 from nfvo.cli._common import console, err_console, print_json
 from nfvo.errors import InputError
 
@@ -35,6 +35,8 @@ def _size(value: str) -> tuple[int, int]:
               help="Translation while moving, metres/frame [profile default].")
 @click.option("--rot-rate", type=click.FloatRange(min=0), default=None,
               help="Rotation rate, degrees/frame [profile default].")
+@click.option("--speed-profile", type=click.Choice(SPEED_PROFILES), default="constant", show_default=True,
+              help="stop-and-go: the speed stops and changes tenfold within the sequence (for testing scale).")
 @click.option("--noise", type=click.FloatRange(min=0), default=0.0, help="Gaussian image noise, grey levels.")
 @click.option("--blur", type=click.FloatRange(min=0), default=0.0, help="Extra Gaussian blur sigma, pixels.")
 @click.option("--exposure", type=click.FloatRange(min=1), default=1.0,
@@ -48,7 +50,7 @@ def _size(value: str) -> tuple[int, int]:
 @click.option("--force", is_flag=True, help="Replace OUT if it exists and is not empty.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (the metadata) instead of a table.")
 def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, size_text: str, seed: int,
-          speed: float | None, rot_rate: float | None, noise: float, blur: float, exposure: float,
+          speed: float | None, rot_rate: float | None, speed_profile: str, noise: float, blur: float, exposure: float,
           vignette: float, textures: str | None, kitti_sequence: str, force: bool, as_json: bool) -> None:
     """Render a synthetic sequence into OUT with exact depth and camera poses.
 
@@ -74,7 +76,8 @@ def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, s
                   TimeRemainingColumn(), console=err_console(), transient=True) as bar:
         task = bar.add_task("render", total=frames)
         result = synthesize(out, layout, profile=profile, frames=frames, size=_size(size_text), seed=seed,
-                            scene=scene, speed=speed, rot_rate=rot_rate, nuisance=nuisance, textures=textures,
+                            scene=scene, speed=speed, rot_rate=rot_rate, speed_profile=speed_profile,
+                            nuisance=nuisance, textures=textures,
                             force=force, kitti_sequence=kitti_sequence,
                             progress=lambda done, total: bar.update(task, completed=done))
     seq_path = result.path / "sequences" / kitti_sequence if layout == "kitti" else result.path

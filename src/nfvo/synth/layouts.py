@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import SPEED_PROFILES
 from nfvo.choices import SYNTH_LAYOUTS as LAYOUTS
 from nfvo.errors import InputError
 from nfvo.geometry.camera import Camera
@@ -155,12 +156,14 @@ def _render_frames(root: Path, layout: str, seq: str, world, bank, cam: Camera, 
     return names
 
 
-def _metadata(layout: str, profile: str, scene: str, frames: int, seed: int, path, size: tuple[int, int],
+def _metadata(layout: str, profile: str, speed_profile: str, scene: str, frames: int, seed: int, path,
+              size: tuple[int, int],
               cam: Camera, speed: float | None, rot_rate: float | None, faces: int, textures: dict,
               nuisance: Nuisance | None) -> dict:
     """What ``nfvo_synth.json`` records: how the sequence was made and its camera (pixels)."""
     return {
-        "generator": "nfvo synth", "layout": layout, "profile": profile, "scene": scene, "frames": frames,
+        "generator": "nfvo synth", "layout": layout, "profile": profile, "speed_profile": speed_profile,
+        "scene": scene, "frames": frames,
         "seed": seed, "fps": path.fps, "width": size[0], "height": size[1],
         "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
         "speed_m_per_frame": speed if speed is not None else DEFAULTS[profile].speed,
@@ -173,8 +176,8 @@ def _metadata(layout: str, profile: str, scene: str, frames: int, seed: int, pat
 
 def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: str = "drone", frames: int = 200,
                size: tuple[int, int] = (640, 480), seed: int = 7, scene: str | None = None,
-               speed: float | None = None, rot_rate: float | None = None, nuisance: Nuisance | None = None,
-               textures: str | os.PathLike | None = None, force: bool = False, kitti_sequence: str = "00",
+               speed: float | None = None, rot_rate: float | None = None, speed_profile: str = "constant",
+               nuisance: Nuisance | None = None, textures: str | os.PathLike | None = None, force: bool = False, kitti_sequence: str = "00",
                progress: Callable[[int, int], None] | None = None) -> SynthResult:
     """Render a synthetic sequence and write it at ``out`` in ``layout``.
 
@@ -184,6 +187,8 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
         profile: camera motion profile (``driving``, ``handheld``, ``drone``); ``scene`` defaults by profile.
         size: (width, height) pixels.
         speed, rot_rate: metres/frame and degrees/frame (profile defaults when None).
+        speed_profile: ``constant`` or ``stop-and-go`` (stops and tenfold speed changes within the sequence,
+            :func:`nfvo.synth.camera_paths.stop_and_go`).
         nuisance: photometric nuisances (noise, blur, vignetting each frame; exposure ``gain`` varies per frame
             between 1/gain and gain).
         textures: a folder of real images to crop textures from (see
@@ -211,7 +216,9 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
     if textures is not None and not real_image_paths(textures):
         raise InputError(f"{textures}: no PNG or JPEG images to take textures from; check `textures`")
 
-    path = make_path(profile, frames, seed, speed=speed, rot_rate=rot_rate)
+    if speed_profile not in SPEED_PROFILES:
+        raise InputError(f"unknown `speed_profile` {speed_profile!r}; choose one of {', '.join(SPEED_PROFILES)}")
+    path = make_path(profile, frames, seed, speed=speed, rot_rate=rot_rate, speed_profile=speed_profile)
     rng = np.random.default_rng([seed, 0x5CE])
     bank = make_bank(seed, data_dir=textures)
     world = make_scene(scene, path.poses[:, :3, 3], rng, len(bank), path.focus)
@@ -219,7 +226,7 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
     stamps = path.timestamps + (TUM_T0 if layout == "tum" else 0.0)
     if layout == "tum":
         stamps = np.round(stamps, 6)
-    meta = _metadata(layout, profile, scene, frames, seed, path, size, cam, speed, rot_rate, len(world),
+    meta = _metadata(layout, profile, speed_profile, scene, frames, seed, path, size, cam, speed, rot_rate, len(world),
                      bank.metadata(), nuisance)
     with atomic_folder(out, force) as tmp:
         names = _render_frames(tmp, layout, kitti_sequence, world, bank, cam, path.poses, stamps, nuisance, seed,
