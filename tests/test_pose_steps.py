@@ -60,8 +60,9 @@ def test_exact_rows_give_the_steps_and_depths():
     free_s = np.ones(len(steps), bool)
     free_s[0] = False  # the gauge
     host = rows.pair == 0
-    d0 = host_inverse_depth(rows.n[host], rows.g[host], rows.xy[host], rows.inv_sigma[host], rows.patch[host],
-                            len(d), V[0], Om[0], steps[0])
+    d0, parallax = host_inverse_depth(rows.n[host], rows.g[host], rows.xy[host], rows.inv_sigma[host],
+                                      rows.patch[host], len(d), V[0], Om[0], steps[0])
+    assert parallax.min() > 10  # 1 m steps at 5-20 m: tens of expected errors
     assert np.abs(d0 / d - 1).max() < 0.1  # the first-order start is within 10 %
     start = np.log(np.full(len(steps), steps[0]))  # every step starts at the first: up to 13x off
     sol = solve_steps(rows, R, V, start, np.log(d0), free_s, np.ones(len(d), bool), max_iterations=40, tol=1e-12)

@@ -13,7 +13,9 @@ from nfvo.cli.track import config_from, open_checked, pipeline_options
 _COLUMNS_HELP = """Columns: index0 index1 t0 t1 (frames, seconds); vx vy vz (unit translation direction, camera frame of
 the first frame: x right, y down, z forward); scale (metres/frame applied to V); wx wy wz (rotation, rad/frame);
 loss violation_rate iterations converged reliable flags (the cheirality layer's); init (which start won);
-policy (solved | static | pure-rotation | repeat-previous); valid_pixels."""
+policy (solved | static | pure-rotation | prior | repeat-previous); valid_pixels; refined (the patch-depth
+refinement was taken); window_solved window_cost scale_reset (with --scale window: the window's solve converged,
+its mean robust cost, the step was re-anchored)."""
 
 
 @click.command("pose", help=f"""Relative pose of every consecutive frame pair of SEQ, as CSV.
@@ -29,8 +31,8 @@ def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
     import csv
 
     from nfvo.io.files import atomic_write
-    from nfvo.pipeline.frontend import CSV_COLUMNS, Frontend
-    from nfvo.pipeline.track import pair_results
+    from nfvo.pipeline.frontend import Frontend
+    from nfvo.pipeline.track import POSE_COLUMNS, pair_rows
 
     seq_kwargs = sequence_kwargs(options)
     config = config_from(options)
@@ -38,14 +40,13 @@ def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
     frontend = Frontend(sequence.camera, config)  # a bad weights file fails before any output
     rows, policies = [], Counter()
     with atomic_write(out) as fh, progress("pose", len(sequence), enabled=not as_json) as bar:
-        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        writer = csv.DictWriter(fh, fieldnames=POSE_COLUMNS)
         writer.writeheader()
-        for pair in pair_results(sequence, config, frontend=frontend):
-            row = pair.row()
+        for row in pair_rows(sequence, config, frontend=frontend):
             writer.writerow(row)
             rows.append(row)
-            policies.update([pair.policy])
-            bar.update(len(rows) + 1, "" if pair.policy == "solved" else pair.policy)
+            policies.update([row["policy"]])
+            bar.update(len(rows) + 1, "" if row["policy"] == "solved" else row["policy"])
     if as_json:
         print_json({"out": out, "frames": len(sequence), "pairs": rows, "policies": dict(policies)})
     else:

@@ -190,6 +190,9 @@ def _print_summary(summary, out: str, config, result) -> None:
                     f"{summary.work_size[0]}x{summary.work_size[1]}, flow {summary.flow}, init {config.init}, "
                     f"scale {config.scale}")
     refined = f", refined {summary.refined}" if config.refine != "none" else ""
+    resets = [w[0] for w in summary.window if w[3]]
+    if resets:
+        refined += f", scale re-anchored at frames {', '.join(map(str, resets[:8]))}{' ...' if len(resets) > 8 else ''}"
     console().print(f"  ms/pair: {stages}   pairs: {pairs}{refined}", style="dim")
     if result is not None:
         console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 from nfvo.errors import InputError, NfvoError
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
-from nfvo.pipeline.frontend import Frontend, PairResult
+from nfvo.pipeline.frontend import CSV_COLUMNS, Frontend
 from nfvo.pipeline.output import OUTPUT_FORMATS, RunFiles, pose_line
 from nfvo.pipeline.stream import PoseStream, StreamState
 
@@ -37,7 +37,10 @@ class TrackSummary:
             each stage. flags, policies, inits: counts over every pair of the trajectory; refined: pairs whose
             patch-depth refinement was taken; failed: pairs whose motion could not be measured (they repeat the
             previous pair's). flow: the normal-flow method; work_size: (width, height) flow and pose ran at;
-            resumed_from: poses that were already written when this run started.
+            resumed_from: poses that were already written when this run started. window: for ``scale=window``,
+            one [frame index, solved, cost, scale_reset] per pose after the first: whether the window's solve
+            converged for the pair, its mean robust cost per observation, and whether the step had to be
+            re-anchored (no patch linked it to the trajectory's scale).
     """
 
     out: str
@@ -55,6 +58,7 @@ class TrackSummary:
     refined: int = 0
     failed: int = 0
     resumed_from: int = 0
+    window: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,17 +71,22 @@ class _Counts:
         state = state or {}
         self.flags, self.policies, self.inits = (Counter(state.get(k, {})) for k in ("flags", "policies", "inits"))
         self.refined, self.failed = int(state.get("refined", 0)), int(state.get("failed", 0))
+        self.window = list(state.get("window", []))
 
-    def add(self, pair: PairResult) -> None:
+    def add(self, pose: FramePose) -> None:
+        pair = pose.pair
         self.flags.update(pair.flags)
         self.policies.update([pair.policy])
         self.inits.update([pair.init])
         self.refined += pair.refined
         self.failed += pair.failed
+        if pose.window:
+            w = pose.window
+            self.window.append([pose.index, w["solved"], w["cost"], w["scale_reset"]])
 
     def to_dict(self) -> dict:
         return {"flags": dict(self.flags), "policies": dict(self.policies), "inits": dict(self.inits),
-                "refined": self.refined, "failed": self.failed}
+                "refined": self.refined, "failed": self.failed, "window": self.window}
 
 
 def _fingerprint(config: TrackConfig, seq, fmt: str) -> str:
@@ -145,7 +154,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
                 fh.flush()
                 done += 1
                 if pose.pair is not None:
-                    counts.add(pose.pair)
+                    counts.add(pose)
                 if stream.at_checkpoint and (stream.backend.lag == 0 or t - last_checkpoint > CHECKPOINT_SECONDS):
                     files.write_checkpoint({"fingerprint": fingerprint, "done": done,
                                             "stream": stream.state().to_dict(), "counts": counts.to_dict()})
@@ -169,6 +178,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
     summary.stage_ms = {k: v / max(stream.pairs, 1) for k, v in stage_ms.items()}
     summary.flags, summary.policies, summary.inits = dict(counts.flags), dict(counts.policies), dict(counts.inits)
     summary.refined, summary.failed = counts.refined, counts.failed
+    summary.window = counts.window
 
 
 def _total_failure(seq, counts: _Counts) -> str:
@@ -177,10 +187,18 @@ def _total_failure(seq, counts: _Counts) -> str:
             "and textured, the intrinsics (`fx` or `fov`) and the weights")
 
 
-def pair_results(seq, config: TrackConfig | None = None, *, frontend: Frontend | None = None) -> Iterator[PairResult]:
-    """Every consecutive pair's final PairResult in order (what ``nfvo pose`` writes), without a trajectory file."""
+WINDOW_COLUMNS = ("window_solved", "window_cost", "scale_reset")
+POSE_COLUMNS = (*CSV_COLUMNS, *WINDOW_COLUMNS)  # the rows of ``nfvo pose``
+
+
+def pair_rows(seq, config: TrackConfig | None = None, *, frontend: Frontend | None = None) -> Iterator[dict]:
+    """Every consecutive pair's final row in order (:data:`POSE_COLUMNS`: the PairResult's columns and the
+    window's diagnostics, empty for per-pair step lengths), without a trajectory file: what ``nfvo pose``
+    writes."""
     config = config or TrackConfig()
     config.validate()
     for pose in PoseStream(seq, config, frontend=frontend):
         if pose.pair is not None:
-            yield pose.pair
+            w = pose.window
+            yield {**pose.pair.row(), "window_solved": w.get("solved", ""), "window_cost": w.get("cost", ""),
+                   "scale_reset": w.get("scale_reset", "")}

@@ -4,7 +4,7 @@ lengths solved together (:func:`nfvo.pose.steps.solve_steps`), and poses handed 
 Each moving pair hosts up to :data:`HOST_PATCHES` patches (its refinement's best pixels, :data:`PATCH_PIXELS`
 per patch). A patch's centre is carried into the next frame by the flow estimator's own optical flow, and the
 pixels around it are observed in every later pair's normal flow while it stays in the image (at most
-:data:`MAX_PATCH_AGE` frames). A patch's depth is solved while its host pair is in the window; when the host
+:data:`MAX_PATCH_AGE` frames, until the camera has travelled :data:`TRAVEL_LIMIT` of its depth). A patch's depth is solved while its host pair is in the window; when the host
 leaves, its 3D point is frozen and keeps measuring the steps of the pairs that still see it, which is what
 carries the scale from one window to the next.
 
@@ -30,20 +30,24 @@ from nfvo.pose.steps import StepPrior, StepRows, host_inverse_depth, pair_rotati
 HOST_PATCHES = 48  # patches a moving pair hosts
 PATCH_PIXELS = 6  # pixels observed per patch
 MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that pair
-MAX_PATCH_AGE = 15  # frames a patch is tracked at most (chained flow drifts)
+MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
+TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of its depths since its host frame
+MIN_PARALLAX = 1.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
 SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls one sigma
 MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
+REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
 STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 31))  # a new pair's step relative to the last one, scanned first
 
-_PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_rho", "frozen", "solved", "alive", "center",
-                 "offsets")
+_PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_rho", "depth", "travel", "frozen", "solved", "alive",
+                 "center", "offsets")
 
 
 def _empty_patches() -> dict:
     return {"uid": np.zeros(0, np.int64), "host": np.zeros(0, np.int64), "anchor": np.zeros(0, np.int64),
-            "B": np.zeros((0, 3)), "log_d": np.zeros(0), "log_rho": np.zeros(0), "frozen": np.zeros(0, bool),
+            "B": np.zeros((0, 3)), "log_d": np.zeros(0), "log_rho": np.zeros(0), "depth": np.zeros(0),
+            "travel": np.zeros(0), "frozen": np.zeros(0, bool),
             "solved": np.zeros(0, bool), "alive": np.zeros(0, bool), "center": np.zeros((0, 2)),
             "offsets": np.zeros((0, PATCH_PIXELS, 2))}
 
@@ -95,7 +99,7 @@ class WindowBackend:
         self.patches = _empty_patches()
         self.serial = 0
         self.next_uid = 0
-        self.last_log_s: float | None = None  # of the last measured step that left the window
+        self.recent: list[float] = []  # log steps of the last measured pairs that left the window
 
     # --- the backend interface ---------------------------------------------------------------------
     def start(self, index: int, timestamp: float) -> FramePose:
@@ -111,7 +115,7 @@ class WindowBackend:
             self._observe(rec, grid)
             self._start_step(rec)
             self._host(rec, grid)
-        self._track(nf)
+        self._track(nf, 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)))
         self.pairs.append(rec)
         self._solve()
         out = []
@@ -125,7 +129,7 @@ class WindowBackend:
     def state(self) -> dict:
         return {"T": self.T.tolist(), "pairs": [p.to_state() for p in self.pairs],
                 "patches": {k: v.tolist() for k, v in self.patches.items()}, "serial": self.serial,
-                "next_uid": self.next_uid, "last_log_s": self.last_log_s}
+                "next_uid": self.next_uid, "recent": self.recent}
 
     def restore(self, state: dict) -> None:
         self.T = np.array(state["T"], np.float64)
@@ -133,23 +137,26 @@ class WindowBackend:
         empty = _empty_patches()
         self.patches = {k: np.array(v, empty[k].dtype).reshape((-1, *empty[k].shape[1:]))
                         for k, v in state["patches"].items()}
-        self.serial, self.next_uid, self.last_log_s = state["serial"], state["next_uid"], state["last_log_s"]
+        self.serial, self.next_uid, self.recent = state["serial"], state["next_uid"], list(state["recent"])
 
     # --- steps of one push ------------------------------------------------------------------------
     def _admit(self, pair: PairResult) -> _Pair:
         translates = np.linalg.norm(pair.V) > 0 and pair.scale > 0
         kind = "still" if not translates else "moving" if pair.policy in MOVING else "repeat"
-        previous = self._previous_log_s()
-        log_s = float("-inf") if kind == "still" else previous if previous is not None else float(np.log(pair.scale))
+        # a moving pair starts at the previous step (its scan looks around it); a guessed one repeats the recent
+        previous = next((p.log_s for p in reversed(self.pairs) if p.kind != "still"), None)
+        start = previous if kind == "moving" else self._reference(len(self.pairs))
+        log_s = float("-inf") if kind == "still" else start if start is not None else float(np.log(pair.scale))
         rec = _Pair(self.serial, pair, kind, log_s, fixed=kind != "moving")
         self.serial += 1
         return rec
 
-    def _previous_log_s(self) -> float | None:
-        for rec in reversed(self.pairs):
-            if rec.kind != "still":
-                return rec.log_s
-        return self.last_log_s
+    def _reference(self, upto: int) -> float | None:
+        """The log step a re-anchored or guessed pair takes: the median of the last REFERENCE_STEPS measured
+        steps before window position ``upto`` (one wrong pair, e.g. into a blank frame, does not set it)."""
+        measured = [p.log_s for p in self.pairs[:upto] if p.kind == "moving" and p.anchored and not p.reset]
+        last = (self.recent + measured)[-REFERENCE_STEPS:]
+        return float(np.median(last)) if last else None
 
     def _observe(self, rec: _Pair, grid) -> None:
         """Rows of the alive patches in this pair's normal flow, at their tracked positions."""
@@ -198,24 +205,36 @@ class WindowBackend:
             uv = s.uv[label == lab][:PATCH_PIXELS].astype(np.float64)
             centers[i] = uv.mean(0)
             offsets[i, : len(uv)] = uv - centers[i]
-        uids = np.arange(self.next_uid, self.next_uid + len(chosen))
-        self.next_uid += len(chosen)
-        rows = grid.rows(uids, centers[:, None, :] + offsets)
-        index = np.searchsorted(uids, rows["uid"])
-        rho = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], index, len(uids),
-                                 rec.pair.V, rec.pair.Omega, 1.0)  # rho = s / Z at s = 1
-        log_rho = np.log(rho)
-        B = np.concatenate([self.work.to_calibrated(centers), np.ones((len(uids), 1))], 1)
-        new = {"uid": uids, "host": np.full(len(uids), rec.serial), "anchor": np.full(len(uids), rec.serial),
-               "B": B, "log_d": log_rho - rec.log_s, "log_rho": log_rho, "frozen": np.zeros(len(uids), bool),
-               "solved": np.zeros(len(uids), bool), "alive": np.ones(len(uids), bool), "center": centers,
-               "offsets": offsets}
+        index = np.arange(len(chosen))
+        rows = grid.rows(index, centers[:, None, :] + offsets)
+        d_unit, parallax = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"],
+                                              len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step
+        seen = np.bincount(rows["uid"], minlength=len(index)) > 0
+        keep = seen & (parallax >= MIN_PARALLAX)
+        if not keep.any():
+            return
+        uids = np.full(len(index), -1)
+        uids[keep] = np.arange(self.next_uid, self.next_uid + int(keep.sum()))
+        self.next_uid += int(keep.sum())
+        rows = {k: v[keep[rows["uid"]]] for k, v in rows.items()}
+        rows["uid"] = uids[rows["uid"]]
+        n = int(keep.sum())
+        log_rho = np.log(d_unit[keep])
+        B = np.concatenate([self.work.to_calibrated(centers[keep]), np.ones((n, 1))], 1)
+        new = {"uid": uids[keep], "host": np.full(n, rec.serial), "anchor": np.full(n, rec.serial), "B": B,
+               "log_d": log_rho - rec.log_s, "log_rho": log_rho, "depth": np.exp(rec.log_s - log_rho),
+               "travel": np.zeros(n), "frozen": np.zeros(n, bool), "solved": np.zeros(n, bool),
+               "alive": np.ones(n, bool), "center": centers[keep], "offsets": offsets[keep]}
         self.patches = {k: np.concatenate([self.patches[k], new[k]]) for k in _PATCH_FIELDS}
         rec.obs = {k: np.concatenate([rec.obs[k], rows[k]]) if rec.obs else rows[k] for k in rows}
 
-    def _track(self, nf) -> None:
-        """Carry the alive patches' centres into the next frame with the pair's optical flow."""
+    def _track(self, nf, step: float) -> None:
+        """Carry the alive patches' centres into the next frame with the pair's optical flow (the pair moves the
+        camera by ``step``); a patch ends when it leaves the image, the camera has travelled TRAVEL_LIMIT of its
+        depths since its host frame (its look has changed), or after MAX_PATCH_AGE frames. A standing camera
+        keeps its patches: they carry the scale through a stop."""
         p = self.patches
+        p["travel"][p["alive"]] += step
         live = np.flatnonzero(p["alive"])
         if nf.flow is None:
             p["alive"][:] = False
@@ -232,7 +251,8 @@ class WindowBackend:
         p["center"][live] += np.nan_to_num(step)
         c = p["center"][live]
         lost = ~np.isfinite(step).all(1) | (c[:, 0] < BORDER) | (c[:, 0] > W - 1 - BORDER) | (c[:, 1] < BORDER) | (
-            c[:, 1] > H - 1 - BORDER) | (self.serial - p["host"][live] >= MAX_PATCH_AGE)
+            c[:, 1] > H - 1 - BORDER) | (self.serial - p["host"][live] >= MAX_PATCH_AGE) | (
+            p["travel"][live] > TRAVEL_LIMIT * p["depth"][live])
         p["alive"][live[lost]] = False
         live = np.flatnonzero(p["alive"])
         p["alive"][live[: max(0, len(live) - MAX_ALIVE)]] = False  # uids grow with age: the first are the oldest
@@ -294,6 +314,7 @@ class WindowBackend:
             if free_s[k]:
                 p.log_s, p.solved, p.cost = float(sol.log_s[k]), sol.success, sol.cost
         self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
+        self.patches["depth"][idx[free_d]] = np.exp(-sol.log_d[free_d])
         self.patches["solved"][idx[free_d]] = True
 
     def _links(self, rows: StepRows, idx: np.ndarray):
@@ -320,7 +341,7 @@ class WindowBackend:
         for k, p in enumerate(self.pairs):
             if p.kind != "moving" or root(k) in anchored:
                 continue
-            previous = next((q.log_s for q in reversed(self.pairs[:k]) if q.kind != "still"), self.last_log_s)
+            previous = self._reference(k)
             p.fixed = True
             if not p.anchored and previous is not None:
                 p.log_s, p.reset = previous, True
@@ -335,8 +356,8 @@ class WindowBackend:
         s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0
         T_rel = discrete_from_velocity(s * rec.V, rec.pair.Omega)[0]
         self.T = self.T @ T_rel
-        if rec.kind != "still":
-            self.last_log_s = rec.log_s
+        if rec.kind == "moving" and not rec.reset:
+            self.recent = [*self.recent, rec.log_s][-REFERENCE_STEPS:]
         self._freeze(rec, s)
         pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel)
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,

@@ -117,11 +117,15 @@ def pair_rotations(R: np.ndarray) -> np.ndarray:
 
 
 def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: np.ndarray, patch: np.ndarray,
-                       count: int, V: np.ndarray, Omega: np.ndarray, step: float) -> np.ndarray:
-    """(count,) inverse depths (1 / trajectory units) of patches from their host pair alone (a start for
-    :func:`solve_steps`): each patch's least-squares rho = s / Z of the first-order model n = rho (a.V) +
-    b.Omega, clipped to be positive, whose depth after the step, Z - s V_z = s / rho, gives d = 1 / Z. Rows as
-    in :class:`StepRows`; V (3,) unit, Omega (3,) rad/frame."""
+                       count: int, V: np.ndarray, Omega: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse depths (count,) (1 / trajectory units) of patches from their host pair alone (a start for
+    :func:`solve_steps`), and each patch's parallax (count,): the RMS of its translational normal flow in units
+    of the expected error (below ~1 its depth is noise).
+
+    Each patch's least-squares rho = s / Z of the first-order model n = rho (a.V) + b.Omega, clipped to be
+    positive, whose depth after the step, Z - s V_z = s / rho, gives d = 1 / Z. Rows as in :class:`StepRows`;
+    V (3,) unit, Omega (3,) rad/frame.
+    """
     from nfvo.geometry.motion import gradient_rows
 
     a, b = gradient_rows(g, xy)
@@ -130,7 +134,8 @@ def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: 
     num = np.bincount(patch, w * alpha * c, count)
     den = np.bincount(patch, w * alpha * alpha, count)
     rho = np.maximum(num / np.maximum(den, np.finfo(float).tiny), 1e-6)
-    return 1.0 / (step * np.maximum(1.0 / rho + V[2], 1e-3))
+    parallax = rho * np.sqrt(den / np.maximum(np.bincount(patch, minlength=count), 1))
+    return 1.0 / (step * np.maximum(1.0 / rho + V[2], 1e-3)), parallax
 
 
 class _Problem:

@@ -1,0 +1,126 @@
+"""The sliding window of ``scale=window``: step lengths on a rendered stop-and-go drive with exact normal flow,
+resume identity, and degenerate stretches (a standing camera, a textureless stretch, fast rotation)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nfvo.geometry.lie import relative_poses
+from nfvo.io.sequences import open_sequence
+from nfvo.pipeline.config import TrackConfig
+from nfvo.pipeline.track import track
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
+CALIB = {"fx": 160, "fy": 160, "cx": 159.75, "cy": 119.75}
+FAST = {"flow": "dis-fast", "max_pixels": 600}
+
+
+@pytest.fixture(scope="module")
+def stop_and_go(tmp_path_factory):
+    """A rendered drive that brakes from 0.8 to 0.08 m/frame, stands for ~30 frames (part of it turning on the
+    spot) and drives off again at 0.3-0.6 m/frame, with its exact ground truth."""
+    from nfvo.synth.layouts import synthesize
+
+    out = tmp_path_factory.mktemp("synth") / "sag"
+    synthesize(out, "tartanair", profile="driving", speed_profile="stop-and-go", frames=160, size=(320, 240),
+               seed=203)
+    return out
+
+
+def _steps(seq, config, tmp_path):
+    poses = []
+    track(seq, tmp_path / "traj.txt", config, on_pose=lambda pose, done: poses.append(pose))
+    return poses
+
+
+def test_window_measures_steps_through_a_stop_with_exact_flow(stop_and_go, tmp_path):
+    seq = open_sequence(stop_and_go)
+    gt = np.linalg.norm(relative_poses(seq.ground_truth.poses)[:, :3, 3], axis=1)
+    assert gt.max() / gt[gt > 0.02].min() > 9  # the sequence does change speed tenfold
+    poses = _steps(seq, TrackConfig(flow="groundtruth"), tmp_path)
+    est = np.array([p.pair.scale for p in poses[1:]])
+    assert np.isfinite([p.T_wc for p in poses]).all()
+    moving = np.flatnonzero((gt[1:] > 0.05) & (gt[:-1] > 0.05))
+    err = np.abs((est[moving + 1] / est[moving]) / (gt[moving + 1] / gt[moving]) - 1)
+    # measured: median 0.14 %, 90th percentile 0.4 %; the one pair braking 2x in a frame is off by 18 %
+    assert np.median(err) < 0.005 and np.percentile(err, 90) < 0.01 and (err > 0.01).mean() < 0.05
+    stood = np.flatnonzero(gt < 0.005)
+    before, after = slice(stood[0] - 12, stood[0] - 2), slice(stood[-1] + 12, stood[-1] + 22)
+    ratio = est / np.maximum(gt, 1e-9)
+    assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.05)  # carried over
+    assert not any(p.window["scale_reset"] for p in poses[1:])
+    assert est[stood].max() < 0.02 * np.median(est[gt > 0.2])
+
+
+def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch):
+    from nfvo.pipeline import track as track_module
+
+    monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint at every consistent point
+    seq = open_sequence(EXAMPLE, **CALIB)
+    cfg = TrackConfig(**FAST, window=4)
+    full = tmp_path / "full.txt"
+    track(seq, full, cfg)
+    killed = tmp_path / "killed.txt"
+
+    def die(pose, done):
+        if done == 11:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        track(seq, killed, cfg, on_pose=die)
+    summary = track(seq, killed, cfg, resume=True)
+    assert 0 < summary.resumed_from <= 11
+    assert killed.read_bytes() == full.read_bytes()
+
+
+def _folder(tmp_path, images) -> Path:
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), img)
+    return folder
+
+
+def _example_images():
+    import cv2
+
+    return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))]
+
+
+def test_a_standing_camera_gives_finite_zero_steps(tmp_path):
+    images = _example_images()
+    folder = _folder(tmp_path, [images[0]] * 6)
+    poses = _steps(open_sequence(folder, **CALIB), TrackConfig(**FAST, window=4), tmp_path)
+    assert len(poses) == 6 and np.isfinite([p.T_wc for p in poses]).all()
+    assert {p.pair.policy for p in poses[1:]} == {"static"}
+    np.testing.assert_allclose(np.array([p.T_wc for p in poses]), np.tile(np.eye(4), (6, 1, 1)), atol=1e-12)
+
+
+def test_a_textureless_stretch_re_anchors_and_flags(tmp_path):
+    images = _example_images()
+    grey = np.full_like(images[0], 128)
+    folder = _folder(tmp_path, images[:6] + [grey] * 3 + images[6:12])
+    poses = _steps(open_sequence(folder, **CALIB), TrackConfig(**FAST, window=4), tmp_path)
+    assert len(poses) == 15 and np.isfinite([p.T_wc for p in poses]).all()
+    policies = [p.pair.policy for p in poses[1:]]
+    assert policies[6:9] == ["repeat-previous"] * 3  # from a grey frame: no gradient, nothing to measure
+    first_after = next(p for p in poses[9:] if p.pair.policy == "solved")
+    assert first_after.window["scale_reset"]  # no patch survives a guessed motion: the scale is re-anchored
+    steps = np.array([p.pair.scale for p in poses[1:]])
+    assert steps.max() < 10 * np.median(steps[steps > 0])  # never a blown-up step
+
+
+def test_fast_handheld_rotation_keeps_steps_bounded(shared_data, tmp_path):
+    """The TUM piece turns up to 6 deg/frame with ~2.5 mm/frame of translation: steps stay finite and bounded."""
+    seq = open_sequence(shared_data("tum", "rgbd_dataset_freiburg1_rpy"), stop=30)
+    poses = _steps(seq, TrackConfig(), tmp_path)
+    assert len(poses) == 30 and np.isfinite([p.T_wc for p in poses]).all()
+    steps = np.array([p.pair.scale for p in poses[1:]])
+    assert steps.max() < 20 * max(np.median(steps), 1e-9)
+    shutil.rmtree(tmp_path, ignore_errors=True)
