@@ -1,6 +1,6 @@
 """The peer a user would write: OpenCV monocular VO (KLT or ORB, findEssentialMat RANSAC + recoverPose).
 
-Protocol of shared/design/EVALUATION.md: KLT (goodFeaturesToTrack 2000 corners + calcOpticalFlowPyrLK) or ORB
+Protocol of docs/EVALUATION.md: KLT (goodFeaturesToTrack 2000 corners + calcOpticalFlowPyrLK) or ORB
 (3000 features, brute-force Hamming with cross-check), findEssentialMat (RANSAC, 1 px) + recoverPose, unit
 steps, and a failed pair repeats the previous motion. Used by the benchmarks and the demo; not part of nfvo.
 

@@ -7,7 +7,7 @@ classical: the scorer of nfvo.flow.confidence, weights/confidence.pt), "learned+
 also weighted by 1 / (0.1 px + expected error)), "scorer" (NFlowNet's flow ranked by the external-flow scorer
 instead of its own head), oracle (the true |n.g error|).
 
-Protocol (issue 9): per pair the 20 000 strongest-gradient pixels of the EVALUATION.md top-30 % mask (valid
+Protocol: per pair the 20 000 strongest-gradient pixels of the docs/EVALUATION.md top-30 % mask (valid
 ground truth, |grad I| in the pair's top 30 %); the ranking keeps its best 100 / 50 / 25 %; the cheirality layer
 (LM, squared hinge unless --penalty; the benchmark compares penalties) starts from the ground-truth relative motion perturbed by 5 deg in
 translation direction (random axis) and 0.5 deg/frame in rotation (random axis), seeded per pair, the same start

@@ -11,7 +11,7 @@ uniform noise is injected along the gradient direction only, eps in {0, 5, 10, 1
   (d) the paper's layer taken literally on (a)'s input: negative GELU, alternating L-BFGS (every k-th pair)
 
 The start of every pair is the truth perturbed (V rotated by --start-deg, Omega off by 0.02 x start in a
-random direction), like a PoseNet prior. Per-pair errors (EVALUATION.md): translation-direction angle (deg,
+random direction), like a PoseNet prior. Per-pair errors (docs/EVALUATION.md): translation-direction angle (deg,
 pairs moving > 1 cm) and rotation angle of R_est^-1 R_gt (deg/frame), medians. Whole drive: the estimated
 increments (Omega, V scaled by the true |t|, i.e. the metric scale is given) are chained and scored with the
 KITTI devkit metric on segments of 10-80 m (the drive is too short for 100-800 m): t_rel (%), r_rel (deg/100 m).

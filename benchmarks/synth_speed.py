@@ -1,7 +1,7 @@
 """Training-data throughput: rendered pairs per second with all ground truth (target >= 50 pairs/s at 320x240).
 
 Each pair is two analytic renders (exact depth, face ids, mip-mapped textures), the exact flow with its
-occlusion mask, the EVALUATION.md gradient, normal flow, gradient and evaluation masks, and photometric
+occlusion mask, the docs/EVALUATION.md gradient, normal flow, gradient and evaluation masks, and photometric
 nuisances - everything ``SynthPairs.__getitem__`` returns. Peer for scale: decoding a real TartanAir pair
 (two PNGs + two depth .npy) and computing its ground truth from depth + pose with nfvo.flow.groundtruth,
 when ../shared/data is present.

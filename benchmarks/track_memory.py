@@ -1,6 +1,6 @@
 """Memory and speed of `nfvo track` on a long stream: resident memory against frames processed.
 
-The issue asks that a 10k-frame sequence not grow memory. Input: a video of TartanAir P000's 100 frames at 640x480
+A 10k-frame sequence must not grow memory. Input: a video of TartanAir P000's 100 frames at 640x480
 played forwards then backwards (ping-pong, so the motion stays continuous) until --frames frames, MJPG, cached
 under benchmarks/out/memory/. `nfvo track` (the installed CLI, default settings, TartanAir intrinsics) runs in a
 subprocess; its resident set size (VmRSS) is read from /proc every --every seconds beside the number of poses

@@ -3,7 +3,7 @@ ground-truth normal flow (upper bound), and the OpenCV monocular peer (KLT / ORB
 
 Sequences: TartanAir P000 validation frames 80-99, KITTI s1, EuRoC micro (static: a zero-motion check), TUM where
 present, and two synthetic 200-frame drives (``nfvo synth --layout tartanair --profile driving``, seeds 7 and 8,
-640x480, cached under benchmarks/out/synth). Protocol of shared/design/EVALUATION.md: ATE after Sim(3) alignment,
+640x480, cached under benchmarks/out/synth). Protocol of docs/EVALUATION.md: ATE after Sim(3) alignment,
 RPE over 1 frame (of the Sim(3)-scaled estimate), per-pair translation-direction error (pairs moving > 1 cm) and
 rotation error (deg/frame) as medians, frames/s = pairs / wall time of the whole chain from reading to the written
 trajectory (no process start-up), torch and OpenCV at their settings in nfvo (1 torch thread).

@@ -67,7 +67,7 @@ def test_bad_sequence_is_one_clear_error(tmp_path):
 
 
 def test_real_p000_ground_truth_warps_frame_i_plus_1_onto_frame_i():
-    """EVALUATION.md sanity check: mean |error| 2-3.5 grey levels after the warp vs 9-10 without."""
+    """The sanity check of docs/EVALUATION.md: mean |error| 2-3.5 grey levels after the warp vs 9-10 without."""
     seq = TartanAirSequence(shared_path("tartanair", "P000"))
     assert (seq.camera.fx, seq.camera.cx, seq.camera.cy) == (320.0, 320.0, 240.0)
     before, after, flows = [], [], []

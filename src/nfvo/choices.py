@@ -2,9 +2,9 @@
 against them. Pure Python (no NumPy, no torch), so that ``nfvo --help`` and ``nfvo eval`` stay fast.
 
 Where to add a choice: append its name here, then give it its implementation where the list is consumed —
-a flow method in :data:`nfvo.flow.infer` (the flow registry), a start in :mod:`nfvo.pipeline.frontend`, a
+a flow method in :mod:`nfvo.flow.registry`, a start in :mod:`nfvo.pipeline.frontend`, a
 scale policy in :mod:`nfvo.pipeline.backend`, a layout in :mod:`nfvo.io.layouts`, a penalty in
-:mod:`nfvo.pose.cheirality`.
+:mod:`nfvo.pose.penalties`.
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ SYNTH_LAYOUTS = ("tartanair", "tum", "kitti")
 PROFILES = ("driving", "handheld", "drone")
 SPEED_PROFILES = ("constant", "stop-and-go")  # stop-and-go: the speed changes 10x and stops within a sequence
 SCENE_KINDS = ("room", "corridor", "canyon", "clutter", "desk")
+
+# evaluation
+ALIGN_MODES = ("none", "se3", "sim3", "scale")
+DELTA_UNITS = ("frames", "meters")
 
 # reading and writing
 LAYOUTS = ("kitti", "tum", "tartanair", "euroc", "folder", "video")

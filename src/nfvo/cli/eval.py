@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from nfvo.choices import OUTPUT_FORMATS, TRAJECTORY_FORMATS
+from nfvo.choices import ALIGN_MODES, DELTA_UNITS, OUTPUT_FORMATS, TRAJECTORY_FORMATS
 from nfvo.cli._common import console, print_json, warn
 from nfvo.errors import InputError
 
@@ -55,7 +55,7 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option("--offset", type=float, default=0.0, show_default=True, help="Added to EST's timestamps (s).")
 @click.option(
     "--align",
-    type=click.Choice(["none", "se3", "sim3", "scale"]),
+    type=click.Choice(ALIGN_MODES),
     default="sim3",
     show_default=True,
     help="Umeyama alignment of EST onto GT before ATE and RPE.",
@@ -65,7 +65,7 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
     "--align-origin", is_flag=True, help="Move EST's first pose onto GT's (with --align none|scale)."
 )
 @click.option("--delta", type=float, default=1.0, show_default=True, help="RPE pair distance.")
-@click.option("--delta-unit", type=click.Choice(["frames", "meters"]), default="frames", show_default=True)
+@click.option("--delta-unit", type=click.Choice(DELTA_UNITS), default="frames", show_default=True)
 @click.option("--all-pairs", is_flag=True, help="RPE over all pairs at distance delta, not consecutive ones.")
 @click.option(
     "--kitti", "kitti", is_flag=True, help="Also the KITTI odometry metric (t_rel %, r_rel deg/100 m)."

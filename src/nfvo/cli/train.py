@@ -59,7 +59,7 @@ def train_nflow(run_dir, real, train_frames, val_frames, synth_fraction, steps, 
                 nll_weight, val_every, seed, threads, resume, as_json) -> None:
     """Train NFlowNet on synthetic pairs (made on the fly) and, with --real, real pairs.
 
-    Validation PEE (pixels, EVALUATION.md protocol) on --val-frames is logged every --val-every steps.
+    Validation PEE (pixels, the protocol of docs/EVALUATION.md) on --val-frames is logged every --val-every steps.
     The learning rate decays to zero over --steps (half cosine).
     """
     import sys

@@ -1,6 +1,6 @@
 """Dense optical flow from depth and relative pose, image gradients, and normal flow from flow.
 
-The protocol of shared/design/EVALUATION.md: flow in pixels of frame i, validity with an occlusion test
+The protocol of docs/EVALUATION.md: flow in pixels of frame i, validity with an occlusion test
 against frame i+1's depth, the gradient of the Gaussian-blurred first frame, and n = (u.g) g.
 """
 

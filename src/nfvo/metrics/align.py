@@ -10,9 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nfvo.choices import ALIGN_MODES
 from nfvo.errors import TrajectoryError
-
-ALIGN_MODES = ("none", "se3", "sim3", "scale")
 
 
 @dataclass
@@ -76,14 +75,14 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = False) -> tuple[np.
     if with_scale and var_x <= 1e-18 * max(1.0, float(np.sum(mx * mx))):
         raise TrajectoryError(
             "the estimate does not move (all matched positions equal); sim3/scale alignment needs motion, "
-            "use --align se3 or none"
+            "use `align` se3 or none"
         )
     cov = yc.T @ xc / n
     u, d, vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
         raise TrajectoryError(
             "degenerate alignment: the matched positions lie on a line or a point; "
-            "use --align none (or --align-origin), or more poses (--align-first)"
+            "use `align` none (or `align_origin`), or more poses (`align_first`)"
         )
     S = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:
@@ -122,11 +121,11 @@ def align(
     if mode not in ALIGN_MODES:
         raise TrajectoryError(f"unknown alignment {mode!r}; choose one of {', '.join(ALIGN_MODES)}")
     if origin and mode in ("se3", "sim3"):
-        raise TrajectoryError("--align-origin cannot be combined with --align se3/sim3 (as in evo)")
+        raise TrajectoryError("`align_origin` cannot be combined with `align` se3/sim3 (as in evo)")
     count = len(est_poses) if n is None else int(n)
     if count < 1 or count > len(est_poses):
         raise TrajectoryError(
-            f"--align-first {count}: must be between 1 and the {len(est_poses)} matched poses"
+            f"`align_first` {count}: must be between 1 and the {len(est_poses)} matched poses"
         )
     result = Alignment(mode=mode, n_aligned=count if mode != "none" else 0)
     if mode != "none":

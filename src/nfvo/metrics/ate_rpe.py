@@ -13,8 +13,6 @@ import numpy as np
 from nfvo.errors import TrajectoryError
 from nfvo.geometry.lie import rotation_angle
 
-DELTA_UNITS = ("frames", "meters")
-
 
 @dataclass
 class Stats:
@@ -84,14 +82,14 @@ def rpe_pairs(
     if unit == "frames":
         d = int(delta)
         if d != delta or d < 1:
-            raise TrajectoryError(f"--delta {delta:g} frames: must be a positive integer")
+            raise TrajectoryError(f"`delta` {delta:g} frames: must be a positive integer")
         i = np.arange(0, n - d) if all_pairs else np.arange(0, n, d)[:-1]
         i = i[i + d < n]
         return np.stack([i, i + d], axis=1)
     if unit != "meters":
         raise TrajectoryError(f"unknown delta unit {unit!r}; choose frames or meters")
     if delta <= 0:
-        raise TrajectoryError(f"--delta {delta:g} m: must be positive")
+        raise TrajectoryError(f"`delta` {delta:g} m: must be positive")
     pos = poses[:, :3, 3]
     if all_pairs:
         dist = _accumulated(pos)
@@ -160,8 +158,8 @@ def rpe(
     pairs = rpe_pairs(est_poses, delta, unit, all_pairs, rel_tol)
     if len(pairs) == 0:
         raise TrajectoryError(
-            f"--delta {delta:g} {unit} selects no pose pair on {len(est_poses)} matched poses "
-            f"(estimate path {float(_accumulated(est_poses[:, :3, 3])[-1]):.3f} m); use a smaller --delta"
+            f"`delta` {delta:g} {unit} selects no pose pair on {len(est_poses)} matched poses "
+            f"(estimate path {float(_accumulated(est_poses[:, :3, 3])[-1]):.3f} m); use a smaller `delta`"
         )
     i, j = pairs[:, 0], pairs[:, 1]
 

@@ -343,6 +343,7 @@ class Frontend:
 
     def __init__(self, camera: Camera, config: TrackConfig):
         from nfvo.flow.infer import NormalFlowEstimator
+        from nfvo.flow.registry import REGISTRY, resolve_flow
 
         config.validate()
         if config.device == "cuda":
@@ -354,16 +355,16 @@ class Frontend:
         self.work = working_camera(camera, config.work_width, config.work_height)
         self.flow_method = resolve_flow(config.flow)
         self.flow = None
-        if self.flow_method != "groundtruth":
-            weights = config.flow_weights if self.flow_method == "nflownet" else None
-            self.flow = NormalFlowEstimator(self.flow_method, weights)
+        method = REGISTRY.get(self.flow_method)  # None for groundtruth: not an estimator of image pairs
+        if method is not None:
+            self.flow = NormalFlowEstimator(self.flow_method, config.flow_weights if method.takes_weights else None)
         self.posenet = None
         if config.init == "posenet" or config.scale == "posenet":
             from nfvo.pose.posenet import load_posenet
 
             self.posenet = load_posenet(config.posenet_weights, device=config.device)
         self.scorer = None  # the learned confidence scorer, for external flows ranked or weighted by confidence
-        if "confidence" in (config.score, config.weighting) and self.flow_method not in ("nflownet", "groundtruth"):
+        if "confidence" in (config.score, config.weighting) and method is not None and not method.error_model:
             from nfvo.flow.confidence import load_confidence
 
             self.scorer = load_confidence()
@@ -447,12 +448,3 @@ class Frontend:
                           converged=layer.converged, reliable=layer.reliable, flags=layer.flags, init=layer.init,
                           policy=policy, valid_pixels=len(sample), refined=refined, ms=ms)
 
-
-def resolve_flow(method: str) -> str:
-    """``auto`` -> ``nflownet`` when the shipped checkpoint exists, else ``dis-medium``."""
-    if method != "auto":
-        return method
-    from pathlib import Path
-
-    shipped = Path(__file__).resolve().parents[1] / "weights" / "nflownet.pt"
-    return "nflownet" if shipped.is_file() else "dis-medium"

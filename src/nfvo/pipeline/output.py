@@ -18,6 +18,7 @@ import numpy as np
 from nfvo.choices import OUTPUT_FORMATS  # noqa: F401  (the formats pose_line writes)
 from nfvo.errors import InputError
 from nfvo.geometry.lie import matrix_to_quat
+from nfvo.io.timestamps import format_timestamp
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
 
@@ -31,7 +32,7 @@ def pose_line(fmt: str, timestamp: float, T_wc: np.ndarray) -> str:
         return " ".join(repr(float(v)) for v in values) + "\n"
     q = matrix_to_quat(T_wc[None, :3, :3])[0]
     values = [*T_wc[:3, 3], *q]
-    return f"{timestamp:.9f} " + " ".join(repr(float(v)) for v in values) + "\n"
+    return f"{format_timestamp(timestamp)} " + " ".join(repr(float(v)) for v in values) + "\n"
 
 
 def header(fmt: str) -> str:

@@ -10,7 +10,7 @@ Ground truth of a pair (i, i+1): flow from frame i's exact depth and ``T_rel = T
 in front of the camera and frame i+1 sees the *same face* at the nearest pixel (a planar face cannot hide
 itself, so this is an exact occlusion test up to half a pixel at face borders). Normal flow follows the
 paper's definition n = (u.g) g with g the unit gradient of the (observed) first frame, by the
-EVALUATION.md protocol.
+protocol of docs/EVALUATION.md.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from nfvo.synth.textures import LEVELS, MIP_GAP, TILE, TextureBank
 
 NEAR = 1e-3  # metres: hits closer than this are ignored
 PSF_SIGMA = 0.5  # pixels: the lens blur applied to every render (anti-aliases face borders)
-MIN_GRADIENT = 10.0  # grey levels/px: the gradient mask of EVALUATION.md's second figure
+MIN_GRADIENT = 10.0  # grey levels/px: the gradient mask of docs/EVALUATION.md's second figure
 
 
 @dataclass
@@ -315,7 +315,7 @@ class NormalFlowTruth:
 
 def normal_flow_truth(gray0: np.ndarray, flow: np.ndarray, valid: np.ndarray,
                       min_gradient: float = MIN_GRADIENT) -> NormalFlowTruth:
-    """Normal flow n = (u.g) g of a flow (H, W, 2, pixels) on frame i's gradient (EVALUATION.md protocol).
+    """Normal flow n = (u.g) g of a flow (H, W, 2, pixels) on frame i's gradient (docs/EVALUATION.md protocol).
 
     Args:
         gray0: (H, W) grey levels 0-255 of frame i as observed.
