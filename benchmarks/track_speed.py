@@ -1,0 +1,141 @@
+"""Tracking speed of nfvo against the OpenCV KLT peer, both measured in the same run on the same frames.
+
+Sequences: TartanAir P000 (all 100 frames), KITTI s1 (51 frames), TUM fr1/rpy (150 frames). For each sequence and
+thread count (1 and 2: ``TrackConfig(threads=N)`` for torch and ``cv2.setNumThreads(N)`` for OpenCV, both sides),
+runs alternate nfvo, KLT, nfvo, KLT ... ``--repeats`` times so that machine noise hits both, and the medians are
+reported. nfvo: ``track(seq, out, TrackConfig(threads=N))`` with everything else default, frames/s = pairs / the
+wall time of the chain from the first read to the written trajectory (networks loaded before the clock starts, a
+3-frame warm-up run first); its per-stage ms/pair are ``TrackSummary.stage_ms``. KLT: opencv_vo.relative_pose
+chained as benchmarks/vo_accuracy.run_opencv, reading frames from the same Sequence. CPU ms/pair (process time,
+every thread) is given beside wall time because the machine is shared; the load average at start and end too.
+
+Absolute frames/s differ 2-5x between machines: the ratio nfvo / KLT is the figure.
+
+    .venv/bin/python benchmarks/track_speed.py [--repeats 3] [--threads 1,2] [--only P000,kitti]
+
+Writes benchmarks/out/track_speed.json and prints the tables (progress on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import sys
+import time
+
+from _suite import DATA, OUT, TUM, fmt, machine_state
+
+SEQUENCES = (
+    ("P000", DATA / "tartanair" / "P000", {}),
+    ("kitti-s1", DATA / "kitti" / "s1", {"gt": str(DATA / "kitti" / "poses" / "s1.txt")}),
+    ("tum-fr1-rpy", TUM, {}),
+)
+
+
+def time_nfvo(seq, threads: int, out) -> dict:
+    from nfvo.pipeline.config import TrackConfig
+    from nfvo.pipeline.frontend import Frontend
+    from nfvo.pipeline.track import track
+
+    config = TrackConfig(threads=threads)
+    frontend = Frontend(seq.camera, config)  # loads the networks: outside both clocks
+    cpu = time.process_time()
+    summary = track(seq, out, config, frontend=frontend)
+    cpu = time.process_time() - cpu
+    return {"fps": summary.fps, "wall_s": summary.wall_s, "pairs": summary.pairs, "cpu_s": cpu,
+            "stage_ms": summary.stage_ms, "config": dataclasses.asdict(config)}
+
+
+def time_klt(seq) -> dict:
+    from vo_accuracy import run_opencv
+
+    cpu = time.process_time()
+    poses, wall, extra = run_opencv(seq, "klt")
+    cpu = time.process_time() - cpu
+    return {"fps": (len(poses) - 1) / wall, "wall_s": wall, "pairs": len(poses) - 1, "cpu_s": cpu, **extra}
+
+
+def median_stages(runs: list[dict]) -> dict:
+    return {k: statistics.median(r["stage_ms"][k] for r in runs) for k in runs[0]["stage_ms"]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", default="1,2", help="comma-separated thread counts")
+    p.add_argument("--only", default=None, help="comma-separated substrings of sequence names")
+    a = p.parse_args()
+    import cv2
+
+    from nfvo.io.sequences import open_sequence
+    from nfvo.pipeline.config import TrackConfig
+    from nfvo.pipeline.track import track
+
+    threads = [int(t) for t in a.threads.split(",")]
+    results = {"command": " ".join(sys.argv), "repeats": a.repeats, "start": machine_state(), "sequences": {}}
+    tmp = OUT / "track_speed"
+    tmp.mkdir(parents=True, exist_ok=True)
+    for name, path, kwargs in SEQUENCES:
+        if (a.only and not any(s in name for s in a.only.split(","))) or not path.is_dir():
+            continue
+        seq = open_sequence(path, **kwargs)
+        entry = results["sequences"][name] = {"frames": len(seq), "size": f"{seq.camera.width}x{seq.camera.height}",
+                                              "threads": {}}
+        for n in threads:
+            cv2.setNumThreads(n)
+            # warm-up: first-call costs of torch and OpenCV stay out of the timed runs
+            track(open_sequence(path, **kwargs, stop=3), tmp / "warmup.txt", TrackConfig(threads=n))
+            nfvo, klt = [], []
+            for i in range(a.repeats):
+                nfvo.append(time_nfvo(seq, n, tmp / f"{name}.txt"))
+                klt.append(time_klt(seq))
+                print(f"{name} threads {n} run {i + 1}/{a.repeats}: nfvo {nfvo[-1]['fps']:.2f} fps, "
+                      f"KLT {klt[-1]['fps']:.1f} fps, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+            med = {side: {k: statistics.median(r[k] for r in runs) for k in ("fps", "wall_s", "cpu_s")}
+                   for side, runs in (("nfvo", nfvo), ("klt", klt))}
+            med["nfvo"]["stage_ms"] = median_stages(nfvo)
+            entry["threads"][n] = {"median": med, "ratio": med["nfvo"]["fps"] / med["klt"]["fps"],
+                                   "nfvo_runs": nfvo, "klt_runs": klt}
+            (OUT / "track_speed.json").write_text(json.dumps(results, indent=1, default=float))
+    results["end"] = machine_state()
+    (OUT / "track_speed.json").write_text(json.dumps(results, indent=1, default=float))
+    print_tables(results)
+
+
+def print_tables(results: dict) -> None:
+    seqs = results["sequences"]
+    s, e = results["start"], results["end"]
+    print(f"\n## nfvo tracking speed against OpenCV KLT (median of {results['repeats']} alternating runs; "
+          f"commit {s['commit']}{' + modified src' if s['src_modified'] else ''}; {s['cpus']} CPUs; "
+          f"load average {s['loadavg'][0]:.2f} at start, {e['loadavg'][0]:.2f} at end)\n")
+    klt_rates = ", ".join(f"{name} {fmt(t['median']['klt']['fps'], 1)} fps ({n} thr)"
+                          for name, v in seqs.items() for n, t in v["threads"].items())
+    print(f"**This machine's OpenCV KLT rate: {klt_rates}.** Absolute rates differ 2-5x between machines; the ratio "
+          "is the figure.\n")
+    print("| sequence | frames | size | threads | nfvo frames/s | KLT frames/s | **nfvo / KLT** | nfvo CPU ms/pair "
+          "| KLT CPU ms/pair |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, v in seqs.items():
+        for n, t in v["threads"].items():
+            m = t["median"]
+            pairs = v["frames"] - 1
+            print(f"| {name} | {v['frames']} | {v['size']} | {n} | {m['nfvo']['fps']:.2f} | {m['klt']['fps']:.1f} | "
+                  f"**{t['ratio']:.3f}** | {1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
+                  f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} |")
+    stages = list(next(iter(next(iter(seqs.values()))["threads"].values()))["median"]["nfvo"]["stage_ms"])
+    print("\nnfvo ms/pair by stage (median over the runs; flow_wait: the solve waiting on the prefetched flow)\n")
+    print("| sequence | threads | " + " | ".join(stages) + " | wall ms/pair |")
+    print("|---|---|" + "---|" * (len(stages) + 1))
+    for name, v in seqs.items():
+        for n, t in v["threads"].items():
+            st = t["median"]["nfvo"]["stage_ms"]
+            print(f"| {name} | {n} | " + " | ".join(f"{st.get(k, float('nan')):.1f}" for k in stages) +
+                  f" | {1e3 / t['median']['nfvo']['fps']:.0f} |")
+    print("\nwrote benchmarks/out/track_speed.json")
+
+
+if __name__ == "__main__":
+    main()
