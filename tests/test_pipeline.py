@@ -18,6 +18,7 @@ from nfvo.pipeline.frontend import (
     Frontend,
     degenerate_policy,
     refine_pose,
+    refine_sample,
     select_in_trust_region,
     working_camera,
 )
@@ -301,9 +302,10 @@ def test_refinement_outside_the_trust_region_keeps_the_layer_pose():
     est = Frontend(seq.camera, cfg)
     nf = est.normal_flow(f0, f1)
     V, Om = np.array([0.0, 0.0, 1.0]), np.zeros(3)
-    V2, Om2, taken = refine_pose(cfg, nf, est.work, V, Om, np.radians([0.0, 20.0, 0.0]), 0)
+    fine, patches = refine_sample(cfg, nf, est.work, 0)
+    V2, Om2, taken = refine_pose(cfg, fine, patches, V, Om, np.radians([0.0, 20.0, 0.0]))
     assert not taken and V2 is V and Om2 is Om
-    V3, Om3, taken = refine_pose(cfg, nf, est.work, V, Om, None, 0)
+    V3, Om3, taken = refine_pose(cfg, fine, patches, V, Om, None)
     assert taken and abs(np.linalg.norm(V3) - 1) < 1e-9 and not np.array_equal(Om3, Om)
 
 

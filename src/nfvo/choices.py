@@ -14,7 +14,7 @@ FLOW_METHODS = ("nflownet", "classical", "derivative", "dis-fast", "dis-medium",
 TRACK_FLOWS = ("auto", "nflownet", "dis-medium", "dis-fast", "classical", "groundtruth")
 
 # the pair frontend
-INITS = ("posenet", "search", "constant-velocity", "essential")
+INITS = ("auto", "posenet", "search", "constant-velocity", "essential")
 REFINES = ("patch", "none")
 SCORES = ("gradient", "confidence")
 WEIGHTINGS = ("uniform", "confidence", "gradient")

@@ -153,6 +153,12 @@ def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
 def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed: int):
     """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
 
+    ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
+    PoseNet's pose, the previous pair's motion), centres the trust region on the first of them that exists (the
+    data's, where the flow gives one: not a learned prior), and lets the refinement's own cost choose among the
+    layer's solutions (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their
+    start first (the reference), followed by the previous pair's; ``search`` needs no prior at all.
+
     Args:
         cfg: the settings (``init``, ``previous_start``, ``search_*``).
         sample: the layer's :class:`~nfvo.pose.sampling.PixelSample` (calibrated units).
@@ -170,12 +176,12 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     def add(v, o, name):
         V.append(np.asarray(v, np.float64)), O.append(np.asarray(o, np.float64)), names.append(name)
 
-    if cfg.init == "essential" and nf.flow is not None:
+    if cfg.init in ("essential", "auto") and nf.flow is not None:
         trust = nf.grad_mag if nf.confidence is None else nf.confidence
         es = essential_start(nf.flow, np.where(nf.mask, trust, 0.0), K, seed=seed)
         if es is not None:
             add(*es, "essential")
-    if prior is not None and (cfg.init == "posenet" or (cfg.init == "essential" and not names)):
+    if prior is not None and (cfg.init in ("posenet", "auto") or (cfg.init == "essential" and not names)):
         add(*prior, "posenet")
     moving_prev = prev is not None and np.linalg.norm(prev[0]) > 0
     if moving_prev and (cfg.init == "constant-velocity" or (cfg.init != "search" and cfg.previous_start)):
@@ -218,8 +224,11 @@ def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, ref_o
     return int(np.argmin(loss)), False
 
 
-def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None) -> LayerPose:
-    """The layer from every start (one batch), the trust region, and the chosen solution as a LayerPose."""
+def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=None) -> LayerPose:
+    """The layer from every start (one batch), the trust region, and the chosen solution as a LayerPose.
+
+    ``rank(V (K, 3), Omega (K, 3)) -> (K,)`` scores the solutions (lower = better; None: the layer's own loss).
+    """
     import torch
 
     from nfvo.pose.init import solve_multistart
@@ -229,8 +238,10 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None) -> Layer
             res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
     except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
         return LayerPose.failed("solver_error")
-    k, jumped = select_in_trust_region(res.Omega.double().numpy(), res.loss.double().numpy(), k,
-                                       None if ref is None else ref.Omega, cfg.max_rotation_change)
+    Omega = res.Omega.double().numpy()
+    score = res.loss.double().numpy() if rank is None else rank(res.V.double().numpy(), Omega)
+    k = int(np.argmin(np.where(np.isfinite(score), score, np.inf))) if rank is not None else k
+    k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.Omega, cfg.max_rotation_change)
     row = res[k]
     flags = tuple(f for f in LAYER_FLAGS if row[f])
     pose = LayerPose(np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64), float(row["loss"]),
@@ -244,19 +255,41 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None) -> Layer
                      (*flags, "rotation_jump"), ref.name)
 
 
-def refine_pose(cfg: TrackConfig, nf, work: Camera, V: np.ndarray, Om: np.ndarray, ref_omega: np.ndarray | None,
-                seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    """(V, Omega, taken) after :func:`nfvo.pose.patchdepth.patch_depth_pose` from the layer's (V, Omega) (camera
-    frame at i, unit V, rad/frame) on its own sample; the layer's pose where there are too few pixels or the
-    refined rotation leaves the trust region around ``ref_omega``."""
-    from nfvo.pose.cheirality import MIN_PIXELS
-    from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches, patch_depth_pose
+def refine_sample(cfg: TrackConfig, nf, work: Camera, seed: int):
+    """The refinement's pixels (:class:`~nfvo.pose.sampling.PixelSample`): the best ``refine_keep`` by
+    ``score``, at most ``refine_pixels``, and their patch labels on the refinement's grid."""
+    from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
     from nfvo.pose.sampling import sample_pixels
 
     s = sample_pixels(nf, work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score, seed=seed)
-    if len(s) < MIN_PIXELS:
+    return s, grid_patches(s.uv, PATCH_FRACTION * work.width) if len(s) else np.zeros(0, np.int64)
+
+
+def patch_costs(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -> np.ndarray:
+    """The refinement's robust cost (K,) at K candidate motions V (K, 3) (any norm, sign as given) and Omega (K, 3)
+    rad/frame, camera frame at i: one positive inverse depth per patch, residuals in expected errors (NaN where
+    the sample is too small)."""
+    from nfvo.pose.patchdepth import PatchProblem
+
+    if len(sample) < 6:
+        return np.full(len(V), np.nan)
+    prob = PatchProblem(sample.n.astype(np.float64), sample.g.astype(np.float64), sample.xy.astype(np.float64),
+                        patches, 1.0 / sample.sigma.astype(np.float64))
+    return np.array([prob.cost(v / max(np.linalg.norm(v), 1e-12), o, 1.0) for v, o in zip(V, Omega, strict=True)])
+
+
+def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om: np.ndarray,
+                ref_omega: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(V, Omega, taken) after :func:`nfvo.pose.patchdepth.patch_depth_pose` from the layer's (V, Omega) (camera
+    frame at i, unit V, rad/frame) on the refinement's sample (:func:`refine_sample`); the layer's pose where
+    there are too few pixels or the refined rotation leaves the trust region around ``ref_omega``."""
+    from nfvo.pose.cheirality import MIN_PIXELS
+    from nfvo.pose.patchdepth import patch_depth_pose
+
+    if len(sample) < MIN_PIXELS:
         return V, Om, False
-    r = patch_depth_pose(s.n, s.g, s.xy, grid_patches(s.uv, PATCH_FRACTION * work.width), V, Om, sigma=s.sigma)
+    s = sample
+    r = patch_depth_pose(s.n, s.g, s.xy, patches, V, Om, sigma=s.sigma)
     limit = cfg.max_rotation_change
     if not (np.isfinite(r.V).all() and np.isfinite(r.Omega).all()) or (
             ref_omega is not None and limit is not None and np.linalg.norm(r.Omega - ref_omega) > np.radians(limit)):
@@ -427,14 +460,17 @@ class Frontend:
         prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
         start, ref = choose_starts(cfg, sample, nf, prior, self.prev, self.work.K, seed)
         clock.lap("init")
+        fine, patches = refine_sample(cfg, nf, self.work, seed) if cfg.refine == "patch" or cfg.init == "auto" \
+            else (None, None)
         if start is None or len(sample) < MIN_PIXELS:
             layer = LayerPose.failed("too_few_pixels")
-        else:
-            layer = solve_layer(cfg, sample, start, ref)
+        else:  # "auto" lets the refinement's own cost choose among the layer's solutions
+            rank = (lambda V, O: patch_costs(fine, patches, V, O)) if cfg.init == "auto" else None
+            layer = solve_layer(cfg, sample, start, ref, rank)
         clock.lap("solve")
         V, Om, refined = layer.V, layer.Omega, False
         if cfg.refine == "patch" and not layer.flags and np.isfinite(V).all() and np.isfinite(Om).all():
-            V, Om, refined = refine_pose(cfg, nf, self.work, V, Om, None if ref is None else ref.Omega, seed)
+            V, Om, refined = refine_pose(cfg, fine, patches, V, Om, None if ref is None else ref.Omega)
         clock.lap("refine")
         scale = step_length(cfg.scale, f0, f1, prior, self.prev)
         V, scale, Om, policy = degenerate_policy(V, scale, Om, layer.flags, layer.reliable, self.prev,

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.choices import INITS  # noqa: F401  (the names this module implements)
 from nfvo.geometry.motion import gradient_rows
 
 
