@@ -35,6 +35,7 @@ TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of it
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
+CULL_RMS = 3.0  # expected errors: a patch whose rows the solve leaves worse than this ends
 SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls one sigma
 MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
 REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
@@ -113,8 +114,9 @@ class WindowBackend:
             self.patches["alive"][:] = False
         elif rec.kind == "moving":
             self._observe(rec, grid)
-            self._start_step(rec)
-            self._host(rec, grid)
+            measured = self._start_step(rec)
+            if not self._host(rec, grid) and not measured:
+                self._stand(rec)
         self._track(nf, 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)))
         self.pairs.append(rec)
         self._solve()
@@ -164,14 +166,14 @@ class WindowBackend:
         pos = self.patches["center"][live, None, :] + self.patches["offsets"][live]
         rec.obs = grid.rows(self.patches["uid"][live], pos)
 
-    def _start_step(self, rec: _Pair) -> None:
+    def _start_step(self, rec: _Pair) -> bool:
         """This pair's step from the patches it sees whose depths are known (depths fixed), before they are
-        solved together: a good start keeps the joint solve in the right basin."""
+        solved together: a good start keeps the joint solve in the right basin. False: no such patch."""
         self.pairs.append(rec)
         try:
             rows, idx = self._rows(only_last=True)
             if rows is None:
-                return
+                return False
             free_s = np.zeros(len(self.pairs), bool)
             free_s[-1] = True
             log_s = np.array([p.log_s if p.kind != "still" else 0.0 for p in self.pairs])
@@ -180,11 +182,20 @@ class WindowBackend:
             sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
             if np.isfinite(sol.log_s[-1]):
                 rec.log_s = float(sol.log_s[-1])
+            return True
         finally:
             self.pairs.pop()
 
-    def _host(self, rec: _Pair, grid) -> None:
-        """New patches at this pair's first frame: its best pixels, grouped on the refinement's patch grid."""
+    def _stand(self, rec: _Pair) -> None:
+        """Nothing measures this pair's step and its flow shows no parallax: the camera stands (or only turns)."""
+        rec.kind, rec.log_s, rec.obs, rec.fixed = "still", float("-inf"), {}, True
+        keep = self.patches["host"] != rec.serial
+        self.patches = {k: v[keep] for k, v in self.patches.items()}
+
+    def _host(self, rec: _Pair, grid) -> bool:
+        """New patches at this pair's first frame: its best pixels, grouped on the refinement's patch grid, each
+        with enough parallax to have a depth. Returns whether the pair shows parallax at all (a quarter of its
+        candidate patches above MIN_PARALLAX)."""
         from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
         from nfvo.pose.sampling import sample_pixels
 
@@ -192,13 +203,13 @@ class WindowBackend:
         s = sample_pixels(grid.nf, self.work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score,
                           seed=rec.pair.index0)
         if len(s) == 0:
-            return
+            return False
         label = grid_patches(s.uv, PATCH_FRACTION * self.work.width)
         counts = np.bincount(label)
         order = np.argsort(-counts, kind="stable")
         chosen = order[counts[order] >= MIN_PATCH_PIXELS][:HOST_PATCHES]
         if len(chosen) == 0:
-            return
+            return False
         offsets = np.full((len(chosen), PATCH_PIXELS, 2), np.nan)
         centers = np.zeros((len(chosen), 2))
         for i, lab in enumerate(chosen):
@@ -211,8 +222,8 @@ class WindowBackend:
                                               len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step
         seen = np.bincount(rows["uid"], minlength=len(index)) > 0
         keep = seen & (parallax >= MIN_PARALLAX)
-        if not keep.any():
-            return
+        if not keep.any() or keep.sum() < 0.25 * seen.sum():
+            return False
         uids = np.full(len(index), -1)
         uids[keep] = np.arange(self.next_uid, self.next_uid + int(keep.sum()))
         self.next_uid += int(keep.sum())
@@ -227,6 +238,7 @@ class WindowBackend:
                "alive": np.ones(n, bool), "center": centers[keep], "offsets": offsets[keep]}
         self.patches = {k: np.concatenate([self.patches[k], new[k]]) for k in _PATCH_FIELDS}
         rec.obs = {k: np.concatenate([rec.obs[k], rows[k]]) if rec.obs else rows[k] for k in rows}
+        return True
 
     def _track(self, nf, step: float) -> None:
         """Carry the alive patches' centres into the next frame with the pair's optical flow (the pair moves the
@@ -316,6 +328,21 @@ class WindowBackend:
         self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
         self.patches["depth"][idx[free_d]] = np.exp(-sol.log_d[free_d])
         self.patches["solved"][idx[free_d]] = True
+        self._cull(rows, idx, sol.residuals)
+
+    def _cull(self, rows: StepRows, idx: np.ndarray, residuals: np.ndarray) -> None:
+        """End the patches the solution does not explain (RMS residual above CULL_RMS expected errors: a track
+        that drifted, an occlusion, a moving object), and drop their rows from the window."""
+        count = np.bincount(rows.patch, minlength=len(idx))
+        rms = np.sqrt(np.bincount(rows.patch, residuals * residuals, len(idx)) / np.maximum(count, 1))
+        bad = self.patches["uid"][idx[rms > CULL_RMS]]
+        if len(bad) == 0:
+            return
+        self.patches["alive"][np.isin(self.patches["uid"], bad)] = False
+        for p in self.pairs:
+            if p.obs:
+                keep = ~np.isin(p.obs["uid"], bad)
+                p.obs = {k: v[keep] for k, v in p.obs.items()}
 
     def _links(self, rows: StepRows, idx: np.ndarray):
         """Pairs linked by a free patch seen in both (union-find roots), and the pairs a frozen patch sees."""
@@ -361,6 +388,7 @@ class WindowBackend:
         self._freeze(rec, s)
         pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel)
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
+                "still": rec.kind == "still",
                 "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}
         return FramePose(pair.index1, pair.t1, self.T.copy(), pair, info)
 

@@ -78,8 +78,8 @@ class StepPrior:
 @dataclass
 class StepSolution:
     """Result of :func:`solve_steps`: log_s (K,), log_d (P,) (fixed entries as given), the mean robust cost per
-    row at the start and at the solution, the residual evaluations used and whether scipy stopped on a
-    tolerance."""
+    row at the start and at the solution, the residual evaluations used, whether it stopped on its tolerance,
+    and the rows' residuals (R,) at the solution, in expected errors."""
 
     log_s: np.ndarray
     log_d: np.ndarray
@@ -87,6 +87,7 @@ class StepSolution:
     cost: float
     evaluations: int
     success: bool
+    residuals: np.ndarray
 
 
 def transfer_weights(R: np.ndarray, V: np.ndarray) -> np.ndarray:
@@ -257,7 +258,7 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
     prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors)
     x = prob.x0()
     if len(x) == 0 or len(rows) == 0:
-        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False)
+        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False, np.zeros(len(rows)))
     f = prob.residuals(x)
     cost = start = float(np.sum(np.log1p(f * f)))
     lam, evaluations, converged = 1e-4, 1, False
@@ -286,4 +287,4 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             break
     log_s_new, log_d_new = prob.unpack(x)
     n = len(f)
-    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged)
+    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)])
