@@ -67,7 +67,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts")
     p.add_argument("--only", default=None, help="comma-separated substrings of sequence names")
+    p.add_argument("--table", action="store_true", help="print the tables of benchmarks/out/track_speed.json only")
     a = p.parse_args()
+    if a.table:
+        print_tables(json.loads((OUT / "track_speed.json").read_text()))
+        return
     import cv2
 
     from nfvo.io.sequences import open_sequence
@@ -103,6 +107,7 @@ def main() -> None:
     results["end"] = machine_state()
     (OUT / "track_speed.json").write_text(json.dumps(results, indent=1, default=float))
     print_tables(results)
+    print("\nwrote benchmarks/out/track_speed.json")
 
 
 def print_tables(results: dict) -> None:
@@ -115,18 +120,23 @@ def print_tables(results: dict) -> None:
                           for name, v in seqs.items() for n, t in v["threads"].items())
     print(f"**This machine's OpenCV KLT rate: {klt_rates}.** Absolute rates differ 2-5x between machines; the ratio "
           "is the figure.\n")
-    print("| sequence | frames | size | threads | nfvo frames/s | KLT frames/s | **nfvo / KLT** | nfvo CPU ms/pair "
-          "| KLT CPU ms/pair |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| sequence | frames | size | threads | nfvo frames/s | KLT frames/s | **nfvo / KLT** | paired ratios "
+          "median (min-max) | nfvo CPU ms/pair | KLT CPU ms/pair |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, v in seqs.items():
         for n, t in v["threads"].items():
             m = t["median"]
             pairs = v["frames"] - 1
+            # each nfvo run against the KLT run right after it: the two saw nearly the same load
+            paired = [a["fps"] / b["fps"] for a, b in zip(t["nfvo_runs"], t["klt_runs"], strict=True)]
             print(f"| {name} | {v['frames']} | {v['size']} | {n} | {m['nfvo']['fps']:.2f} | {m['klt']['fps']:.1f} | "
-                  f"**{t['ratio']:.3f}** | {1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
+                  f"**{t['ratio']:.3f}** | {statistics.median(paired):.3f} ({min(paired):.3f}-{max(paired):.3f}) | "
+                  f"{1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
                   f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} |")
     stages = list(next(iter(next(iter(seqs.values()))["threads"].values()))["median"]["nfvo"]["stage_ms"])
-    print("\nnfvo ms/pair by stage (median over the runs; flow_wait: the solve waiting on the prefetched flow)\n")
+    print("\nnfvo ms/pair by stage (median over the runs). The flow of the next pair runs in a prefetch thread beside "
+          "the solve of this one, so the stages add up to more than the wall time; flow_wait: the solve waiting on "
+          "it.\n")
     print("| sequence | threads | " + " | ".join(stages) + " | wall ms/pair |")
     print("|---|---|" + "---|" * (len(stages) + 1))
     for name, v in seqs.items():
@@ -134,7 +144,6 @@ def print_tables(results: dict) -> None:
             st = t["median"]["nfvo"]["stage_ms"]
             print(f"| {name} | {n} | " + " | ".join(f"{st.get(k, float('nan')):.1f}" for k in stages) +
                   f" | {1e3 / t['median']['nfvo']['fps']:.0f} |")
-    print("\nwrote benchmarks/out/track_speed.json")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ The last row of the table is the worst over sequences of nfvo default / min(KLT,
 and ATE separately, with the sequence that gave it; below it, per sequence, those ratios and the window's scale
 consistency nfvo default ATE / nfvo scale=gt ATE. ``--loso`` checks a tuned choice by leaving one sequence out.
 
-    .venv/bin/python benchmarks/vo_suite.py                      # default rows: nfvo, scale=gt, KLT, ORB (~7 min)
-    .venv/bin/python benchmarks/vo_suite.py --methods all        # every start as well
+    .venv/bin/python benchmarks/vo_suite.py                      # nfvo, scale=gt, KLT, ORB (~5 min, 2 cores)
+    .venv/bin/python benchmarks/vo_suite.py --methods all        # every start as well (~10 min)
     .venv/bin/python benchmarks/vo_suite.py --methods nfvo --set max_rotation_change=4 --label rot4
     .venv/bin/python benchmarks/vo_suite.py --loso benchmarks/out/vo_suite.json benchmarks/out/vo_suite_rot4.json
     options: --only kitti,synth-drive  --frames 100  --size 640x480
