@@ -57,8 +57,9 @@ class ChainBackend:
         self.T = np.eye(4)
         return FramePose(index, timestamp, self.T.copy())
 
-    def push(self, pair, nf) -> list[FramePose]:
-        """The poses made final by one more pair (here: the pair's end frame)."""
+    def push(self, pair, nf, sample=None) -> list[FramePose]:
+        """The poses made final by one more pair (here: the pair's end frame). nf: the pair's NormalFlow;
+        sample: the frontend's refinement pixels of the pair (:func:`nfvo.pipeline.frontend.refine_sample`)."""
         self.T = self.T @ pair.T_rel
         return [FramePose(pair.index1, pair.t1, self.T.copy(), pair)]
 

@@ -405,6 +405,7 @@ class Frontend:
             import scipy.optimize  # noqa: F401  (its import, ~0.4 s, is start-up, not the first pair's time)
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
         self.prev_reliable = False
+        self.last_sample = None  # the refinement's pixels of the last pair
 
     def state(self) -> dict:
         """The memory of the previous pair, JSON-ready."""
@@ -460,8 +461,8 @@ class Frontend:
         prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
         start, ref = choose_starts(cfg, sample, nf, prior, self.prev, self.work.K, seed)
         clock.lap("init")
-        fine, patches = refine_sample(cfg, nf, self.work, seed) if cfg.refine == "patch" or cfg.init == "auto" \
-            else (None, None)
+        fine, patches = refine_sample(cfg, nf, self.work, seed)
+        self.last_sample = fine  # the backend hosts its patches on the same pixels
         if start is None or len(sample) < MIN_PIXELS:
             layer = LayerPose.failed("too_few_pixels")
         else:  # "auto" lets the refinement's own cost choose among the layer's solutions

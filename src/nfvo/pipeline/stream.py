@@ -135,7 +135,7 @@ class PoseStream:
             ms["flow"] = 1e3 * (time.perf_counter() - t)
         pair = self.frontend(f0, f1, ms, nf=nf)
         t = time.perf_counter()
-        poses = self.backend.push(pair, nf)
+        poses = self.backend.push(pair, nf, self.frontend.last_sample)
         ms["window"] = 1e3 * (time.perf_counter() - t)
         self.last_index = int(f1.index)
         self.pairs += 1

@@ -107,7 +107,7 @@ class WindowBackend:
         self.T = np.eye(4)
         return FramePose(index, timestamp, self.T.copy(), None, {})
 
-    def push(self, pair: PairResult, nf) -> list[FramePose]:
+    def push(self, pair: PairResult, nf, sample) -> list[FramePose]:
         rec = self._admit(pair)
         grid = _Sampler(nf, self.work)
         if rec.kind == "repeat":  # a guessed motion: no point can be carried through it
@@ -115,7 +115,7 @@ class WindowBackend:
         elif rec.kind == "moving":
             self._observe(rec, grid)
             measured = self._start_step(rec)
-            if not self._host(rec, grid) and not measured:
+            if not self._host(rec, grid, sample) and not measured:
                 self._stand(rec)
         self._track(nf, 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)))
         self.pairs.append(rec)
@@ -192,17 +192,13 @@ class WindowBackend:
         keep = self.patches["host"] != rec.serial
         self.patches = {k: v[keep] for k, v in self.patches.items()}
 
-    def _host(self, rec: _Pair, grid) -> bool:
-        """New patches at this pair's first frame: its best pixels, grouped on the refinement's patch grid, each
-        with enough parallax to have a depth. Returns whether the pair shows parallax at all (a quarter of its
-        candidate patches above MIN_PARALLAX)."""
+    def _host(self, rec: _Pair, grid, s) -> bool:
+        """New patches at this pair's first frame: its best pixels ``s`` (the frontend's refinement sample),
+        grouped on the refinement's patch grid, each with enough parallax to have a depth. Returns whether the
+        pair shows parallax at all (a quarter of its candidate patches above MIN_PARALLAX)."""
         from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
-        from nfvo.pose.sampling import sample_pixels
 
-        cfg = self.config
-        s = sample_pixels(grid.nf, self.work, max_pixels=cfg.refine_pixels, keep=cfg.refine_keep, score=cfg.score,
-                          seed=rec.pair.index0)
-        if len(s) == 0:
+        if s is None or len(s) == 0:
             return False
         label = grid_patches(s.uv, PATCH_FRACTION * self.work.width)
         counts = np.bincount(label)
