@@ -35,6 +35,7 @@ from nfvo.pipeline.config import TrackConfig
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
 FAILED_POLICY = "repeat-previous"  # the policy of a pair whose motion could not be measured
 FAILURE_FLAGS = ("too_few_pixels", "bad_start", "solver_error")
+STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -222,6 +223,20 @@ def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, ref_o
     if not np.isfinite(loss).any():
         return best, True
     return int(np.argmin(loss)), False
+
+
+def is_static(nf, sample) -> bool:
+    """The pair's normal flow is no larger than its own noise: median |n.g| over the layer's pixels at or below
+    the median expected error there (:data:`STATIC_FLOW_PX` for a flow without an error model).
+
+    Measured with NFlowNet: a standing camera (EuRoC) gives 0.2-2.3x its expected error (median 0.5), a car
+    rolling at 8 cm/frame (rendered, 320x240) 1.7-4x, the slowest pair of the real moving sequences 30x.
+    """
+    if len(sample) == 0:
+        return False
+    rows, cols = sample.uv[:, 1], sample.uv[:, 0]
+    noise = STATIC_FLOW_PX if nf.expected_error is None else float(np.median(nf.expected_error[rows, cols]))
+    return float(np.median(np.abs(nf.magnitude[rows, cols]))) <= noise
 
 
 def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=None) -> LayerPose:
@@ -465,6 +480,8 @@ class Frontend:
         self.last_sample = fine  # the backend hosts its patches on the same pixels
         if start is None or len(sample) < MIN_PIXELS:
             layer = LayerPose.failed("too_few_pixels")
+        elif is_static(nf, sample):
+            layer = LayerPose(np.zeros(3), np.zeros(3), 0.0, 0.0, 0, True, False, ("no_motion",), "none")
         else:  # "auto" lets the refinement's own cost choose among the layer's solutions
             rank = (lambda V, O: patch_costs(fine, patches, V, O)) if cfg.init == "auto" else None
             layer = solve_layer(cfg, sample, start, ref, rank)

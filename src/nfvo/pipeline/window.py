@@ -38,6 +38,7 @@ BORDER = 4  # px: observed pixels stay this far inside the image
 CULL_RMS = 3.0  # expected errors: a patch whose rows the solve leaves worse than this ends
 SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls one sigma
 MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
+STILL = ("static", "pure-rotation")  # measured, and without a translation
 REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
 STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 31))  # a new pair's step relative to the last one, scanned first
 
@@ -144,11 +145,15 @@ class WindowBackend:
     # --- steps of one push ------------------------------------------------------------------------
     def _admit(self, pair: PairResult) -> _Pair:
         translates = np.linalg.norm(pair.V) > 0 and pair.scale > 0
-        kind = "still" if not translates else "moving" if pair.policy in MOVING else "repeat"
+        if pair.policy in MOVING or pair.policy in STILL:
+            kind = "moving" if translates and pair.policy in MOVING else "still"
+        else:
+            kind = "repeat"  # a guessed motion (``prior``, ``repeat-previous``), with or without a translation
         # a moving pair starts at the previous step (its scan looks around it); a guessed one repeats the recent
-        previous = next((p.log_s for p in reversed(self.pairs) if p.kind != "still"), None)
+        previous = next((p.log_s for p in reversed(self.pairs) if np.isfinite(p.log_s)), None)
         start = previous if kind == "moving" else self._reference(len(self.pairs))
-        log_s = float("-inf") if kind == "still" else start if start is not None else float(np.log(pair.scale))
+        log_s = float("-inf") if kind == "still" or not translates else (
+            start if start is not None else float(np.log(pair.scale)))
         rec = _Pair(self.serial, pair, kind, log_s, fixed=kind != "moving")
         self.serial += 1
         return rec
@@ -176,7 +181,7 @@ class WindowBackend:
                 return False
             free_s = np.zeros(len(self.pairs), bool)
             free_s[-1] = True
-            log_s = np.array([p.log_s if p.kind != "still" else 0.0 for p in self.pairs])
+            log_s = np.array([p.log_s if np.isfinite(p.log_s) else 0.0 for p in self.pairs])  # V = 0 where not finite
             log_d = self.patches["log_d"][idx]
             log_s[-1] = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
             sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
@@ -312,7 +317,7 @@ class WindowBackend:
         self._anchor_unlinked(anchored, links)
         K = len(self.pairs)
         free_s = np.array([p.kind == "moving" and not p.fixed for p in self.pairs])
-        log_s = np.array([p.log_s if p.kind != "still" else 0.0 for p in self.pairs])
+        log_s = np.array([p.log_s if np.isfinite(p.log_s) else 0.0 for p in self.pairs])  # V = 0 where not finite
         free_d = ~self.patches["frozen"][idx]
         moving = [k for k in range(K) if self.pairs[k].kind == "moving"]
         smooth = [StepPrior((a, b), (-1.0, 1.0), 0.0, SMOOTH_SIGMA)
@@ -376,7 +381,7 @@ class WindowBackend:
     def _leave(self) -> FramePose:
         """The oldest pair leaves the window: its pose is final; its patches' points are frozen."""
         rec = self.pairs.pop(0)
-        s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0
+        s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0  # exp(-inf) = 0: no translation
         T_rel = discrete_from_velocity(s * rec.V, rec.pair.Omega)[0]
         self.T = self.T @ T_rel
         if rec.kind == "moving" and not rec.reset:
