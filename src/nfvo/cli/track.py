@@ -9,53 +9,61 @@ import click
 from nfvo.choices import DEVICES, INITS, OUTPUT_FORMATS, REFINES, SCALES, SCORES, TRACK_FLOWS, WEIGHTINGS
 from nfvo.cli._common import console, print_json, progress, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
+from nfvo.pipeline.config import TrackConfig
 
+_D = TrackConfig()  # every option's default is the library's (one place decides them)
 _PIPELINE = [
-    click.option("--flow", type=click.Choice(TRACK_FLOWS), default="auto", show_default=True,
+    click.option("--flow", type=click.Choice(TRACK_FLOWS), default=_D.flow, show_default=True,
                  help="Normal flow: auto = NFlowNet when its checkpoint is shipped, else dis-medium; "
                       "groundtruth = from depth + ground-truth poses (evaluation upper bound)."),
     click.option("--weights", type=click.Path(dir_okay=False), default=None,
                  help="NFlowNet checkpoint (implies --flow nflownet) [default: shipped]."),
     click.option("--posenet-weights", type=click.Path(dir_okay=False), default=None,
                  help="PoseNet checkpoint [default: shipped]."),
-    click.option("--init", type=click.Choice(INITS), default="posenet", show_default=True,
-                 help="Start of the cheirality layer: PoseNet's pose (+ the previous pair's), a coarse search "
-                      "over translation directions, the previous pair's solution, or the five-point essential "
-                      "matrix of the flow estimator's own optical flow (+ the previous pair's; best on road "
-                      "footage such as KITTI)."),
-    click.option("--scale", type=click.Choice(SCALES), default="window", show_default=True,
+    click.option("--init", type=click.Choice(INITS), default=_D.init, show_default=True,
+                 help="Start of the cheirality layer: auto = every start there is (the five-point essential "
+                      "matrix of the flow's own optical flow, the previous pair's motion, PoseNet's with "
+                      "--posenet), the trust region centred on the data's, the refinement's cost choosing; "
+                      "posenet = PoseNet's pose (+ the previous pair's); search = a coarse search over "
+                      "translation directions; constant-velocity = the previous pair's; essential = the "
+                      "five-point start (+ the previous pair's)."),
+    click.option("--posenet/--no-posenet", default=_D.posenet, show_default=True,
+                 help="Load PoseNet for --init auto (one more start) and --scale window (its first step sets "
+                      "the trajectory's unit, roughly metres where PoseNet is right; without it the unit is "
+                      "the first step)."),
+    click.option("--scale", type=click.Choice(SCALES), default=_D.scale, show_default=True,
                  help="Step lengths: window = measured against each other through patch depths shared by the "
-                      "last --window frames (the first step is PoseNet's, so the unit is roughly metres where "
-                      "PoseNet is right); posenet = PoseNet's |V| pair by pair; gt = the ground truth's "
+                      "last --window frames (the unit is the first step: PoseNet's with --posenet, else 1); "
+                      "posenet = PoseNet's |V| pair by pair; gt = the ground truth's "
                       "(evaluation protocol: needs ground truth); none = unit steps."),
-    click.option("--window", type=click.IntRange(min=2), default=6, show_default=True,
+    click.option("--window", type=click.IntRange(min=2), default=_D.window, show_default=True,
                  help="Frames whose step lengths are solved together with --scale window; a pose is written "
                       "once it leaves the window."),
-    click.option("--work-width", type=click.IntRange(min=32), default=640, show_default=True,
+    click.option("--work-width", type=click.IntRange(min=32), default=_D.work_width, show_default=True,
                  help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
                       "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),
-    click.option("--work-height", type=click.IntRange(min=32), default=240, show_default=True,
+    click.option("--work-height", type=click.IntRange(min=32), default=_D.work_height, show_default=True,
                  help="See --work-width."),
-    click.option("--max-pixels", type=click.IntRange(min=30), default=4000, show_default=True,
+    click.option("--max-pixels", type=click.IntRange(min=30), default=_D.max_pixels, show_default=True,
                  help="Pixels the cheirality layer sees per pair."),
-    click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
+    click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=_D.keep, show_default=True,
                  help="Fraction of valid pixels kept by --score before sampling --max-pixels."),
-    click.option("--score", type=click.Choice(SCORES), default="confidence", show_default=True,
+    click.option("--score", type=click.Choice(SCORES), default=_D.score, show_default=True,
                  help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet's error head; "
                       "for an external flow such as dis-medium the learned scorer nfvo.flow.confidence, which "
                       "costs one backward flow and a small network per pair)."),
-    click.option("--weighting", type=click.Choice(WEIGHTINGS), default="uniform",
+    click.option("--weighting", type=click.Choice(WEIGHTINGS), default=_D.weighting,
                  show_default=True, help="Per-pixel weights in the cheirality loss."),
-    click.option("--refine", type=click.Choice(REFINES), default="patch", show_default=True,
+    click.option("--refine", type=click.Choice(REFINES), default=_D.refine, show_default=True,
                  help="Refine the layer's pose with one positive inverse depth per image patch "
                       "(nfvo.pose.patchdepth), on the best --refine-keep pixels by --score."),
-    click.option("--refine-keep", type=click.FloatRange(0, 1, min_open=True), default=0.25, show_default=True,
+    click.option("--refine-keep", type=click.FloatRange(0, 1, min_open=True), default=_D.refine_keep, show_default=True,
                  help="Fraction of valid pixels the refinement keeps by --score."),
-    click.option("--refine-pixels", type=click.IntRange(min=30), default=8000, show_default=True,
+    click.option("--refine-pixels", type=click.IntRange(min=30), default=_D.refine_pixels, show_default=True,
                  help="Pixels the refinement sees per pair."),
-    click.option("--device", type=click.Choice(DEVICES), default="cpu", show_default=True,
+    click.option("--device", type=click.Choice(DEVICES), default=_D.device, show_default=True,
                  help="Where the networks run."),
-    click.option("--prefetch/--no-prefetch", default=True, show_default=True,
+    click.option("--prefetch/--no-prefetch", default=_D.prefetch, show_default=True,
                  help="Compute the next pair's normal flow in a second thread while this pair is solved (same "
                       "output; faster with a free core, slower on a saturated CPU)."),
 ]
@@ -76,7 +84,7 @@ def config_from(o: dict):
     weights = o.pop("weights")
     if weights is not None and flow == "auto":
         flow = "nflownet"
-    names = ("init", "scale", "window", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
+    names = ("init", "posenet", "scale", "window", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
              "weighting", "refine", "refine_keep", "refine_pixels", "device", "prefetch")
     return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
 

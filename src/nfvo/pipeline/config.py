@@ -26,6 +26,9 @@ class TrackConfig:
             ground truth: evaluation protocol), ``none`` (unit steps).
         window: frames solved together for ``scale=window`` (2 = each new pair against the patches of the pairs
             before it only); poses are written once they leave the window.
+        posenet: load PoseNet for ``init=auto`` (one more start) and ``scale=window`` (its first step sets the
+            trajectory's unit, roughly metric where PoseNet is right); ``init=posenet`` and ``scale=posenet``
+            load it anyway.
         posenet_weights: PoseNet checkpoint (None: shipped).
         work_width, work_height: flow and pose run on the frames shrunk (area, aspect kept, intrinsics scaled) to
             fit in this box, never enlarged: 640x480 -> 320x240, KITTI's 1241x376 -> 640x194. A height box keeps
@@ -53,6 +56,7 @@ class TrackConfig:
     init: str = "posenet"
     scale: str = "window"
     window: int = 6
+    posenet: bool = False
     posenet_weights: str | None = None
     work_width: int = 640
     work_height: int = 240

@@ -407,7 +407,7 @@ class Frontend:
         if method is not None:
             self.flow = NormalFlowEstimator(self.flow_method, config.flow_weights if method.takes_weights else None)
         self.posenet = None
-        if config.init == "posenet" or config.scale == "posenet":
+        if config.posenet or config.init == "posenet" or config.scale == "posenet":
             from nfvo.pose.posenet import load_posenet
 
             self.posenet = load_posenet(config.posenet_weights, device=config.device)
