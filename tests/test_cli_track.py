@@ -108,3 +108,120 @@ def test_track_with_essential_start_on_the_example(tmp_path):
     summary = json.loads(r.output)
     assert summary["inits"].get("essential", 0) > 0
     assert np.isfinite(read_trajectory(out, "tum").poses).all()
+
+
+def _frames(tmp_path, images, name="frames"):
+    folder = tmp_path / name
+    folder.mkdir()
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), img)
+    return folder
+
+
+def _example_images(n=20):
+    return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))[:n]]
+
+
+def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "same.txt"
+    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out)]
+    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lock = tmp_path / "same.txt.lock"
+    for _ in range(600):  # the first run holds the lock from before its first frame to its rename
+        if lock.exists() or first.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert lock.exists(), "the first run never took the lock"
+    second = subprocess.run(cmd, capture_output=True, text=True)
+    assert first.wait(timeout=300) == 0, first.stderr.read()
+    assert second.returncode == 2 and "is writing this output" in second.stderr
+    assert "Traceback" not in second.stderr and len(second.stderr.strip().splitlines()) == 1
+    assert len(read_trajectory(out, "tum")) == 20  # the first run's output is whole
+    assert not lock.exists() and not list(tmp_path.glob("same.txt.partial*"))
+    # a lock left by a killed run (its process is gone) is taken over
+    lock.write_text(f"{2**22 + os.getpid()} {os.uname().nodename}")
+    r = _run(["track", str(EXAMPLE), *CALIB, *FAST, "--gt", str(EXAMPLE / "pose_left.txt"), "--stop", "4",
+              "--out", str(out)])
+    assert r.exit_code == 0 and not lock.exists()
+
+
+def test_total_failure_is_an_error_not_identity_poses(tmp_path):
+    black = np.zeros((240, 320, 3), np.uint8)
+    folder = _frames(tmp_path, [black] * 6)
+    out = tmp_path / "traj.txt"
+    r = CliRunner().invoke(cli, ["track", str(folder), "--fov", "90", "--flow", "dis-fast", "--out", str(out)])
+    assert r.exit_code == 2 and "no pair of the sequence could be measured" in r.stderr, r.output
+    assert not out.exists() and not list(tmp_path.glob("traj.txt*"))
+
+
+def test_pose_counts_are_what_was_written(tmp_path):
+    images = _example_images(10)
+    folder = _frames(tmp_path, images)
+    (folder / "000004.png").write_bytes(b"not a png")  # one unreadable frame, skipped
+    out = tmp_path / "traj.txt"
+    r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, "--flow", "dis-fast", "--skip-bad", "--out", str(out),
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["poses"] == len(read_trajectory(out, "tum")) == 9 and d["frames"] == 10
+    assert "wrote 9 poses for 10 selected frames" in r.stderr
+    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--start", "17",
+                                 "--out", str(out), "--json"])
+    assert json.loads(r.stdout)["poses"] == len(read_trajectory(out, "tum")) == 3
+
+
+def test_kitti_format_output_reads_back(tmp_path):
+    tum, kitti = tmp_path / "t.txt", tmp_path / "k.txt"
+    for out, fmt in ((tum, "tum"), (kitti, "kitti")):
+        r = _run(["track", str(EXAMPLE), *CALIB, *FAST, "--gt", str(EXAMPLE / "pose_left.txt"), "--stop", "6",
+                  "--format", fmt, "--out", str(out)])
+        assert r.exit_code == 0, r.output
+    a, b = read_trajectory(tum, "tum"), read_trajectory(kitti, "kitti")
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-12)
+    assert len(kitti.read_text().split("\n")[0].split()) == 12
+
+
+def test_outside_a_terminal_progress_is_plain_lines_before_the_end(tmp_path):
+    import subprocess
+    import sys
+
+    deep = tmp_path / ("a-rather-long-folder-name-" * 4) / "traj.txt"
+    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(deep)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env={**__import__("os").environ, "COLUMNS": "80"})
+    assert p.returncode == 0, p.stderr
+    progress = [ln for ln in p.stderr.splitlines() if ln.startswith("track: ")]
+    assert len(progress) >= 3 and "/20 frames" in progress[0]  # a line every tenth of the run
+    assert str(deep) in p.stdout  # the summary is not wrapped in mid-path
+
+
+def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "traj.txt"
+    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    partial = tmp_path / "traj.txt.partial"
+    for _ in range(600):
+        if partial.exists() and len(partial.read_text().splitlines()) > 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Aborted" not in err and "Traceback" not in err
+    r = _run(["track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out), "--resume"])
+    assert r.exit_code == 0 and len(read_trajectory(out, "tum")) == 20
+
+
+def test_pose_summary_is_words_not_a_dict(tmp_path):
+    r = _run(["pose", str(EXAMPLE), *CALIB, *FAST, "--gt", str(EXAMPLE / "pose_left.txt"), "--stop", "5",
+              "--out", str(tmp_path / "rel.csv")])
+    assert r.exit_code == 0 and "{" not in r.stdout and "solved" in r.stdout
