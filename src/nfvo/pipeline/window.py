@@ -25,7 +25,15 @@ from nfvo.geometry.lie import so3_exp
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.frontend import PairResult
-from nfvo.pose.steps import StepPrior, StepRows, host_inverse_depth, pair_rotations, scan_step, solve_steps
+from nfvo.pose.steps import (
+    LOG_D_LIMIT,
+    StepPrior,
+    StepRows,
+    host_inverse_depth,
+    pair_rotations,
+    scan_step,
+    solve_steps,
+)
 
 HOST_PATCHES = 48  # patches a moving pair hosts
 PATCH_PIXELS = 6  # pixels observed per patch
@@ -289,9 +297,10 @@ class WindowBackend:
         uid = np.concatenate([self.pairs[k].obs["uid"] for k in use])
         pair = np.concatenate([np.full(len(self.pairs[k].obs["uid"]), k) for k in use])
         p = self.patches
-        table = np.minimum(np.searchsorted(p["uid"], uid), max(len(p["uid"]) - 1, 0))
-        keep = (len(p["uid"]) > 0) & (p["uid"][table] == uid) if len(p["uid"]) else np.zeros(len(uid), bool)
-        keep &= p["anchor"][table] - first <= pair
+        if len(p["uid"]) == 0:
+            return None, None
+        table = np.minimum(np.searchsorted(p["uid"], uid), len(p["uid"]) - 1)
+        keep = (p["uid"][table] == uid) & (p["anchor"][table] - first <= pair)
         if only_last:
             keep &= p["frozen"][table] | p["solved"][table]
         else:
@@ -400,7 +409,7 @@ class WindowBackend:
         if rec.kind == "moving":  # a depth never solved keeps its host estimate at the final step
             unsolved = at[~p["solved"][at] & ~p["frozen"][at]]
             p["log_d"][unsolved] = p["log_rho"][unsolved] - rec.log_s
-        X = p["B"][at] / np.exp(p["log_d"][at])[:, None]
+        X = p["B"][at] / np.exp(np.clip(p["log_d"][at], -LOG_D_LIMIT, LOG_D_LIMIT))[:, None]
         p["B"][at] = (X - s * rec.V) @ rec.R  # R^T (X - s V), row by row
         p["log_d"][at] = 0.0
         p["frozen"][at] = True
