@@ -22,7 +22,6 @@ region's reference) and :func:`select_in_trust_region` (which solution is kept).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -31,115 +30,10 @@ from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
 from nfvo.pipeline.config import TrackConfig
+from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
-FAILED_POLICY = "repeat-previous"  # the policy of a pair whose motion could not be measured
-FAILURE_FLAGS = ("too_few_pixels", "bad_start", "solver_error")
 STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
-
-
-@dataclass(frozen=True, kw_only=True)
-class PairResult:
-    """One frame pair (i -> j) after the whole frontend.
-
-    Attributes:
-        index0, index1: frame positions in the sequence; t0, t1: their timestamps (s).
-        V: (3,) unit translation direction, camera frame at i (zero for static / pure-rotation pairs).
-        scale: metres per frame applied to V (1 for ``scale=none``).
-        Omega: (3,) rad/frame, camera frame at i.
-        T_rel: (4, 4) pose of camera j in camera i's frame as chained.
-        loss, violation_rate, iterations, converged, reliable: the cheirality layer's diagnostics.
-        flags: degeneracy flags that were set (:data:`LAYER_FLAGS`, ``solver_error``, ``rotation_jump``).
-        init: which start won (``posenet``, ``previous``, ``search``, ``essential``, ``none``); policy: what the
-            chain used (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
-        valid_pixels: pixels the layer used. refined: the patch-depth refinement's pose was taken.
-        ms: per-stage milliseconds.
-    """
-
-    index0: int
-    index1: int
-    t0: float
-    t1: float
-    V: np.ndarray
-    scale: float
-    Omega: np.ndarray
-    T_rel: np.ndarray
-    loss: float
-    violation_rate: float
-    iterations: int
-    converged: bool
-    reliable: bool
-    flags: tuple[str, ...]
-    init: str
-    policy: str
-    valid_pixels: int
-    refined: bool = False
-    ms: dict = field(default_factory=dict)
-
-    @property
-    def failed(self) -> bool:
-        """The pair's motion could not be measured (its pose repeats the previous pair's)."""
-        return self.policy == FAILED_POLICY and any(f in FAILURE_FLAGS for f in self.flags)
-
-    def row(self) -> dict:
-        """Flat dict for CSV / JSON (keys :data:`CSV_COLUMNS`)."""
-        return {name: get(self) for name, get in _COLUMNS.items()}
-
-    def to_state(self) -> dict:
-        """Every field, JSON-ready (arrays as lists), for a resume checkpoint."""
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        return {**d, "V": self.V.tolist(), "Omega": self.Omega.tolist(), "T_rel": self.T_rel.tolist(),
-                "flags": list(self.flags)}
-
-    @classmethod
-    def from_state(cls, d: dict) -> PairResult:
-        """Inverse of :meth:`to_state`."""
-        arrays = {k: np.array(d[k], np.float64) for k in ("V", "Omega", "T_rel")}
-        return cls(**{**d, **arrays, "flags": tuple(d["flags"])})
-
-
-_COLUMNS = {
-    "index0": lambda p: p.index0, "index1": lambda p: p.index1, "t0": lambda p: p.t0, "t1": lambda p: p.t1,
-    "vx": lambda p: float(p.V[0]), "vy": lambda p: float(p.V[1]), "vz": lambda p: float(p.V[2]),
-    "scale": lambda p: p.scale,
-    "wx": lambda p: float(p.Omega[0]), "wy": lambda p: float(p.Omega[1]), "wz": lambda p: float(p.Omega[2]),
-    "loss": lambda p: p.loss, "violation_rate": lambda p: p.violation_rate, "iterations": lambda p: p.iterations,
-    "converged": lambda p: p.converged, "reliable": lambda p: p.reliable, "flags": lambda p: "|".join(p.flags),
-    "init": lambda p: p.init, "policy": lambda p: p.policy, "valid_pixels": lambda p: p.valid_pixels,
-    "refined": lambda p: p.refined,
-}
-CSV_COLUMNS = tuple(_COLUMNS)
-
-
-@dataclass(frozen=True)
-class LayerPose:
-    """The layer's chosen solution of one pair: V (3,) unit and Omega (3,) rad/frame (camera frame at i), its
-    diagnostics, the flags that were set and the name of the start it came from."""
-
-    V: np.ndarray
-    Omega: np.ndarray
-    loss: float
-    violation_rate: float
-    iterations: int
-    converged: bool
-    reliable: bool
-    flags: tuple[str, ...]
-    init: str
-
-    @classmethod
-    def failed(cls, flag: str) -> LayerPose:
-        """No solution: NaN motion for a numerical failure, zero motion otherwise."""
-        fill = np.nan if flag == "solver_error" else 0.0
-        return cls(np.full(3, fill), np.full(3, fill), float("nan"), float("nan"), 0, False, False, (flag,), "none")
-
-
-@dataclass
-class Reference:
-    """The start the trust region is centred on: V (3,), Omega (3,) rad/frame, and its name."""
-
-    V: np.ndarray
-    Omega: np.ndarray
-    name: str
 
 
 # ----------------------------------------------------------------------------------------------- steps
@@ -497,8 +391,6 @@ class Frontend:
         t, w = velocity_from_discrete(T_rel[None])
         self.prev, self.prev_reliable = (t[0], w[0]), policy == "solved" and layer.reliable
         return PairResult(index0=int(f0.index), index1=int(f1.index), t0=float(f0.timestamp),
-                          t1=float(f1.timestamp), V=V, scale=float(scale), Omega=Om, T_rel=T_rel, loss=layer.loss,
-                          violation_rate=layer.violation_rate, iterations=layer.iterations,
-                          converged=layer.converged, reliable=layer.reliable, flags=layer.flags, init=layer.init,
+                          t1=float(f1.timestamp), V=V, scale=float(scale), Omega=Om, T_rel=T_rel, layer=layer,
                           policy=policy, valid_pixels=len(sample), refined=refined, ms=ms)
 

@@ -19,8 +19,9 @@ from dataclasses import asdict, dataclass, field
 from nfvo.errors import InputError, NfvoError
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
-from nfvo.pipeline.frontend import CSV_COLUMNS, Frontend
+from nfvo.pipeline.frontend import Frontend
 from nfvo.pipeline.output import OUTPUT_FORMATS, RunFiles, pose_line
+from nfvo.pipeline.pair import CSV_COLUMNS
 from nfvo.pipeline.stream import PoseStream, StreamState
 
 CHECKPOINT_SECONDS = 2.0  # a lagging backend's state is larger: checkpoint it at most this often

@@ -24,7 +24,7 @@ import numpy as np
 from nfvo.geometry.lie import so3_exp
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.backend import FramePose
-from nfvo.pipeline.frontend import PairResult
+from nfvo.pipeline.pair import PairResult
 from nfvo.pose.steps import (
     LOG_D_LIMIT,
     StepPrior,
