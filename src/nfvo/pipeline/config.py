@@ -53,7 +53,7 @@ class TrackConfig:
 
     flow: str = "auto"
     flow_weights: str | None = None
-    init: str = "posenet"
+    init: str = "auto"
     scale: str = "window"
     window: int = 6
     posenet: bool = False

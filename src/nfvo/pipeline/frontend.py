@@ -49,9 +49,10 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
 
     ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
-    PoseNet's pose, the previous pair's motion), centres the trust region on the first of them that exists (the
-    data's, where the flow gives one: not a learned prior), and lets the refinement's own cost choose among the
-    layer's solutions (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their
+    PoseNet's pose with ``posenet``, the previous pair's motion, the best pure rotation where the essential
+    matrix fails, the coarse search),
+    accepts a solution near any of them but the search's (:func:`trust_excess`), and lets the refinement's own
+    cost choose among the layer's solutions (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their
     start first (the reference), followed by the previous pair's; ``search`` needs no prior at all.
 
     Args:
@@ -64,7 +65,7 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
         seed: the pair's seed (RANSAC, sampling).
     """
     from nfvo.pose.cheirality import MIN_PIXELS
-    from nfvo.pose.init import Start, essential_start, search_starts
+    from nfvo.pose.init import Start, essential_start, rotation_start, search_starts
 
     V, O, names = [], [], []
 
@@ -81,7 +82,10 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     moving_prev = prev is not None and np.linalg.norm(prev[0]) > 0
     if moving_prev and (cfg.init == "constant-velocity" or (cfg.init != "search" and cfg.previous_start)):
         add(*prev, "previous")
-    if (cfg.init == "search" or not names) and len(sample) >= MIN_PIXELS:
+    if cfg.init == "auto" and "essential" not in names and len(sample) >= MIN_PIXELS:  # no parallax to see
+        add(prev[0] if moving_prev else np.array([0.0, 0.0, 1.0]), rotation_start(sample.n, sample.g, sample.xy),
+            "rotation")
+    if (cfg.init in ("search", "auto") or not names) and len(sample) >= MIN_PIXELS:
         sub = slice(None, None, max(1, len(sample) // 800))  # the search needs no more pixels than this
         sv, so = search_starts(sample.n[sub], sample.g[sub], sample.xy[sub], sample.weights[sub],
                                directions=cfg.search_directions, best=cfg.search_best,
@@ -90,13 +94,29 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
             add(v, o, "search")
     if not names:
         return None, None
-    ref = Reference(V[0], O[0], names[0]) if cfg.init != "search" and names[0] != "search" else None
+    ref = None
+    if cfg.init != "search" and names[0] != "search":
+        # auto: near any start but the coarse search's (a grid guess; on KITTI it offers the spurious yaw minimum)
+        trusted = [o for o, name in zip(O, names, strict=True) if name != "search"]
+        ref = Reference(V[0], O[0], names[0], np.stack(trusted) if cfg.init == "auto" else O[0][None])
     return Start(np.stack(V), np.stack(O), names), ref
 
 
-def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, ref_omega: np.ndarray | None,
+TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
+
+
+def trust_excess(Omega: np.ndarray, centres: np.ndarray, limit_deg: float) -> np.ndarray:
+    """(K,) how far (rad/frame) each rotation Omega (K, 3) lies outside the trust region: the union of balls
+    around ``centres`` (M, 3) rad/frame of radius max(``limit_deg``, TRUST_FRACTION x the centre's rotation) —
+    a fast turn is measured less precisely, so its ball is larger; <= 0 inside."""
+    Omega, centres = np.atleast_2d(np.asarray(Omega, np.float64)), np.atleast_2d(np.asarray(centres, np.float64))
+    radius = np.maximum(np.radians(limit_deg), TRUST_FRACTION * np.linalg.norm(centres, axis=1))
+    return (np.linalg.norm(Omega[:, None] - centres[None], axis=2) - radius[None]).min(1)
+
+
+def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, centres: np.ndarray | None,
                            limit_deg: float | None) -> tuple[int, bool]:
-    """The lowest-loss solution whose Omega is within ``limit_deg`` of the reference's; (index, jumped).
+    """The lowest-loss solution whose Omega lies in the trust region (:func:`trust_excess`); (index, jumped).
 
     The cheirality objective alone has spurious near-zero minima at large rotations traded against a lateral
     translation (the two fields look alike in a narrow field of view: on KITTI it prefers ~11 deg/frame of
@@ -105,15 +125,14 @@ def select_in_trust_region(Omega: np.ndarray, loss: np.ndarray, best: int, ref_o
     Args:
         Omega: (K, 3) rad/frame, the layer's solutions from each start. loss: (K,) their losses (NaN = failed).
         best: the index of the lowest loss overall (returned when there is no reference or limit).
-        ref_omega: (3,) rad/frame, the reference start's rotation, or None.
+        centres: (M, 3) or (3,) rad/frame, the rotations the region is centred on (:class:`Reference`), or None.
         limit_deg: the trust region's radius, deg/frame, or None.
     Returns:
         (index, jumped): jumped is True when every solution left the region (the index is then ``best``).
     """
-    if ref_omega is None or limit_deg is None:
+    if centres is None or limit_deg is None:
         return best, False
-    dist = np.linalg.norm(np.asarray(Omega, np.float64) - ref_omega, axis=1)
-    loss = np.where(np.isfinite(loss) & (dist <= np.radians(limit_deg)), loss, np.inf)
+    loss = np.where(np.isfinite(loss) & (trust_excess(Omega, centres, limit_deg) <= 0), loss, np.inf)
     if not np.isfinite(loss).any():
         return best, True
     return int(np.argmin(loss)), False
@@ -150,7 +169,7 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     Omega = res.Omega.double().numpy()
     score = res.loss.double().numpy() if rank is None else rank(res.V.double().numpy(), Omega)
     k = int(np.argmin(np.where(np.isfinite(score), score, np.inf))) if rank is not None else k
-    k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.Omega, cfg.max_rotation_change)
+    k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.centres, cfg.max_rotation_change)
     row = res[k]
     flags = tuple(f for f in LAYER_FLAGS if row[f])
     pose = LayerPose(np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64), float(row["loss"]),
@@ -188,10 +207,10 @@ def patch_costs(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -
 
 
 def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om: np.ndarray,
-                ref_omega: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
+                centres: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
     """(V, Omega, taken) after :func:`nfvo.pose.patchdepth.patch_depth_pose` from the layer's (V, Omega) (camera
     frame at i, unit V, rad/frame) on the refinement's sample (:func:`refine_sample`); the layer's pose where
-    there are too few pixels or the refined rotation leaves the trust region around ``ref_omega``."""
+    there are too few pixels or the refined rotation leaves the trust region around ``centres`` (M, 3)."""
     from nfvo.pose.cheirality import MIN_PIXELS
     from nfvo.pose.patchdepth import patch_depth_pose
 
@@ -201,7 +220,7 @@ def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om
     r = patch_depth_pose(s.n, s.g, s.xy, patches, V, Om, sigma=s.sigma)
     limit = cfg.max_rotation_change
     if not (np.isfinite(r.V).all() and np.isfinite(r.Omega).all()) or (
-            ref_omega is not None and limit is not None and np.linalg.norm(r.Omega - ref_omega) > np.radians(limit)):
+            centres is not None and limit is not None and trust_excess(r.Omega, centres, limit)[0] > 0):
         return V, Om, False
     return r.V, r.Omega, True
 
@@ -382,7 +401,7 @@ class Frontend:
         clock.lap("solve")
         V, Om, refined = layer.V, layer.Omega, False
         if cfg.refine == "patch" and not layer.flags and np.isfinite(V).all() and np.isfinite(Om).all():
-            V, Om, refined = refine_pose(cfg, fine, patches, V, Om, None if ref is None else ref.Omega)
+            V, Om, refined = refine_pose(cfg, fine, patches, V, Om, None if ref is None else ref.centres)
         clock.lap("refine")
         scale = step_length(cfg.scale, f0, f1, prior, self.prev)
         V, scale, Om, policy = degenerate_policy(V, scale, Om, layer.flags, layer.reliable, self.prev,

@@ -45,11 +45,13 @@ class LayerPose:
 
 @dataclass
 class Reference:
-    """The start the trust region is centred on: V (3,), Omega (3,) rad/frame, and its name."""
+    """The trust region of one pair: the start it falls back on (V (3,), Omega (3,) rad/frame, its name) and
+    the rotations it is centred on, ``centres`` (M, 3) rad/frame (a solution may lie near any of them)."""
 
     V: np.ndarray
     Omega: np.ndarray
     name: str
+    centres: np.ndarray
 
 
 @dataclass(frozen=True, kw_only=True)

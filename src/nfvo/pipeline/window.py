@@ -22,7 +22,7 @@ import dataclasses
 import numpy as np
 
 from nfvo.geometry.lie import so3_exp
-from nfvo.geometry.motion import discrete_from_velocity
+from nfvo.geometry.motion import discrete_from_velocity, gradient_rows
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.pair import PairResult
 from nfvo.pose.steps import (
@@ -40,6 +40,7 @@ PATCH_PIXELS = 6  # pixels observed per patch
 MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that pair
 MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
 TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of its depths since its host frame
+ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -157,9 +158,11 @@ class WindowBackend:
             kind = "moving" if translates and pair.policy in MOVING else "still"
         else:
             kind = "repeat"  # a guessed motion (``prior``, ``repeat-previous``), with or without a translation
-        # a moving pair starts at the previous step (its scan looks around it); a guessed one repeats the recent
-        previous = next((p.log_s for p in reversed(self.pairs) if np.isfinite(p.log_s)), None)
-        start = previous if kind == "moving" else self._reference(len(self.pairs))
+        # a moving pair starts at the previous step (its scan looks around it); a guessed one repeats it (the
+        # frontend's constant velocity)
+        previous = next((p.log_s for p in reversed(self.pairs) if np.isfinite(p.log_s)),
+                        self.recent[-1] if self.recent else None)
+        start = previous
         log_s = float("-inf") if kind == "still" or not translates else (
             start if start is not None else float(np.log(pair.scale)))
         rec = _Pair(self.serial, pair, kind, log_s, fixed=kind != "moving")
@@ -227,8 +230,14 @@ class WindowBackend:
             offsets[i, : len(uv)] = uv - centers[i]
         index = np.arange(len(chosen))
         rows = grid.rows(index, centers[:, None, :] + offsets)
-        d_unit, parallax = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"],
-                                              len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step
+        d_unit, _ = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"],
+                                       len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step
+        # parallax against the flow's error and the rotation's: a turn measured 0.05 deg/frame off leaves a
+        # structured residual that a positive depth would fit as a translation where there is none
+        _, b = gradient_rows(rows["g"], rows["xy"])
+        sigma_rot = np.hypot(1.0 / rows["inv_sigma"], ROTATION_NOISE * np.linalg.norm(b, axis=1))
+        _, parallax = host_inverse_depth(rows["n"], rows["g"], rows["xy"], 1.0 / sigma_rot, rows["uid"], len(index),
+                                         rec.pair.V, rec.pair.Omega, 1.0)
         seen = np.bincount(rows["uid"], minlength=len(index)) > 0
         keep = seen & (parallax >= MIN_PARALLAX)
         if not keep.any() or keep.sum() < 0.25 * seen.sum():

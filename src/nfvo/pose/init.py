@@ -1,6 +1,6 @@
 """Starting points of the cheirality layer, and the batched multi-start solve that picks among them.
 
-Three sources of (V0, Omega0), all in the camera frame at t (x right, y down, z forward), Omega in rad/frame:
+Sources of (V0, Omega0), all in the camera frame at t (x right, y down, z forward), Omega in rad/frame:
 
 - ``posenet``: the learned coarse pose (:mod:`nfvo.pose.posenet`), plus the previous pair's solution as a
   second start when there is one.
@@ -9,6 +9,8 @@ Three sources of (V0, Omega0), all in the camera frame at t (x right, y down, z 
   where n = g.B(x).Omega exactly), then the cheirality objective ranks the candidates and the best few go to
   the layer.
 - ``constant-velocity``: the previous pair's solution (the first pair falls back to ``search``).
+- ``rotation``: the rotation alone that explains the normal flow best (:func:`rotation_start`), with the
+  previous pair's direction; what is left when the essential matrix degenerates (almost no translation).
 - ``essential``: the five-point essential matrix (OpenCV ``findEssentialMat``, RANSAC, + ``recoverPose``) of the
   normal-flow estimator's own optical flow, taken as correspondences x -> x + u at the most confident pixels on a
   grid. The layer then refines it on the normal flow alone. A correspondence-based start, unlike the paper's.
@@ -53,6 +55,28 @@ def rotation_given_translation(n, g, xy, V: np.ndarray, fraction: float = 0.05, 
     BtB = np.einsum("kmi,kmj->kij", B, B) + ridge * np.eye(3)
     Btn = np.einsum("kmi,km->ki", B, rhs)
     return np.linalg.solve(BtB, Btn[..., None])[..., 0]
+
+
+def rotation_start(n, g, xy, iterations: int = 4) -> np.ndarray:
+    """Omega (3,) rad/frame of the rotation alone that explains the normal flow best: n = g.B(x).Omega by
+    least squares over the pixels, reweighted for Cauchy (scale: the median residual) so that the translational
+    flow of near points counts as outliers. Exact for a pure rotation; the start that still exists when the
+    essential matrix does not (a hand-held camera turning fast with a few mm of translation).
+
+    Args:
+        n: (N,) calibrated normal-flow magnitudes; g: (N, 2) calibrated unit gradients; xy: (N, 2) calibrated.
+    """
+    _, b = gradient_rows(np.asarray(g, np.float64), np.asarray(xy, np.float64))
+    n = np.asarray(n, np.float64)
+    w = np.ones(len(n))
+    Om = np.zeros(3)
+    for _ in range(iterations):
+        bw = b * w[:, None]
+        Om = np.linalg.solve(bw.T @ b + 1e-12 * np.eye(3), bw.T @ n)
+        r = n - b @ Om
+        scale = max(float(np.median(np.abs(r))), 1e-12)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+    return Om
 
 
 def cheirality_loss(n, g, xy, V: np.ndarray, Omega: np.ndarray, weights=None) -> np.ndarray:
