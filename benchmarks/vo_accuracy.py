@@ -143,8 +143,8 @@ def run_opencv(seq, features, gt_steps: bool = False):
 def methods(has_depth: bool, posenet: bool):
     from nfvo.pipeline.config import TrackConfig
 
-    m = {"nfvo (default: --init posenet)": ("nfvo", TrackConfig())}
-    for init in ("search", "constant-velocity", "essential"):
+    m = {"nfvo (default)": ("nfvo", TrackConfig())}
+    for init in ("posenet", "search", "constant-velocity", "essential"):
         m[f"nfvo --init {init}"] = ("nfvo", TrackConfig(init=init))
     m["nfvo --refine none (the layer's pose, unrefined)"] = ("nfvo", TrackConfig(refine="none"))
     m["nfvo --work-width 320 (the old working size)"] = ("nfvo", TrackConfig(work_width=320))
@@ -239,7 +239,7 @@ def print_table(results: dict) -> None:
                   f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
                   f"{v['ate'] / best:.2f} |")
     for name, r in results.items():
-        d = r["methods"].get("nfvo (default: --init posenet)")
+        d = r["methods"].get("nfvo (default)")
         if d and "stage_ms" in d:
             stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items())
             print(f"\n{name}: nfvo default ms/pair: {stages}; pairs {d['policies']}; winning starts {d['inits']}")
@@ -261,7 +261,7 @@ def plot(results: dict, path: Path) -> None:
         gt = np.array(next(iter(ms.values()))["gt"])
         i, j = _plane(gt if len(gt) else ref)
         ax.plot(gt[:, i], gt[:, j], "k--", label="ground truth")
-        for label in ("nfvo (default: --init posenet)", "nfvo --refine none (the layer's pose, unrefined)",
+        for label in ("nfvo (default)", "nfvo --refine none (the layer's pose, unrefined)",
                       "nfvo on GT normal flow (bound)", "OpenCV KLT (unit steps)", "OpenCV ORB (unit steps)"):
             if label in ms:
                 P = np.array(ms[label]["aligned"])
