@@ -49,8 +49,8 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
 
     ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
-    PoseNet's pose with ``posenet``, the previous pair's motion, the best pure rotation where the essential
-    matrix fails, the coarse search),
+    PoseNet's pose with ``posenet``, the previous pair's motion; where the essential matrix fails, the best
+    pure rotation and the coarse search),
     accepts a solution near any of them but the search's (:func:`trust_excess`), and lets the refinement's own
     cost choose among the layer's solutions (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their
     start first (the reference), followed by the previous pair's; ``search`` needs no prior at all.
@@ -82,10 +82,11 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     moving_prev = prev is not None and np.linalg.norm(prev[0]) > 0
     if moving_prev and (cfg.init == "constant-velocity" or (cfg.init != "search" and cfg.previous_start)):
         add(*prev, "previous")
-    if cfg.init == "auto" and "essential" not in names and len(sample) >= MIN_PIXELS:  # no parallax to see
+    if cfg.init == "auto" and "essential" not in names and len(sample) >= MIN_PIXELS:  # too little parallax
         add(prev[0] if moving_prev else np.array([0.0, 0.0, 1.0]), rotation_start(sample.n, sample.g, sample.xy),
             "rotation")
-    if (cfg.init in ("search", "auto") or not names) and len(sample) >= MIN_PIXELS:
+    if (cfg.init == "search" or (cfg.init == "auto" and "essential" not in names) or not names) \
+            and len(sample) >= MIN_PIXELS:
         sub = slice(None, None, max(1, len(sample) // 800))  # the search needs no more pixels than this
         sv, so = search_starts(sample.n[sub], sample.g[sub], sample.xy[sub], sample.weights[sub],
                                directions=cfg.search_directions, best=cfg.search_best,
