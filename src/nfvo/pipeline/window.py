@@ -49,7 +49,7 @@ SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls 
 MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
 STILL = ("static", "pure-rotation")  # measured, and without a translation
 REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
-STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 31))  # a new pair's step relative to the last one, scanned first
+STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 16))  # a new step against the last, scanned first (x1.85)
 
 _PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_rho", "depth", "travel", "frozen", "solved", "alive",
                  "center", "offsets")
