@@ -35,3 +35,22 @@ def sinusoid_texture(shift=(0.0, 0.0), h=64, w=80, seed=0, waves=10, k_range=(0.
         k = rng.uniform(*k_range) * np.array([np.cos(a := rng.uniform(0, np.pi)), np.sin(a)])
         img += rng.uniform(*amp_range) * np.sin(2 * np.pi * (k[0] * u + k[1] * v) + rng.uniform(0, 2 * np.pi))
     return img
+
+
+def interrupted_then_resumed(seq, config, tmp_path, at: int):
+    """Track ``seq`` whole, then again killed (Ctrl-C) after ``at`` poses and resumed: (full run's summary,
+    resumed run's summary, full bytes, resumed bytes)."""
+    from nfvo.pipeline.track import track
+
+    full, killed = tmp_path / "full.txt", tmp_path / "killed.txt"
+    full_summary = track(seq, full, config)
+
+    def die(pose, done):
+        if done == at:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        track(seq, killed, config, on_pose=die)
+    assert not killed.exists() and (tmp_path / "killed.txt.partial").exists()
+    summary = track(seq, killed, config, resume=True)
+    return full_summary, summary, full.read_bytes(), killed.read_bytes()

@@ -147,27 +147,17 @@ def test_a_pair_without_texture_is_flagged_and_chained(estimator):
 
 
 def test_resume_gives_the_same_trajectory(tmp_path):
+    from conftest import interrupted_then_resumed
     from nfvo.io.sequences import open_sequence
 
     seq = open_sequence(EXAMPLE, fx=160, fy=160, cx=159.75, cy=119.75)
     cfg = TrackConfig(flow="dis-fast", init="constant-velocity", scale="none", max_pixels=600)
-    full = tmp_path / "full.txt"
-    full_summary = track(seq, full, cfg)
-    killed = tmp_path / "killed.txt"
-
-    def die(pose, done):
-        if done == 9:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        track(seq, killed, cfg, on_pose=die)
-    assert not killed.exists() and (tmp_path / "killed.txt.partial").exists()
-    summary = track(seq, killed, cfg, resume=True)
+    full_summary, summary, full, resumed = interrupted_then_resumed(seq, cfg, tmp_path, 9)
     assert summary.resumed_from == 9 and summary.pairs == 11
     assert summary.refined == full_summary.refined > 0  # the count survives the resume
-    assert killed.read_bytes() == full.read_bytes()
+    assert resumed == full
     assert not (tmp_path / "killed.txt.partial").exists() and not (tmp_path / "killed.txt.lock").exists()
-    assert len(read_trajectory(full, "tum")) == 20 and summary.poses == 20
+    assert len(read_trajectory(tmp_path / "full.txt", "tum")) == 20 and summary.poses == 20
 
 
 def test_rotation_trust_region_rejects_far_solutions():

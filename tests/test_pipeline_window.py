@@ -60,21 +60,12 @@ def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch):
     from nfvo.pipeline import track as track_module
 
     monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint at every consistent point
-    seq = open_sequence(EXAMPLE, **CALIB)
-    cfg = TrackConfig(**FAST, window=4)
-    full = tmp_path / "full.txt"
-    track(seq, full, cfg)
-    killed = tmp_path / "killed.txt"
+    from conftest import interrupted_then_resumed
 
-    def die(pose, done):
-        if done == 11:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        track(seq, killed, cfg, on_pose=die)
-    summary = track(seq, killed, cfg, resume=True)
-    assert 0 < summary.resumed_from <= 11
-    assert killed.read_bytes() == full.read_bytes()
+    _, summary, full, resumed = interrupted_then_resumed(open_sequence(EXAMPLE, **CALIB), TrackConfig(**FAST, window=4),
+                                                         tmp_path, 11)
+    assert 0 < summary.resumed_from <= 11  # the window's checkpoint is the last consistent point before the kill
+    assert resumed == full
 
 
 def _folder(tmp_path, images) -> Path:
