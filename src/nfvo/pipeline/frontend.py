@@ -22,6 +22,7 @@ region's reference) and :func:`select_in_trust_region` (which solution is kept).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,6 +34,20 @@ from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
+@dataclass
+class Evidence:
+    """What one pair's flow gives before any memory of earlier pairs: the NormalFlow (working size), the
+    layer's pixels, the refinement's pixels and their patch labels, PoseNet's (V, Omega) or None, and the
+    essential start (V, Omega) or None (camera frame at i; V unit, Omega rad/frame)."""
+
+    nf: object
+    sample: object
+    fine: object
+    patches: np.ndarray
+    prior: tuple | None
+    essential: tuple | None
+
+
 STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
 
 
@@ -45,7 +60,7 @@ def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
     return camera.resized(max(1, int(round(camera.width * s))), max(1, int(round(camera.height * s))))
 
 
-def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed: int):
+def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
     """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
 
     ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
@@ -58,25 +73,21 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
     Args:
         cfg: the settings (``init``, ``previous_start``, ``search_*``).
         sample: the layer's :class:`~nfvo.pose.sampling.PixelSample` (calibrated units).
-        nf: the pair's NormalFlow (its optical flow feeds the essential start).
+        essential: the essential start (V (3,) unit, Omega (3,) rad/frame), camera frame at i, or None
+            (:func:`essential_evidence`).
         prior: PoseNet's (V metres/frame, Omega rad/frame), camera frame at i, or None.
         prev: the previous pair's (t (3,) metres/frame, Omega (3,) rad/frame), or None.
-        K: (3, 3) intrinsics of the working frames, pixels.
-        seed: the pair's seed (RANSAC, sampling).
     """
     from nfvo.pose.cheirality import MIN_PIXELS
-    from nfvo.pose.init import Start, essential_start, rotation_start, search_starts
+    from nfvo.pose.init import Start, rotation_start, search_starts
 
     V, O, names = [], [], []
 
     def add(v, o, name):
         V.append(np.asarray(v, np.float64)), O.append(np.asarray(o, np.float64)), names.append(name)
 
-    if cfg.init in ("essential", "auto") and nf.flow is not None:
-        trust = nf.grad_mag if nf.confidence is None else nf.confidence
-        es = essential_start(nf.flow, np.where(nf.mask, trust, 0.0), K, seed=seed)
-        if es is not None:
-            add(*es, "essential")
+    if essential is not None:
+        add(*essential, "essential")
     if prior is not None and (cfg.init in ("posenet", "auto") or (cfg.init == "essential" and not names)):
         add(*prior, "posenet")
     moving_prev = prev is not None and np.linalg.norm(prev[0]) > 0
@@ -101,6 +112,18 @@ def choose_starts(cfg: TrackConfig, sample, nf, prior, prev, K: np.ndarray, seed
         trusted = [o for o, name in zip(O, names, strict=True) if name != "search"]
         ref = Reference(V[0], O[0], names[0], np.stack(trusted) if cfg.init == "auto" else O[0][None])
     return Start(np.stack(V), np.stack(O), names), ref
+
+
+def essential_evidence(cfg: TrackConfig, nf, K: np.ndarray, seed: int):
+    """The essential start of the pair for ``init`` essential or auto (:func:`nfvo.pose.init.essential_start` on
+    the flow's own optical flow, pixels ranked by the flow's confidence, else its gradient; K (3, 3) pixels of
+    the working frames), or None."""
+    from nfvo.pose.init import essential_start
+
+    if cfg.init not in ("essential", "auto") or nf.flow is None:
+        return None
+    trust = nf.grad_mag if nf.confidence is None else nf.confidence
+    return essential_start(nf.flow, np.where(nf.mask, trust, 0.0), K, seed=seed)
 
 
 TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
@@ -334,7 +357,6 @@ class Frontend:
             import scipy.optimize  # noqa: F401  (its import, ~0.4 s, is start-up, not the first pair's time)
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (t, Omega) of the previous pair's T_rel
         self.prev_reliable = False
-        self.last_sample = None  # the refinement's pixels of the last pair
 
     def state(self) -> dict:
         """The memory of the previous pair, JSON-ready."""
@@ -359,11 +381,28 @@ class Frontend:
             nf = with_scorer_confidence(nf, g0, g1, self.scorer)
         return nf
 
-    def timed_normal_flow(self, f0, f1):
-        """(NormalFlow, milliseconds) of the pair, for a prefetching thread."""
-        t = time.perf_counter()
+    def evidence(self, f0, f1, ms: dict | None = None) -> Evidence:
+        """What the pair's flow alone gives (no memory of earlier pairs is read, so a prefetching thread can
+        compute it for the next pair while this one is solved); ``ms`` receives its stages' milliseconds."""
+        cfg, seed = self.config, int(f0.index)
+        clock = _Clock({} if ms is None else ms)
         nf = self.normal_flow(f0, f1)
-        return nf, 1e3 * (time.perf_counter() - t)
+        clock.lap("flow")
+        from nfvo.pose.sampling import sample_pixels
+
+        sample = sample_pixels(nf, self.work, max_pixels=cfg.max_pixels, keep=cfg.keep, score=cfg.score,
+                               weighting=cfg.weighting, seed=seed)
+        fine, patches = refine_sample(cfg, nf, self.work, seed)
+        clock.lap("sample")
+        prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
+        essential = essential_evidence(cfg, nf, self.work.K, seed)
+        clock.lap("evidence")
+        return Evidence(nf, sample, fine, patches, prior, essential)
+
+    def timed_evidence(self, f0, f1):
+        """(Evidence, per-stage milliseconds) of the pair, for a prefetching thread."""
+        ms: dict = {}
+        return self.evidence(f0, f1, ms), ms
 
     def _work_gray(self, frame) -> np.ndarray:
         if (self.work.width, self.work.height) == (self.camera.width, self.camera.height):
@@ -372,26 +411,18 @@ class Frontend:
 
         return cv2.resize(frame.gray, (self.work.width, self.work.height), interpolation=cv2.INTER_AREA)
 
-    def __call__(self, f0, f1, ms: dict | None = None, nf=None) -> PairResult:
-        """Motion of the pair (f0 -> f1), two frames of one camera; ``nf``: their normal flow when already
-        computed (prefetched); ``ms`` receives per-stage milliseconds."""
+    def __call__(self, f0, f1, ms: dict | None = None, evidence: Evidence | None = None) -> PairResult:
+        """Motion of the pair (f0 -> f1), two frames of one camera; ``evidence``: the pair's :meth:`evidence`
+        when already computed (prefetched); ``ms`` receives per-stage milliseconds."""
         from nfvo.pose.cheirality import MIN_PIXELS
-        from nfvo.pose.sampling import sample_pixels
 
-        cfg, seed = self.config, int(f0.index)
+        cfg = self.config
         ms = {} if ms is None else ms
+        ev = evidence if evidence is not None else self.evidence(f0, f1, ms)
+        nf, sample, fine, patches, prior = ev.nf, ev.sample, ev.fine, ev.patches, ev.prior
         clock = _Clock(ms)
-        if nf is None:
-            nf = self.normal_flow(f0, f1)
-            clock.lap("flow")
-        sample = sample_pixels(nf, self.work, max_pixels=cfg.max_pixels, keep=cfg.keep, score=cfg.score,
-                               weighting=cfg.weighting, seed=seed)
-        clock.lap("sample")
-        prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
-        start, ref = choose_starts(cfg, sample, nf, prior, self.prev, self.work.K, seed)
+        start, ref = choose_starts(cfg, sample, ev.essential, prior, self.prev)
         clock.lap("init")
-        fine, patches = refine_sample(cfg, nf, self.work, seed)
-        self.last_sample = fine  # the backend hosts its patches on the same pixels
         if start is None or len(sample) < MIN_PIXELS:
             layer = LayerPose.failed("too_few_pixels")
         elif is_static(nf, sample):

@@ -1,5 +1,5 @@
-"""The pipeline over a sequence: frames -> (prefetched) normal flow -> frontend -> backend -> final poses, in
-order, one per frame (:class:`PoseStream`, :func:`iter_poses`).
+"""The pipeline over a sequence: frames -> (prefetched) normal flow and what it alone gives -> frontend ->
+backend -> final poses, in order, one per frame (:class:`PoseStream`, :func:`iter_poses`).
 
 A pose is handed out once the backend will not change it again (a fixed lag: at once for per-pair step
 lengths, after the window has moved past it for ``scale=window``). :meth:`PoseStream.state` is a JSON-ready
@@ -111,7 +111,7 @@ class PoseStream:
                     yield from self._deliver([self.backend.start(frame.index, frame.timestamp)])
                 prev = frame
             elif frame.index > self.last_index:
-                future = pool.submit(self.frontend.timed_normal_flow, prev, frame) if pool is not None else None
+                future = pool.submit(self.frontend.timed_evidence, prev, frame) if pool is not None else None
                 if pending is not None:
                     yield from self._process(*pending)
                 pending = (prev, frame, read_ms, future)
@@ -127,15 +127,16 @@ class PoseStream:
     def _process(self, f0, f1, read_ms: float, future) -> Iterator[FramePose]:
         ms = {"read": read_ms}
         t = time.perf_counter()
+        evidence = None
         if future is not None:
-            nf, ms["flow"] = future.result()
+            evidence, worker_ms = future.result()
+            ms.update(worker_ms)
             ms["flow_wait"] = 1e3 * (time.perf_counter() - t)
         else:
-            nf = self.frontend.normal_flow(f0, f1)
-            ms["flow"] = 1e3 * (time.perf_counter() - t)
-        pair = self.frontend(f0, f1, ms, nf=nf)
+            evidence = self.frontend.evidence(f0, f1, ms)
+        pair = self.frontend(f0, f1, ms, evidence=evidence)
         t = time.perf_counter()
-        poses = self.backend.push(pair, nf, self.frontend.last_sample)
+        poses = self.backend.push(pair, evidence.nf, evidence.fine)
         ms["window"] = 1e3 * (time.perf_counter() - t)
         self.last_index = int(f1.index)
         self.pairs += 1
