@@ -369,21 +369,18 @@ def _image_dir(path: Path, n: int = 3) -> Path:
     return path
 
 
-def test_synth_output_does_not_depend_on_a_data_folder_nearby(tmp_path, monkeypatch):
-    """Without --textures the bytes are the same whether or not a data folder lies beside the checkout."""
+def test_nothing_reads_real_images_unless_asked(tmp_path):
+    """Without --textures (or data_dir) synth and the training set use procedural textures only: no folder is
+    looked up beside the checkout, so the output is the same on every machine."""
     import nfvo.synth.textures as textures
     from nfvo.cli import cli
+    from nfvo.synth.dataset import SynthPairs
 
-    fake_data = tmp_path / "shared_data"  # laid out like the real one: KITTI s1 frames
-    _image_dir(fake_data / "kitti" / "s1" / "image_0")
-    runs = {}
-    for name, data in (("without", None), ("with", fake_data)):
-        monkeypatch.setattr(textures, "default_data_dir", lambda data=data: data)
-        r = CliRunner().invoke(cli, ["synth", str(tmp_path / name), "--frames", "3", "--size", "48x32", "--json"])
-        assert r.exit_code == 0, r.output
-        assert json.loads(r.stdout)["textures"]["real_images"] is False
-        runs[name] = _digest(tmp_path / name)
-    assert runs["with"] == runs["without"]
+    assert SynthPairs(4, (48, 32), seed=1).data_dir is None
+    assert not hasattr(textures, "default_data_dir")
+    r = CliRunner().invoke(cli, ["synth", str(tmp_path / "out"), "--frames", "3", "--size", "48x32", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["textures"]["real_images"] is False
 
 
 def test_textures_folder_is_used_when_given(tmp_path):

@@ -15,13 +15,17 @@ def train() -> None:
 
 
 def run_options(out: str, out_help: str, real_help: str, train_frames: tuple[int, int], frames_help: str):
-    """The --out (run folder), --real (a sequence with ground truth) and --train-frames options of every
-    ``nfvo train`` command, with each command's defaults and help."""
+    """The --out (run folder), --real (a sequence with ground truth), --train-frames and --textures options of
+    every ``nfvo train`` command, with each command's defaults and help."""
     options = [
         click.option("--out", "run_dir", type=click.Path(file_okay=False), default=out, show_default=True,
                      help=out_help),
         click.option("--real", type=click.Path(exists=True, file_okay=False), default=None, help=real_help),
         click.option("--train-frames", type=(int, int), default=train_frames, show_default=True, help=frames_help),
+        click.option("--textures", type=click.Path(exists=True, file_okay=False), default=None, metavar="DIR",
+                     help="Crop the synthetic pairs' textures from the real images of DIR (a folder of images, or "
+                          "a data folder with tartanair/P000, kitti/s1, euroc/micro: their training frames only) "
+                          "[default: procedural textures only]. The shipped models used the project's data folder."),
     ]
 
     def apply(command):
@@ -55,7 +59,7 @@ def run_options(out: str, out_help: str, real_help: str, train_frames: tuple[int
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary instead of a progress bar.")
-def train_nflow(run_dir, real, train_frames, val_frames, synth_fraction, steps, minutes, batch, lr, crop, init,
+def train_nflow(run_dir, real, train_frames, textures, val_frames, synth_fraction, steps, minutes, batch, lr, crop, init,
                 nll_weight, val_every, seed, threads, resume, as_json) -> None:
     """Train NFlowNet on synthetic pairs (made on the fly) and, with --real, real pairs.
 
@@ -73,7 +77,7 @@ def train_nflow(run_dir, real, train_frames, val_frames, synth_fraction, steps, 
         synth_fraction = 0.5 if real else 1.0
     if not real and synth_fraction < 1.0:
         raise NfvoError("--synth-fraction below 1 needs --real")
-    cfg = TrainConfig(steps=steps, batch=batch, lr=lr, crop=tuple(crop), seed=seed, real=real,
+    cfg = TrainConfig(steps=steps, batch=batch, lr=lr, crop=tuple(crop), seed=seed, real=real, textures=textures,
                       train_frames=tuple(train_frames), val_frames=tuple(val_frames),
                       synth_fraction=synth_fraction, init=init, nll_weight=nll_weight, max_minutes=minutes, val_every=val_every,
                       threads=threads, meta={"command": "nfvo " + " ".join(sys.argv[1:])})

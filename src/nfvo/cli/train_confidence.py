@@ -29,7 +29,7 @@ from nfvo.flow.registry import scorable_methods
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary.")
-def train_confidence_cmd(run_dir, real, train_frames, calib_frames, synth_pairs, sources, steps, minutes, batch,
+def train_confidence_cmd(run_dir, real, train_frames, textures, calib_frames, synth_pairs, sources, steps, minutes, batch,
                          lr, seed, threads, as_json) -> None:
     """Train the confidence scorer (Laplace NLL of the normal-flow error) and calibrate it on held-out frames.
 
@@ -45,7 +45,7 @@ def train_confidence_cmd(run_dir, real, train_frames, calib_frames, synth_pairs,
         raise NfvoError(f"--train-frames {train_frames} overlap --calib-frames {calib_frames}")
     if not real and synth_pairs == 0:
         raise NfvoError("nothing to train on: give --real or --synth-pairs > 0")
-    cfg = ConfidenceTrainConfig(real=real, train_frames=tuple(train_frames), calib_frames=tuple(calib_frames),
+    cfg = ConfidenceTrainConfig(real=real, textures=textures, train_frames=tuple(train_frames), calib_frames=tuple(calib_frames),
                                 synth_pairs=synth_pairs, sources=tuple(sources) or ConfidenceTrainConfig.sources,
                                 steps=steps, max_minutes=minutes, batch=batch, lr=lr, seed=seed, threads=threads,
                                 meta={"command": "nfvo " + " ".join(sys.argv[1:])})

@@ -36,7 +36,7 @@ from nfvo.cli.train import run_options, train
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary instead of log lines.")
-def train_pose(stage, init_weights, pixels, run_dir, real, train_frames, synth_pairs, flow, epochs, batch, lr, minutes,
+def train_pose(stage, init_weights, pixels, run_dir, real, train_frames, textures, synth_pairs, flow, epochs, batch, lr, minutes,
                seed, threads, as_json) -> None:
     """Train PoseNet (the nfnet design: small CNN on calibrated normal flow + coordinates)."""
     import sys
@@ -62,12 +62,13 @@ def train_pose(stage, init_weights, pixels, run_dir, real, train_frames, synth_p
         from nfvo.pose.posenet import load_posenet
 
         load_posenet(init_weights)  # a bad checkpoint fails before the data are built
-        rcfg = RefineConfig(init_weights=init_weights, synth_pairs=synth_pairs, real=real,
+        rcfg = RefineConfig(init_weights=init_weights, synth_pairs=synth_pairs, real=real, textures=textures,
                             train_frames=tuple(train_frames), flow=flow, pixels=pixels, epochs=epochs, batch=batch,
                             lr=lr, seed=seed, threads=threads, max_minutes=minutes, meta=meta)
         result = refine_posenet(rcfg, run_dir, log=log)
     else:
-        cfg = PoseTrainConfig(synth_pairs=synth_pairs, real=real, train_frames=tuple(train_frames), flow=flow,
+        cfg = PoseTrainConfig(synth_pairs=synth_pairs, real=real, textures=textures, train_frames=tuple(train_frames),
+                              flow=flow,
                               epochs=epochs, batch=batch, lr=lr, seed=seed, threads=threads, max_minutes=minutes,
                               meta=meta)
         result = train_posenet(cfg, run_dir, log=log)

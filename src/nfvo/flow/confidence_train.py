@@ -32,6 +32,7 @@ class ConfidenceTrainConfig:
     """What :func:`train_confidence` does. Frames are [a, b) of ``real``; pairs need both frames inside."""
 
     real: str | None = None  # TartanAir-layout folder with depth + pose (ground truth from depth + pose)
+    textures: str | None = None  # real images the synthetic pairs crop textures from (None: procedural only)
     train_frames: tuple[int, int] = (0, 64)
     calib_frames: tuple[int, int] = (64, 80)  # held out of the training: the calibration (and pixel-fraction) split
     synth_pairs: int = 64  # rendered pairs (320x240, exact ground truth)
@@ -75,7 +76,7 @@ def _items(cfg: ConfidenceTrainConfig, frames: tuple[int, int] | None, synth: in
     if synth:
         from nfvo.synth.dataset import SynthPairs
 
-        ds = SynthPairs(synth, size=(320, 240), seed=cfg.seed, pairs_per_scene=4)
+        ds = SynthPairs(synth, size=(320, 240), seed=cfg.seed, pairs_per_scene=4, data_dir=cfg.textures)
         for i in range(synth):
             p = ds.pair(i)
             yield p.image0, p.image1, p

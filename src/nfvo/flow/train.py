@@ -40,6 +40,7 @@ class TrainConfig:
     crop: tuple[int, int] = (192, 256)  # (H, W) pixels
     seed: int = 0
     real: str | None = None  # TartanAir-layout folder with depth + pose
+    textures: str | None = None  # real images the synthetic pairs crop textures from (None: procedural only)
     train_frames: tuple[int, int] = (0, 80)  # frames [a, b) of ``real`` used for training
     val_frames: tuple[int, int] = (80, 100)  # frames [a, b) of ``real`` used only for validation
     synth_fraction: float = 0.5
@@ -108,14 +109,15 @@ def real_pairs(path, frames: tuple[int, int], init_method: str, scales=(1, 2)) -
 _SYNTH: dict = {}
 
 
-def synth_pair(index: int, seed: int, crop: tuple[int, int], init_method: str) -> Pair:
-    """Synthetic pair ``index`` of the on-the-fly generator (exact flow), at the crop size."""
+def synth_pair(index: int, seed: int, crop: tuple[int, int], init_method: str, textures: str | None = None) -> Pair:
+    """Synthetic pair ``index`` of the on-the-fly generator (exact flow), at the crop size; ``textures``: a folder
+    of real images to crop textures from."""
     from nfvo.synth.dataset import SynthPairs
 
-    key = (seed, crop)
+    key = (seed, crop, textures)
     if key not in _SYNTH:
         _SYNTH.clear()
-        _SYNTH[key] = SynthPairs(length=10**9, size=(crop[1], crop[0]), seed=seed)
+        _SYNTH[key] = SynthPairs(length=10**9, size=(crop[1], crop[0]), seed=seed, data_dir=textures)
     s = _SYNTH[key].pair(index)
     return _make_pair(s.image0, s.image1, s.flow, s.valid, init_method)
 
@@ -142,7 +144,7 @@ def _batch(real: list[Pair], step: int, cfg: TrainConfig):
     samples = []
     for j in range(cfg.batch):
         if not real or rng.random() < cfg.synth_fraction:
-            p = synth_pair(step * cfg.batch + j, cfg.seed, cfg.crop, cfg.init)
+            p = synth_pair(step * cfg.batch + j, cfg.seed, cfg.crop, cfg.init, cfg.textures)
         else:
             p = real[int(rng.integers(len(real)))]
         samples.append(_crop(p, rng, cfg.crop))

@@ -27,6 +27,7 @@ WORK_SIZE = (320, 240)
 class PoseTrainConfig:
     synth_pairs: int = 2000
     real: str | None = None  # TartanAir-layout folder (P000)
+    textures: str | None = None  # real images the synthetic pairs crop textures from (None: procedural only)
     train_frames: tuple[int, int] = (0, 80)
     strides: tuple[int, ...] = (1, 2)
     flow: str = "dis-medium"
@@ -55,7 +56,7 @@ def build_examples(cfg: PoseTrainConfig, log: Callable[[str], None] = lambda s: 
 
     est = NormalFlowEstimator(cfg.flow)
     xs, ys, src = [], [], []
-    ds = SynthPairs(max(cfg.synth_pairs, 1), WORK_SIZE, seed=cfg.seed)
+    ds = SynthPairs(max(cfg.synth_pairs, 1), WORK_SIZE, seed=cfg.seed, data_dir=cfg.textures)
     t0 = time.perf_counter()
     for i in range(cfg.synth_pairs):
         d = ds[i]
@@ -190,6 +191,7 @@ class RefineConfig:
     init_weights: str | None = None  # supervised checkpoint (None: shipped)
     synth_pairs: int = 500
     real: str | None = None
+    textures: str | None = None  # real images the synthetic pairs crop textures from (None: procedural only)
     train_frames: tuple[int, int] = (0, 80)
     strides: tuple[int, ...] = (1, 2)
     flow: str = "dis-medium"
@@ -234,14 +236,15 @@ class PairSet:
 
 
 def iter_pairs(synth_pairs: int, synth_seed: int, real: str | None, frames: tuple[int, int],
-               strides: tuple[int, ...], flip: bool = True):
-    """(gray0, gray1, camera, V (3,), Omega (3,), source) of synthetic pairs and a TartanAir-layout sequence."""
+               strides: tuple[int, ...], flip: bool = True, textures: str | None = None):
+    """(gray0, gray1, camera, V (3,), Omega (3,), source) of synthetic pairs (textures cropped from the real
+    images in ``textures``, procedural only when None) and a TartanAir-layout sequence."""
     import cv2
 
     if synth_pairs:
         from nfvo.synth.dataset import SynthPairs
 
-        ds = SynthPairs(max(synth_pairs, 1), WORK_SIZE, seed=synth_seed)
+        ds = SynthPairs(max(synth_pairs, 1), WORK_SIZE, seed=synth_seed, data_dir=textures)
         for i in range(synth_pairs):
             d = ds[i]
             K = d["K"]
@@ -355,7 +358,7 @@ def refine_posenet(cfg: RefineConfig, run_dir, log: Callable[[str], None] = lamb
     pred = load_posenet(cfg.init_weights)
     model = pred.model
     if data is None:
-        data = build_pairset(iter_pairs(cfg.synth_pairs, cfg.seed, cfg.real, cfg.train_frames, cfg.strides),
+        data = build_pairset(iter_pairs(cfg.synth_pairs, cfg.seed, cfg.real, cfg.train_frames, cfg.strides, textures=cfg.textures),
                              cfg.flow, cfg.pixels, cfg.keep, log=log)
     log(f"{len(data.X)} pairs built in {time.perf_counter() - t0:.0f} s")
     X = torch.from_numpy(data.X)

@@ -17,7 +17,7 @@ from nfvo.geometry.camera import Camera
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, Pair, render_pair
 from nfvo.synth.scenes import make_scene
-from nfvo.synth.textures import TextureBank, default_data_dir, make_bank
+from nfvo.synth.textures import TextureBank, make_bank
 
 PROFILE_SCENES = {"driving": ("canyon",), "handheld": ("desk", "room"), "drone": ("clutter", "room", "corridor")}
 PATH_FRAMES = 64
@@ -36,7 +36,8 @@ class SynthPairs:
         motion_scale: (min, max) factor on the profile's default speed and rotation rate, log-uniform per scene,
             so image motion spans sub-pixel to tens of pixels.
         nuisance: strength of random photometric nuisances (0 = clean images).
-        data_dir: real images for textures; ``"auto"`` uses ``../shared/data`` when present, None none.
+        data_dir: a folder of real images to crop textures from (:func:`nfvo.synth.textures.real_image_paths`);
+            None: procedural textures only, the same pairs on every machine.
         model: ``discrete`` (exact flow between the renders) or ``instantaneous`` (the paper's motion field).
 
     Items (``__getitem__``): a dict of numpy arrays — image0, image1 (H, W) float32 grey 0-255; depth0, depth1
@@ -48,7 +49,7 @@ class SynthPairs:
     def __init__(self, length: int = 100_000, size: tuple[int, int] = (320, 240), *,
                  profiles: tuple[str, ...] = PROFILES, seed: int = 0, pairs_per_scene: int = 16,
                  fov: tuple[float, float] = (60.0, 95.0), motion_scale: tuple[float, float] = (0.3, 2.0),
-                 nuisance: float = 0.5, data_dir: str | os.PathLike | None = "auto", model: str = "discrete",
+                 nuisance: float = 0.5, data_dir: str | os.PathLike | None = None, model: str = "discrete",
                  bank_size: int = 24):
         unknown = set(profiles) - set(PROFILES)
         if unknown:
@@ -61,7 +62,7 @@ class SynthPairs:
         self.fov = fov
         self.motion_scale = motion_scale
         self.nuisance = float(nuisance)
-        self.data_dir = default_data_dir() if data_dir == "auto" else (Path(data_dir) if data_dir else None)
+        self.data_dir = Path(data_dir) if data_dir else None
         self.model = model
         self.bank_size = bank_size
         self._bank: TextureBank | None = None

@@ -133,16 +133,6 @@ def real_image_paths(data_dir: str | Path | None) -> list[Path]:
     return paths
 
 
-def default_data_dir() -> Path | None:
-    """``../shared/data`` beside the project checkout, or None when it is not there.
-
-    Only :class:`~nfvo.synth.dataset.SynthPairs` (the training set, ``data_dir="auto"``) uses it; ``nfvo synth``
-    and :func:`~nfvo.synth.layouts.synthesize` take real textures only when given a folder.
-    """
-    path = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-    return path if path.is_dir() else None
-
-
 def _real_crop(path: Path, rng: np.random.Generator) -> np.ndarray:
     import cv2
 
