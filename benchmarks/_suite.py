@@ -151,6 +151,13 @@ def machine_state() -> dict:
             "loadavg": list(os.getloadavg()), "cpus": os.cpu_count()}
 
 
+def stage_line(name: str, row: dict) -> str:
+    """The line after a table that says where nfvo's time went on ``name`` and how its pairs were decided (a
+    result row with ``stage_ms``, ``policies`` and ``inits``)."""
+    stages = ", ".join(f"{k} {v:.0f}" for k, v in row["stage_ms"].items())
+    return f"\n{name}: nfvo default ms/pair: {stages}; policies {row['policies']}; starts {row['inits']}"
+
+
 def fmt(x: float, digits: int = 2) -> str:
     if x is None or not np.isfinite(x):
         return "-" if x is None or np.isnan(x) else "inf"

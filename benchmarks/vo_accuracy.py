@@ -238,11 +238,12 @@ def print_table(results: dict) -> None:
             print(f"| {name} ({r['frames']} fr, {r['size']}) | {label} | {v['ate']:.4f} | {v['rpe_t']:.4f} | "
                   f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
                   f"{v['ate'] / best:.2f} |")
+    from _suite import stage_line
+
     for name, r in results.items():
         d = r["methods"].get("nfvo (default)")
         if d and "stage_ms" in d:
-            stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items())
-            print(f"\n{name}: nfvo default ms/pair: {stages}; pairs {d['policies']}; winning starts {d['inits']}")
+            print(stage_line(name, d))
 
 
 def plot(results: dict, path: Path) -> None:

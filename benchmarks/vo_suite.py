@@ -52,6 +52,7 @@ from _suite import (
     path_length,
     real_sequences,
     rendered_sequences,
+    stage_line,
 )
 
 # key: (row name, TrackConfig fields of the row on top of the --set overrides; None = an OpenCV peer)
@@ -269,8 +270,7 @@ def print_tables(results: dict, pool: dict) -> None:
     for name, e in seqs.items():
         d = e["methods"].get("nfvo")
         if d and "stage_ms" in d:
-            stages = ", ".join(f"{k} {v:.0f}" for k, v in d["stage_ms"].items())
-            print(f"\n{name}: nfvo default ms/pair: {stages}; policies {d['policies']}; starts {d['inits']}")
+            print(stage_line(name, d))
 
 
 def loso(files: list[str], figure: str) -> None:
