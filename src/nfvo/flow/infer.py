@@ -11,6 +11,7 @@ The methods themselves, and how to add one, are in :mod:`nfvo.flow.registry`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -47,9 +48,10 @@ class NormalFlow:
     method: str
     flow: np.ndarray | None = None
 
-    @property
+    @cached_property
     def magnitude(self) -> np.ndarray:
-        """(H, W) float32 signed normal-flow magnitude n.g in pixels (the cheirality layer's n_x)."""
+        """(H, W) float32 signed normal-flow magnitude n.g in pixels (the cheirality layer's n_x); computed once,
+        as ``n`` and ``g`` are not changed after construction."""
         return (self.n * self.g).sum(-1)
 
 

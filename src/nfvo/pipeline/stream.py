@@ -127,7 +127,6 @@ class PoseStream:
     def _process(self, f0, f1, read_ms: float, future) -> Iterator[FramePose]:
         ms = {"read": read_ms}
         t = time.perf_counter()
-        evidence = None
         if future is not None:
             evidence, worker_ms = future.result()
             ms.update(worker_ms)

@@ -4,20 +4,23 @@ lengths solved together (:func:`nfvo.pose.steps.solve_steps`), and poses handed 
 Each moving pair hosts up to :data:`HOST_PATCHES` patches (its refinement's best pixels, :data:`PATCH_PIXELS`
 per patch). A patch's centre is carried into the next frame by the flow estimator's own optical flow, and the
 pixels around it are observed in every later pair's normal flow while it stays in the image (at most
-:data:`MAX_PATCH_AGE` frames, until the camera has travelled :data:`TRAVEL_LIMIT` of its depth). A patch's depth is solved while its host pair is in the window; when the host
-leaves, its 3D point is frozen and keeps measuring the steps of the pairs that still see it, which is what
-carries the scale from one window to the next.
+:data:`MAX_PATCH_AGE` frames, until the camera has travelled :data:`TRAVEL_LIMIT` of its depth). A patch's
+depth is solved while its host pair is in the window; when the host leaves, its 3D point is frozen and keeps
+measuring the steps of the pairs that still see it, which is what carries the scale from one window to the
+next.
 
-Gauge and degenerate stretches: the first moving pair's step is the frontend's (PoseNet's first step, or 1).
-A pair that shares no patch with a pair of known step (after a stop longer than the patches live, a
-textureless stretch, a failed pair) cannot be measured against the trajectory: its step is re-anchored to the
-last measured one and the pose is flagged ``scale_reset``. Static and pure-rotation pairs have no step; a
-failed pair (``repeat-previous``) repeats the previous step and ends every patch (its motion is a guess).
+Gauge and degenerate stretches: the first moving pair's step is the frontend's (PoseNet's with ``--posenet``,
+otherwise 1). A pair that shares no patch with a pair of known step (after a stop longer than the patches
+live, a textureless stretch, a failed pair) cannot be measured against the trajectory: its step is re-anchored
+to the median of the last :data:`REFERENCE_STEPS` measured steps and the pose is flagged ``scale_reset``.
+Static and pure-rotation pairs have no step; a guessed pair (``prior``, ``repeat-previous``) repeats the
+previous step and ends every patch (no point can be carried through a guessed motion).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -51,13 +54,14 @@ STILL = ("static", "pure-rotation")  # measured, and without a translation
 REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
 STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 16))  # a new step against the last, scanned first (x1.85)
 
-_PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_rho", "depth", "travel", "frozen", "solved", "alive",
-                 "center", "offsets")
+# log_d_unit: a patch's host estimate of log inverse depth at a unit step (log_d = log_d_unit - log step)
+_PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_d_unit", "depth", "travel", "frozen", "solved",
+                 "alive", "center", "offsets")
 
 
 def _empty_patches() -> dict:
     return {"uid": np.zeros(0, np.int64), "host": np.zeros(0, np.int64), "anchor": np.zeros(0, np.int64),
-            "B": np.zeros((0, 3)), "log_d": np.zeros(0), "log_rho": np.zeros(0), "depth": np.zeros(0),
+            "B": np.zeros((0, 3)), "log_d": np.zeros(0), "log_d_unit": np.zeros(0), "depth": np.zeros(0),
             "travel": np.zeros(0), "frozen": np.zeros(0, bool),
             "solved": np.zeros(0, bool), "alive": np.zeros(0, bool), "center": np.zeros((0, 2)),
             "offsets": np.zeros((0, PATCH_PIXELS, 2))}
@@ -78,8 +82,9 @@ class _Pair:
     cost: float = float("nan")
     obs: dict = dataclasses.field(default_factory=dict)  # uid, xy, g, n, inv_sigma (one row per pixel)
 
-    @property
+    @functools.cached_property
     def R(self) -> np.ndarray:
+        """(3, 3) the pair's rotation exp(Omega) (its frontend result is not changed in the window)."""
         return so3_exp(self.pair.Omega[None])[0]
 
     @property
@@ -162,9 +167,8 @@ class WindowBackend:
         # frontend's constant velocity)
         previous = next((p.log_s for p in reversed(self.pairs) if np.isfinite(p.log_s)),
                         self.recent[-1] if self.recent else None)
-        start = previous
         log_s = float("-inf") if kind == "still" or not translates else (
-            start if start is not None else float(np.log(pair.scale)))
+            previous if previous is not None else float(np.log(pair.scale)))
         rec = _Pair(self.serial, pair, kind, log_s, fixed=kind != "moving")
         self.serial += 1
         return rec
@@ -248,10 +252,11 @@ class WindowBackend:
         rows = {k: v[keep[rows["uid"]]] for k, v in rows.items()}
         rows["uid"] = uids[rows["uid"]]
         n = int(keep.sum())
-        log_rho = np.log(d_unit[keep])
+        log_d_unit = np.log(d_unit[keep])
         B = np.concatenate([self.work.to_calibrated(centers[keep]), np.ones((n, 1))], 1)
         new = {"uid": uids[keep], "host": np.full(n, rec.serial), "anchor": np.full(n, rec.serial), "B": B,
-               "log_d": log_rho - rec.log_s, "log_rho": log_rho, "depth": np.exp(rec.log_s - log_rho),
+               "log_d": log_d_unit - rec.log_s, "log_d_unit": log_d_unit,
+               "depth": np.exp(rec.log_s - log_d_unit),
                "travel": np.zeros(n), "frozen": np.zeros(n, bool), "solved": np.zeros(n, bool),
                "alive": np.ones(n, bool), "center": centers[keep], "offsets": offsets[keep]}
         self.patches = {k: np.concatenate([self.patches[k], new[k]]) for k in _PATCH_FIELDS}
@@ -417,7 +422,7 @@ class WindowBackend:
         at = np.flatnonzero(p["anchor"] == rec.serial)
         if rec.kind == "moving":  # a depth never solved keeps its host estimate at the final step
             unsolved = at[~p["solved"][at] & ~p["frozen"][at]]
-            p["log_d"][unsolved] = p["log_rho"][unsolved] - rec.log_s
+            p["log_d"][unsolved] = p["log_d_unit"][unsolved] - rec.log_s
         X = p["B"][at] / np.exp(np.clip(p["log_d"][at], -LOG_D_LIMIT, LOG_D_LIMIT))[:, None]
         p["B"][at] = (X - s * rec.V) @ rec.R  # R^T (X - s V), row by row
         p["log_d"][at] = 0.0

@@ -19,8 +19,8 @@ pairs and log d of the free patches (both positive by construction: depth positi
 Fixed steps, or patches whose points are known, fix the gauge; every other step is measured against them
 through the depths it shares with them.
 
-:func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error with scipy's
-Levenberg-Marquardt and an exact sparse Jacobian, plus linear priors on the log steps (:class:`StepPrior`: a
+:func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error by
+Levenberg-Marquardt on Cauchy-reweighted rows, with an exact sparse Jacobian and scipy's sparse direct solver, plus linear priors on the log steps (:class:`StepPrior`: a
 weak smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps).
 """
 
