@@ -27,6 +27,7 @@ from nfvo.io.timestamps import format_timestamp, ns_to_seconds, seconds_to_ns
 # Rotation blocks of KITTI lines must be orthonormal to this (files print 6-9 digits).
 _ROT_TOL = 1e-3
 
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
 _EUROC_HEADER = (
     "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
 )
@@ -276,6 +277,18 @@ def _fmt_rows(*cols: np.ndarray) -> str:
     return "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in mat)
 
 
+def format_poses(fmt: str, timestamps, poses: np.ndarray) -> str:
+    """The lines of poses (N, 4, 4) camera-to-world, metres, at ``timestamps`` (N,) seconds, without a header:
+    ``tum`` (``t tx ty tz qx qy qz qw``) or ``kitti`` (the 12 numbers of the 3x4 block, no time); the one
+    formatting of both, whole files (:func:`write_trajectory`) and streamed lines alike."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if fmt == "kitti":
+        return _fmt_rows(poses[:, :3, :].reshape(-1, 12))
+    t, q = _tq(poses)
+    body = _fmt_rows(t, q).splitlines()
+    return "".join(f"{format_timestamp(s)} {b}\n" for s, b in zip(timestamps, body, strict=True))
+
+
 def write_trajectory(path, traj: Trajectory, fmt: str = "tum") -> None:
     """Write ``traj`` atomically (temporary file, then rename).
 
@@ -293,22 +306,12 @@ def write_trajectory(path, traj: Trajectory, fmt: str = "tum") -> None:
         raise TrajectoryError(f"unknown trajectory format {fmt!r}; choose one of {', '.join(FORMATS)}")
     poses = np.asarray(traj.poses, dtype=np.float64)
     if fmt == "tum":
-        t, q = _tq(poses)
-        stamps = [format_timestamp(s) for s in traj.timestamps]
-        body = _fmt_rows(t, q).splitlines()
-        text = "# timestamp tx ty tz qx qy qz qw\n" + "".join(
-            f"{s} {b}\n" for s, b in zip(stamps, body, strict=True)
-        )
+        text = TUM_HEADER + format_poses("tum", traj.timestamps, poses)
     elif fmt == "kitti":
-        flat = poses[:, :3, :].reshape(-1, 12)
+        text = format_poses("kitti", traj.timestamps, poses)
         frames = traj.frames
         if frames is not None and not np.array_equal(frames, np.arange(len(poses))):
-            text = "".join(
-                f"{int(f)} " + line + "\n"
-                for f, line in zip(frames, _fmt_rows(flat).splitlines(), strict=True)
-            )
-        else:
-            text = _fmt_rows(flat)
+            text = "".join(f"{int(f)} {line}\n" for f, line in zip(frames, text.splitlines(), strict=True))
     elif fmt == "tartanair":
         from nfvo.geometry.ned import camera_to_ned
 

@@ -34,6 +34,10 @@ from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
+STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
+TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
+
+
 @dataclass
 class Evidence:
     """What one pair's flow gives before any memory of earlier pairs: the NormalFlow (working size), the
@@ -46,9 +50,6 @@ class Evidence:
     patches: np.ndarray
     prior: tuple | None
     essential: tuple | None
-
-
-STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
 
 
 # ----------------------------------------------------------------------------------------------- steps
@@ -65,10 +66,10 @@ def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
 
     ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
     PoseNet's pose with ``posenet``, the previous pair's motion; where the essential matrix fails, the best
-    pure rotation and the coarse search),
-    accepts a solution near any of them but the search's (:func:`trust_excess`), and lets the refinement's own
-    cost choose among the layer's solutions (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their
-    start first (the reference), followed by the previous pair's; ``search`` needs no prior at all.
+    pure rotation and the coarse search), accepts a solution near any of them but the search's
+    (:func:`trust_excess`), and lets the refinement's own cost choose among the layer's solutions
+    (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their start first (the
+    reference), followed by the previous pair's; ``search`` needs no prior at all.
 
     Args:
         cfg: the settings (``init``, ``previous_start``, ``search_*``).
@@ -124,9 +125,6 @@ def essential_evidence(cfg: TrackConfig, nf, K: np.ndarray, seed: int):
         return None
     trust = nf.grad_mag if nf.confidence is None else nf.confidence
     return essential_start(nf.flow, np.where(nf.mask, trust, 0.0), K, seed=seed)
-
-
-TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
 
 
 def trust_excess(Omega: np.ndarray, centres: np.ndarray, limit_deg: float) -> np.ndarray:

@@ -15,24 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nfvo.choices import OUTPUT_FORMATS  # noqa: F401  (the formats pose_line writes)
 from nfvo.errors import InputError
-from nfvo.geometry.lie import matrix_to_quat
-from nfvo.io.timestamps import format_timestamp
-
-TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+from nfvo.io.files import atomic_write, ensure_folder
+from nfvo.io.trajectory import TUM_HEADER, format_poses
 
 
 def pose_line(fmt: str, timestamp: float, T_wc: np.ndarray) -> str:
-    """One trajectory line of pose T_wc (4, 4, camera-to-world, metres) at ``timestamp`` (s), formatted exactly as
-    :func:`nfvo.io.trajectory.write_trajectory` formats it: TUM ``t tx ty tz qx qy qz qw`` or KITTI's 12
-    numbers of the 3x4 block (no time)."""
-    if fmt == "kitti":
-        values = np.asarray(T_wc, np.float64)[:3, :].reshape(-1)
-        return " ".join(repr(float(v)) for v in values) + "\n"
-    q = matrix_to_quat(T_wc[None, :3, :3])[0]
-    values = [*T_wc[:3, 3], *q]
-    return f"{format_timestamp(timestamp)} " + " ".join(repr(float(v)) for v in values) + "\n"
+    """One trajectory line of pose T_wc (4, 4, camera-to-world, metres) at ``timestamp`` (s), as
+    :func:`nfvo.io.trajectory.format_poses` writes it (``tum`` or ``kitti``)."""
+    return format_poses(fmt, [timestamp], np.asarray(T_wc)[None])
 
 
 def header(fmt: str) -> str:
@@ -62,11 +53,7 @@ class RunFiles:
     @contextlib.contextmanager
     def locked(self):
         """Hold ``OUT.lock`` for the duration; refuse while another live process holds it."""
-        try:
-            self.out.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"{self.out.parent}: cannot create the output folder ({exc.strerror}); "
-                             "choose another output path") from None
+        ensure_folder(self.out.parent)
         me = f"{os.getpid()} {socket.gethostname()}"
         for _ in range(2):
             try:
@@ -132,9 +119,8 @@ class RunFiles:
         return open(self.partial, "a")
 
     def write_checkpoint(self, state: dict) -> None:
-        tmp = self.state_path.with_name(self.state_path.name + ".tmp")
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self.state_path)
+        with atomic_write(self.state_path) as fh:
+            fh.write(json.dumps(state))
 
     def finish(self) -> None:
         """The partial trajectory becomes OUT; the checkpoint goes."""
@@ -144,6 +130,6 @@ class RunFiles:
 
     def discard(self) -> None:
         """Remove the partial trajectory and the checkpoint (bad input: nothing to resume)."""
-        for p in (self.partial, self.state_path, self.state_path.with_name(self.state_path.name + ".tmp")):
+        for p in (self.partial, self.state_path):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()

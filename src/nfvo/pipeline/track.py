@@ -16,11 +16,12 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 
+from nfvo.choices import OUTPUT_FORMATS
 from nfvo.errors import InputError, NfvoError
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
-from nfvo.pipeline.output import OUTPUT_FORMATS, RunFiles, pose_line
+from nfvo.pipeline.output import RunFiles, pose_line
 from nfvo.pipeline.pair import CSV_COLUMNS
 from nfvo.pipeline.stream import PoseStream, StreamState
 

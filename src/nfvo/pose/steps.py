@@ -20,8 +20,9 @@ Fixed steps, or patches whose points are known, fix the gauge; every other step 
 through the depths it shares with them.
 
 :func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error by
-Levenberg-Marquardt on Cauchy-reweighted rows, with an exact sparse Jacobian and scipy's sparse direct solver, plus linear priors on the log steps (:class:`StepPrior`: a
-weak smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps).
+Levenberg-Marquardt on Cauchy-reweighted rows (an exact sparse Jacobian, scipy's sparse direct solver), plus
+linear priors on the log steps (:class:`StepPrior`: a weak smoothness prior decides only where the flow does
+not; a gauge holds the mean of a group of steps).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from nfvo.geometry.motion import gradient_rows
 
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
 MIN_DEPTH_RATIO = 0.05  # a depth below this fraction of the anchor's e / d: the point would pass the camera
@@ -98,12 +101,11 @@ def transfer_weights(R: np.ndarray, V: np.ndarray) -> np.ndarray:
         V: (K, 3) unit translation direction of each pair, camera t's frame.
     """
     K = len(V)
+    R_kt = pair_rotations(R)
     W = np.zeros((K, K))
     for k in range(K):
-        Rk = R[k].copy()
         for t in range(k + 1, K):
-            W[k, t] = V[k] @ Rk[:, 2]
-            Rk = Rk @ R[t]
+            W[k, t] = V[k] @ R_kt[k, t][:, 2]
     return W
 
 
@@ -127,8 +129,6 @@ def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: 
     positive, whose depth after the step, Z - s V_z = s / rho, gives d = 1 / Z. Rows as in :class:`StepRows`;
     V (3,) unit, Omega (3,) rad/frame.
     """
-    from nfvo.geometry.motion import gradient_rows
-
     a, b = gradient_rows(g, xy)
     alpha, c = a @ V, n - b @ Omega
     w = inv_sigma * inv_sigma

@@ -358,8 +358,9 @@ def refine_posenet(cfg: RefineConfig, run_dir, log: Callable[[str], None] = lamb
     pred = load_posenet(cfg.init_weights)
     model = pred.model
     if data is None:
-        data = build_pairset(iter_pairs(cfg.synth_pairs, cfg.seed, cfg.real, cfg.train_frames, cfg.strides, textures=cfg.textures),
-                             cfg.flow, cfg.pixels, cfg.keep, log=log)
+        pairs = iter_pairs(cfg.synth_pairs, cfg.seed, cfg.real, cfg.train_frames, cfg.strides,
+                           textures=cfg.textures)
+        data = build_pairset(pairs, cfg.flow, cfg.pixels, cfg.keep, log=log)
     log(f"{len(data.X)} pairs built in {time.perf_counter() - t0:.0f} s")
     X = torch.from_numpy(data.X)
     n, g, xy, w = (torch.from_numpy(a) for a in (data.n, data.g, data.xy, data.w))
