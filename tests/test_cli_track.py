@@ -122,32 +122,25 @@ def _example_images(n=20):
     return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))[:n]]
 
 
-def test_a_second_run_into_the_same_output_is_refused_while_the_first_runs(tmp_path):
+def test_an_output_another_live_run_holds_is_refused_and_a_dead_runs_lock_is_taken_over(tmp_path):
     import os
-    import subprocess
-    import sys
-    import time
+    import socket
 
     out = tmp_path / "same.txt"
-    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out)]
-    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     lock = tmp_path / "same.txt.lock"
-    for _ in range(600):  # the first run holds the lock from before its first frame to its rename
-        if lock.exists() or first.poll() is not None:
-            break
-        time.sleep(0.05)
-    assert lock.exists(), "the first run never took the lock"
-    second = subprocess.run(cmd, capture_output=True, text=True)
-    assert first.wait(timeout=300) == 0, first.stderr.read()
-    assert second.returncode == 2 and "is writing this output" in second.stderr
-    assert "Traceback" not in second.stderr and len(second.stderr.strip().splitlines()) == 1
-    assert len(read_trajectory(out, "tum")) == 20  # the first run's output is whole
-    assert not lock.exists() and not list(tmp_path.glob("same.txt.partial*"))
+    lock.write_text(f"{os.getpid()} {socket.gethostname()}")  # a live process (this one) is writing OUT
+    args = ["track", str(EXAMPLE), *CALIB, *FAST, "--gt", str(EXAMPLE / "pose_left.txt"), "--stop", "4",
+            "--out", str(out)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 2 and "is writing this output" in r.stderr, r.output
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert lock.read_text() == f"{os.getpid()} {socket.gethostname()}"  # the holder's lock is left alone
+    assert not out.exists() and not list(tmp_path.glob("same.txt.partial*"))
     # a lock left by a killed run (its process is gone) is taken over
     lock.write_text(f"{2**22 + os.getpid()} {os.uname().nodename}")
-    r = _run(["track", str(EXAMPLE), *CALIB, *FAST, "--gt", str(EXAMPLE / "pose_left.txt"), "--stop", "4",
-              "--out", str(out)])
+    r = _run(args)
     assert r.exit_code == 0 and not lock.exists()
+    assert len(read_trajectory(out, "tum")) == 4
 
 
 def test_total_failure_is_an_error_not_identity_poses(tmp_path):
@@ -184,6 +177,18 @@ def test_kitti_format_output_reads_back(tmp_path):
     a, b = read_trajectory(tum, "tum"), read_trajectory(kitti, "kitti")
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-12)
     assert len(kitti.read_text().split("\n")[0].split()) == 12
+
+
+def test_kitti_output_with_a_skipped_frame_is_not_evaluated_against_the_wrong_times(tmp_path):
+    folder = _frames(tmp_path, _example_images(8))
+    (folder / "000003.png").write_bytes(b"not a png")  # a gap: KITTI rows alone cannot say where
+    out = tmp_path / "k.txt"
+    r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, *FAST, "--skip-bad", "--format", "kitti",
+                                 "--gt", str(EXAMPLE / "pose_left.txt"), "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["poses"] == 7 and "eval" not in d
+    assert "not evaluated" in r.stderr and "--format tum" in r.stderr
 
 
 def test_outside_a_terminal_progress_is_plain_lines_before_the_end(tmp_path):

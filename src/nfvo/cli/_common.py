@@ -64,8 +64,8 @@ def warn(message: str) -> None:
 class _PlainProgress:
     """Progress as plain lines on stderr: at most one every ``every_s`` seconds or tenth of the total."""
 
-    def __init__(self, label: str, total: int, every_s: float = 5.0):
-        self.label, self.total, self.every_s = label, total, every_s
+    def __init__(self, label: str, total: int, unit: str, every_s: float = 5.0):
+        self.label, self.total, self.unit, self.every_s = label, total, unit, every_s
         self.t0 = self.last_t = time.perf_counter()
         self.last_done = 0
 
@@ -76,7 +76,7 @@ class _PlainProgress:
             return
         rate = done / (now - self.t0) if now > self.t0 else float("nan")
         extra = f", {info}" if info else ""
-        click.echo(f"{self.label}: {done}/{self.total} frames, {rate:.1f} frames/s{extra}", err=True)
+        click.echo(f"{self.label}: {done}/{self.total} {self.unit}, {rate:.1f} {self.unit}/s{extra}", err=True)
         self.last_t, self.last_done = now, done
 
 
@@ -90,20 +90,21 @@ class _BarProgress:
 
 
 @contextlib.contextmanager
-def progress(label: str, total: int, enabled: bool = True):
-    """A progress reporter with ``update(done, info="")``: a transient bar on a terminal, plain lines elsewhere,
-    nothing when not ``enabled`` (e.g. under ``--json``)."""
+def progress(label: str, total: int, enabled: bool = True, unit: str = "frames", transient: bool = True):
+    """A progress reporter with ``update(done, info="")``, ``done`` of ``total`` ``unit``: a bar on a terminal
+    (gone at the end when ``transient``), plain lines elsewhere, nothing when not ``enabled`` (e.g. under
+    ``--json``). Every long command reports through it."""
     if not enabled:
         yield _Silent()
         return
     if not err_console().is_terminal:
-        yield _PlainProgress(label, total)
+        yield _PlainProgress(label, total, unit)
         return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} fps"),
+    with Progress(label, BarColumn(), MofNCompleteColumn(), TextColumn(f"{{task.fields[fps]}} {unit}/s"),
                   TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=err_console(),
-                  transient=True) as bar:
+                  transient=transient) as bar:
         yield _BarProgress(bar, bar.add_task(label, total=total, fps="-", info=""))
 
 

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from nfvo.cli._common import _clean, console, err_console, print_json
+from nfvo.cli._common import _clean, console, print_json, progress
 from nfvo.errors import InputError
 
 
@@ -27,18 +27,15 @@ def _preview(normal_flow, valid, gray0, max_flow: float):
     return np.where(shown[..., None], colour, grey)
 
 
-def _write_pairs(sequence, folder, pairs, optical: bool, png: bool) -> list[dict]:
+def _write_pairs(sequence, folder, pairs, optical: bool, png: bool, shown: bool) -> list[dict]:
     """Write each pair's files into ``folder``; one row of figures per pair (flows in pixels, grey levels)."""
     import cv2
     import numpy as np
-    from rich.progress import BarColumn, Progress, TextColumn
 
     from nfvo.flow.groundtruth import photometric_check
 
     rows = []
-    with Progress(TextColumn("ground truth"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  console=err_console(), transient=True) as bar:
-        task = bar.add_task("gt", total=len(pairs))
+    with progress("ground truth", len(pairs), enabled=shown, unit="pairs") as bar:
         for i in pairs:
             gt = sequence.pair(i)
             g0, g1 = sequence.gray(i), sequence.gray(i + 1)
@@ -56,7 +53,7 @@ def _write_pairs(sequence, folder, pairs, optical: bool, png: bool) -> list[dict
                          "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,
                          "photometric_median_before": check.median_before,
                          "photometric_median_after": check.median_after})
-            bar.advance(task)
+            bar.update(len(rows))
     return rows
 
 
@@ -65,9 +62,7 @@ def _summary(sequence, out, rows: list[dict]) -> dict:
 
     cam = sequence.camera
     return {
-        "sequence": str(sequence.root), "out": str(out), "pairs": len(rows),
-        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
-                   "height": cam.height},
+        "sequence": str(sequence.root), "out": str(out), "pairs": len(rows), "camera": cam.to_dict(),
         "mean_flow_px": float(np.nanmean([r["mean_flow_px"] for r in rows])),
         "valid_fraction": float(np.mean([r["valid_fraction"] for r in rows])),
         "photometric_mean_before": float(np.nanmean([r["photometric_mean_before"] for r in rows])),
@@ -106,7 +101,7 @@ def gt_flow(seq: str, out_dir: str, start: int, stop: int | None, optical: bool,
     if start >= stop:
         raise InputError(f"--start {start} --stop {stop} selects no pairs of {n_pairs}")
     with atomic_folder(out_dir, force) as tmp:
-        rows = _write_pairs(sequence, tmp, range(start, stop), optical, png)
+        rows = _write_pairs(sequence, tmp, range(start, stop), optical, png, shown=not as_json)
         summary = _summary(sequence, out_dir, rows)
         (tmp / "summary.json").write_text(json.dumps(_clean(summary), indent=1) + "\n")
     if as_json:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from nfvo.choices import FLOW_METHODS
-from nfvo.cli._common import err_console, print_json, warn
+from nfvo.cli._common import err_console, print_json, progress, warn
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 
 
@@ -57,14 +57,15 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
         raise NfvoError(f"{path}: need at least 2 frames for a pair, the selection has {len(seq)}")
     estimator = NormalFlowEstimator(method, weights, min_gradient)
     scorer = None
-    if confidence and method != "nflownet":
+    from nfvo.flow.registry import flow_method
+
+    if confidence and not flow_method(method).error_model:
         from nfvo.flow.confidence import load_confidence
 
         scorer = load_confidence()
     with atomic_folder(out_dir, force) as tmp:
-        written = _with_progress(not as_json, f"normal flow ({method})", len(seq) - 1,
-                                 lambda advance: _write_pairs(seq, estimator, scorer, tmp, confidence, png,
-                                                              max_flow, advance))
+        with progress(f"normal flow ({method})", len(seq) - 1, enabled=not as_json, unit="pairs") as bar:
+            written = _write_pairs(seq, estimator, scorer, tmp, confidence, png, max_flow, bar.update)
     summary = {"out": str(out_dir), "pairs": written, "method": method, "width": seq.camera.width,
                "height": seq.camera.height, "png": png, "confidence": confidence}
     if method == "nflownet":
@@ -88,21 +89,13 @@ def _open(path: str, seq_kwargs: dict):
         return open_sequence(path, **{**seq_kwargs, "fov": 60.0}, warn=warn)
 
 
-def _with_progress(shown: bool, label: str, total: int, work):
-    """``work(advance)`` under a progress bar on stderr when ``shown``; returns what it returns."""
-    if not shown:
-        return work(lambda: None)
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn(), console=err_console(), transient=True) as progress:
-        task = progress.add_task(label, total=total)
-        return work(lambda: progress.advance(task))
-
-
-def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, max_flow, advance) -> int:
-    """Normal flow (H, W, 2 float32 pixels) of each consecutive pair into ``folder``; returns how many."""
+def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, max_flow, report) -> int:
+    """Normal flow (H, W, 2 float32 pixels) of each consecutive pair into ``folder``; returns how many.
+    ``report(done)`` after each pair."""
     import numpy as np
+
+    if scorer is not None:
+        from nfvo.flow.confidence import with_confidence
 
     written = 0
     prev = None
@@ -110,8 +103,6 @@ def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, ma
         if prev is not None:
             nf = estimator(prev.gray, frame.gray)
             if scorer is not None:
-                from nfvo.flow.confidence import with_confidence
-
                 nf = with_confidence(nf, prev.gray, frame.gray, scorer)
             i = pos - 1
             np.save(folder / f"{i:06d}.npy", nf.n)
@@ -120,7 +111,7 @@ def _write_pairs(seq, estimator, scorer, folder, confidence: bool, png: bool, ma
             if png:
                 _write_png(folder / f"{i:06d}.png", nf, max_flow, confidence)
             written += 1
-            advance()
+            report(written)
         prev = frame
     return written
 

@@ -38,20 +38,22 @@ def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
     config = config_from(options)
     sequence = open_checked(seq, seq_kwargs, config)
     frontend = Frontend(sequence.camera, config)  # a bad weights file fails before any output
-    rows, policies = [], Counter()
+    rows, pairs, policies = [], 0, Counter()  # rows are kept only for --json
     with atomic_write(out) as fh, progress("pose", len(sequence), enabled=not as_json) as bar:
         writer = csv.DictWriter(fh, fieldnames=POSE_COLUMNS)
         writer.writeheader()
         for row in pair_rows(sequence, config, frontend=frontend):
             writer.writerow(row)
-            rows.append(row)
+            pairs += 1
+            if as_json:
+                rows.append(row)
             policies.update([row["policy"]])
-            bar.update(len(rows) + 1, "" if row["policy"] == "solved" else row["policy"])
+            bar.update(pairs + 1, "" if row["policy"] == "solved" else row["policy"])
     if as_json:
         print_json({"out": out, "frames": len(sequence), "pairs": rows, "policies": dict(policies)})
     else:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(policies.items()))
-        console().print(f"{len(rows)} pairs -> {out}: flow {frontend.flow_method}, init {config.init}; {counts}")
+        console().print(f"{pairs} pairs -> {out}: flow {frontend.flow_method}, init {config.init}; {counts}")
 
 
 COMMANDS = [pose_cmd]

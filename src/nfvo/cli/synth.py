@@ -6,10 +6,8 @@ import re
 
 import click
 
-# Same as nfvo.synth.{layouts.LAYOUTS, camera_paths.PROFILES, scenes.SCENE_KINDS}: not imported, so --help
-# stays fast.
 from nfvo.choices import PROFILES, SCENE_KINDS, SPEED_PROFILES, SYNTH_LAYOUTS
-from nfvo.cli._common import console, err_console, print_json
+from nfvo.cli._common import console, print_json, progress
 from nfvo.errors import InputError
 
 
@@ -58,28 +56,20 @@ def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, s
     (seed, camera, the real-image textures used, if any), so `nfvo info` and every reader can read it back.
     The folder appears only when complete.
     """
-    from pathlib import Path
-
     from nfvo.synth.layouts import METADATA, synthesize
     from nfvo.synth.render import Nuisance
     if not re.fullmatch(r"\d{2}", kitti_sequence):
         raise InputError(f"--kitti-sequence must be two digits like 00, got {kitti_sequence!r}")
-    if textures is not None and not Path(textures).is_dir():
-        raise InputError(f"--textures {textures}: no such folder; pass a folder of images")
     nuisance = None
     if noise or blur or exposure != 1.0 or vignette:
         nuisance = Nuisance(noise=noise, blur=blur, gain=exposure, bias=0.0, vignette=vignette)
 
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    with Progress(TextColumn("rendering"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeRemainingColumn(), console=err_console(), transient=True) as bar:
-        task = bar.add_task("render", total=frames)
+    with progress("rendering", frames, enabled=not as_json) as bar:
         result = synthesize(out, layout, profile=profile, frames=frames, size=_size(size_text), seed=seed,
                             scene=scene, speed=speed, rot_rate=rot_rate, speed_profile=speed_profile,
                             nuisance=nuisance, textures=textures,
                             force=force, kitti_sequence=kitti_sequence,
-                            progress=lambda done, total: bar.update(task, completed=done))
+                            progress=lambda done, total: bar.update(done))
     seq_path = result.path / "sequences" / kitti_sequence if layout == "kitti" else result.path
     read_cmd = f"nfvo info {seq_path}"
     meta = dict(result.metadata, path=str(result.path), sequence_path=str(seq_path), read_with=read_cmd)

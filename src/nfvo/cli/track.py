@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import click
@@ -84,8 +85,7 @@ def config_from(o: dict):
     weights = o.pop("weights")
     if weights is not None and flow == "auto":
         flow = "nflownet"
-    names = ("init", "posenet", "scale", "window", "posenet_weights", "work_width", "work_height", "max_pixels", "keep", "score",
-             "weighting", "refine", "refine_keep", "refine_pixels", "device", "prefetch")
+    names = [f.name for f in dataclasses.fields(TrackConfig) if f.name in o]  # the pipeline options given
     return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
 
 
@@ -157,7 +157,12 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
         interrupted(out)
         click.get_current_context().exit(130)
     warn_counts(summary)
-    result = _evaluate(out, fmt, sequence, plot, seq) if (gt_given or plot) else None
+    result = None
+    if (gt_given or plot) and fmt == "kitti" and summary.poses < summary.frames:
+        warn(f"{out}: not evaluated: KITTI rows carry no time and {summary.frames - summary.poses} frames have no "
+             "pose, so the rows cannot be matched to the ground truth; rerun with --format tum")
+    elif gt_given or plot:
+        result = _evaluate(out, fmt, sequence, plot, seq)
     d = summary.to_dict()
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
@@ -178,7 +183,7 @@ def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
     est = read_trajectory(out, fmt)
-    if fmt == "kitti":  # KITTI rows carry no time: they are the sequence's frames in order
+    if fmt == "kitti":  # KITTI rows carry no time: they are the sequence's frames in order, none missing
         est = from_poses(sequence.timestamps[: len(est)], est.poses)
     result = evaluate(est, sequence.ground_truth, EvalOptions())
     if plot:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from nfvo.cli._common import err_console, print_json
+from nfvo.cli._common import err_console, print_json, progress
 
 REAL_WITH_DEPTH = "TartanAir-layout folder with depth and poses (ground truth from depth + pose)."
 
@@ -81,20 +81,13 @@ def train_nflow(run_dir, real, train_frames, textures, val_frames, synth_fractio
                       train_frames=tuple(train_frames), val_frames=tuple(val_frames),
                       synth_fraction=synth_fraction, init=init, nll_weight=nll_weight, max_minutes=minutes, val_every=val_every,
                       threads=threads, meta={"command": "nfvo " + " ".join(sys.argv[1:])})
-    if as_json:
-        result = train_nflownet(cfg, run_dir, resume=resume)
-    else:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    with progress("train nflow", steps, enabled=not as_json, unit="steps", transient=False) as bar:
 
-        with Progress("train nflow", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                      TextColumn("{task.fields[info]}"), console=err_console()) as progress:
-            task = progress.add_task("train", total=steps, info="")
+        def on_progress(step, total, m):
+            val = f"  val PEE {m['val_pee']:.3f}" if m.get("val_pee") is not None else ""
+            bar.update(step, f"PEE {m['pee']:.3f}{val}")
 
-            def on_progress(step, total, m):
-                val = f"  val PEE {m['val_pee']:.3f}" if m.get("val_pee") is not None else ""
-                progress.update(task, completed=step, info=f"PEE {m['pee']:.3f}{val}")
-
-            result = train_nflownet(cfg, run_dir, resume=resume, on_progress=on_progress)
+        result = train_nflownet(cfg, run_dir, resume=resume, on_progress=on_progress)
     summary = {"checkpoint": str(result.checkpoint), "steps": result.steps, "wall_s": round(result.wall_s, 1),
                "val_pee": result.val_pee, "log": str(result.log)}
     if as_json:

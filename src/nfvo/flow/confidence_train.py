@@ -22,6 +22,7 @@ from nfvo.errors import NfvoError
 from nfvo.flow.confidence import ConfidenceScorer, save_confidence
 from nfvo.flow.confidence_calibration import Calibration, isotonic_calibration
 from nfvo.flow.confidence_features import flow_features, forward_backward_error
+from nfvo.flow.pee import projection_error
 from nfvo.flow.registry import compute_flow, scorable_methods
 from nfvo.geometry.warp import gradient_direction
 from nfvo.metrics.ranking import ause
@@ -56,13 +57,6 @@ class ConfidenceTrainResult:
     steps: int
     wall_s: float
     calibration_ause: dict  # on calib_frames, per source: learned / forward-backward / gradient AUSE (px)
-
-
-def normal_flow_error(flow: np.ndarray, gt_flow: np.ndarray, grad: np.ndarray) -> np.ndarray:
-    """|n_hat.g - n.g| (H, W) float32 px: error of the normal-flow magnitude of ``flow`` against ``gt_flow``
-    (both (H, W, 2) px) along the unit gradient of ``grad`` (H, W, 2)."""
-    g, _ = gradient_direction(grad)
-    return np.abs(((flow - gt_flow) * g).sum(-1)).astype(np.float32)
 
 
 def _items(cfg: ConfidenceTrainConfig, frames: tuple[int, int] | None, synth: int):
@@ -121,7 +115,7 @@ def _training_crops(cfg: ConfidenceTrainConfig, rng: np.random.Generator):
         for src in cfg.sources:
             flow, back = compute_flow(src, g1, g2), compute_flow(src, g2, g1)
             for f in (flow, corrupt_flow(flow, rng)) if cfg.outlier_copies else (flow,):
-                crops(flow_features(g1, g2, f, back), normal_flow_error(f, gt.flow, gt.grad), mask)
+                crops(flow_features(g1, g2, f, back), projection_error(f, gt.flow, gt.grad).astype(np.float32), mask)
     return torch.from_numpy(np.stack(X)), torch.from_numpy(np.stack(E)), torch.from_numpy(np.stack(M))
 
 
@@ -159,7 +153,7 @@ def _calibration_data(net, cfg: ConfidenceTrainConfig):
             flow, back = compute_flow(src, g1, g2), compute_flow(src, g2, g1)
             d = out[src]
             d["b"].append(scorer.raw_scale(g1, g2, flow, back)[mask])
-            d["err"].append(normal_flow_error(flow, gt.flow, gt.grad)[mask])
+            d["err"].append(projection_error(flow, gt.flow, gt.grad).astype(np.float32)[mask])
             d["fb"].append(forward_backward_error(flow, back)[mask])
             d["grad"].append(-mag[mask])
     return {src: {k: np.concatenate(v) for k, v in d.items()} for src, d in out.items() if d["b"]}

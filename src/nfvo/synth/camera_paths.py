@@ -86,7 +86,7 @@ def stop_and_go(rng, n: int) -> np.ndarray:
     """A per-frame speed factor (n,) that drives, stops and changes speed tenfold: smooth steps between random
     targets in [0.1, 1] of 12-30 frames each, always including a full stop, the slowest (0.1) and the fastest
     (1.0) speed after the first few frames."""
-    targets, lengths = [1.0, 0.1, 0.0], []
+    targets = [1.0, 0.1, 0.0]
     while len(targets) < max(4, n // 15):
         targets.append(float(rng.uniform(0.1, 1.0)))
     order = [0, *(1 + rng.permutation(len(targets) - 1))]
@@ -94,7 +94,6 @@ def stop_and_go(rng, n: int) -> np.ndarray:
     i = 0
     for k in order * (1 + n // (12 * len(targets))):
         length = int(rng.integers(12, 31))
-        lengths.append(length)
         factor[i : i + length] = targets[k]
         i += length
         if i >= n:

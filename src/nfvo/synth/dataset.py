@@ -17,7 +17,7 @@ from nfvo.geometry.camera import Camera
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, Pair, render_pair
 from nfvo.synth.scenes import make_scene
-from nfvo.synth.textures import TextureBank, make_bank
+from nfvo.synth.textures import TextureBank, make_bank, real_image_paths
 
 PROFILE_SCENES = {"driving": ("canyon",), "handheld": ("desk", "room"), "drone": ("clutter", "room", "corridor")}
 PATH_FRAMES = 64
@@ -63,6 +63,7 @@ class SynthPairs:
         self.motion_scale = motion_scale
         self.nuisance = float(nuisance)
         self.data_dir = Path(data_dir) if data_dir else None
+        real_image_paths(self.data_dir)  # a textures folder without images fails here, before any training
         self.model = model
         self.bank_size = bank_size
         self._bank: TextureBank | None = None

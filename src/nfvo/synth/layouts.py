@@ -36,7 +36,7 @@ from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 from nfvo.synth.camera_paths import DEFAULTS, PROFILES, make_path
 from nfvo.synth.render import Nuisance, render
 from nfvo.synth.scenes import SCENE_KINDS, make_scene
-from nfvo.synth.textures import make_bank, real_image_paths
+from nfvo.synth.textures import make_bank
 
 TUM_T0 = 1300000000.0  # seconds: TUM-like epoch timestamps
 # (fx, fy, cx, cy, width, height) of each layout's real camera (the readers' defaults; KITTI 00-02's P0)
@@ -213,9 +213,6 @@ def synthesize(out: str | os.PathLike, layout: str = "tartanair", *, profile: st
         raise InputError(f"`size` must be at least 16x16, got {width}x{height}")
     out = Path(out)
     refuse_non_empty(out, force)
-    if textures is not None and not real_image_paths(textures):
-        raise InputError(f"{textures}: no PNG or JPEG images to take textures from; check `textures`")
-
     if speed_profile not in SPEED_PROFILES:
         raise InputError(f"unknown `speed_profile` {speed_profile!r}; choose one of {', '.join(SPEED_PROFILES)}")
     path = make_path(profile, frames, seed, speed=speed, rot_rate=rot_rate, speed_profile=speed_profile)

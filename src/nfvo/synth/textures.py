@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.errors import InputError
+
 TILE = 256  # texels per tile side
 PAD = 16  # wrapped border around each tile in the atlas: bilinear taps at mip level 4 stay inside
 LEVELS = 5  # mip levels 0..4
@@ -118,18 +120,24 @@ def real_image_paths(data_dir: str | Path | None) -> list[Path]:
     A folder laid out like the project's real test data gives its training frames only: TartanAir P000 frames
     0-79 (80-99 are the validation split), all KITTI ``s1`` and EuRoC ``micro`` frames. Any other folder gives
     the PNG/JPEG images directly in it.
+
+    Raises:
+        InputError: ``data_dir`` is given but holds no such image (textures asked for are never silently
+            procedural).
     """
     if data_dir is None:
         return []
     root = Path(data_dir)
     if not root.is_dir():
-        return []
+        raise InputError(f"{root}: no such folder to take textures from; check `textures`")
     paths = [root / "tartanair" / "P000" / "image_left" / f"{i:06d}_left.png" for i in range(TARTANAIR_TRAIN_FRAMES)]
     paths = [p for p in paths if p.is_file()]
     paths += sorted((root / "kitti" / "s1" / "image_0").glob("*.png"))
     paths += sorted((root / "euroc" / "micro" / "mav0" / "cam0" / "data").glob("*.png"))
     if not paths:
         paths = sorted(p for p in root.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg") and p.is_file())
+    if not paths:
+        raise InputError(f"{root}: no PNG or JPEG images to take textures from; check `textures`")
     return paths
 
 
