@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.errors import SequenceError
-from nfvo.io.layouts.base import DEFAULT_FPS, GT_MAX_DIFF, Source, nearest
+from nfvo.io.layouts.base import GT_MAX_DIFF, Request, Source, nearest, read_ground_truth
 
 
 @dataclass
@@ -84,13 +84,13 @@ def _associate(src: Source, traj, selection: np.ndarray, by_index: bool, name: s
 
 def _given_file(gt: str | os.PathLike, fps: float | None, warn):
     """The trajectory of a ground-truth file given by the caller, and whether its rows are frames."""
-    from nfvo.io.trajectory import detect_format, read_trajectory
+    from nfvo.io.trajectory import detect_format
 
     gt_file = Path(gt)
     if not gt_file.is_file():
         raise SequenceError(f"{gt_file}: no such ground-truth file; check `gt`")
     fmt = detect_format(gt_file)
-    return read_trajectory(gt_file, fmt, fps=fps or DEFAULT_FPS, warn=warn), fmt in ("kitti", "tartanair")
+    return read_ground_truth(gt_file, fmt, Request(fps=fps, warn=warn)), fmt in ("kitti", "tartanair")
 
 
 def attach_ground_truth(src: Source, selection: np.ndarray, *, gt: str | os.PathLike | None = None,

@@ -42,6 +42,7 @@ def _png_problem(data: bytes) -> str | None:
     """Why a PNG file is broken (a chunk cut short or failing its CRC, no IHDR first, no IEND), or None."""
     if len(data) >= 16 and data[12:16] != b"IHDR":
         return "not a PNG image (no IHDR header)"
+    view = memoryview(data)  # the CRC reads each chunk in place: no copy of the file per frame
     pos = 8
     while pos + 12 <= len(data):
         length = int.from_bytes(data[pos : pos + 4], "big")
@@ -49,7 +50,7 @@ def _png_problem(data: bytes) -> str | None:
         end = pos + 12 + length
         if end > len(data):
             return "truncated PNG file"
-        if zlib.crc32(data[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
+        if zlib.crc32(view[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
             return f"corrupt PNG file (CRC error in its {kind.decode('latin-1')!r} chunk)"
         if kind == b"IEND":
             return None

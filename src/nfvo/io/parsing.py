@@ -116,8 +116,9 @@ def drop_repeats(path: Path, t: np.ndarray, lines, warn) -> np.ndarray:
     return keep
 
 
-def unit_quaternions(path: Path, q_xyzw: np.ndarray, lines, warn) -> np.ndarray:
-    """Unit quaternions (N, 4) scalar-last: zero or far-from-unit ones are errors, near-unit ones normalised."""
+def unit_quaternions(path: Path, q_xyzw: np.ndarray, lines, warn, order: str = "qx qy qz qw") -> np.ndarray:
+    """Unit quaternions (N, 4) scalar-last: zero or far-from-unit ones are errors, near-unit ones normalised.
+    ``order``: the columns as the file holds them, for the error message."""
     norm = np.linalg.norm(q_xyzw, axis=1)
     dev = np.abs(norm - 1.0)
     far = dev > _QUAT_WARN
@@ -125,7 +126,7 @@ def unit_quaternions(path: Path, q_xyzw: np.ndarray, lines, warn) -> np.ndarray:
         i = int(np.argmax(far))
         kind = "zero" if norm[i] < 1e-12 else f"non-unit (norm {norm[i]:.6g})"
         raise TrajectoryError(
-            f"{path}:{lines[i]}: {kind} quaternion; expected qx qy qz qw of norm 1 (check the column order)"
+            f"{path}:{lines[i]}: {kind} quaternion; expected {order} of norm 1 (check the column order)"
         )
     loud = dev > _QUAT_SILENT
     if loud.any() and warn is not None:

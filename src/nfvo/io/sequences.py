@@ -26,14 +26,9 @@ from nfvo.io.calibration import resolve_camera
 from nfvo.io.groundtruth import GroundTruth, attach_ground_truth
 from nfvo.io.imagefile import header_size, read_image
 from nfvo.io.layouts import READERS, Request, Source, detect_layout
-from nfvo.io.layouts.base import DEFAULT_FPS, IMAGE_SUFFIXES, SYNTH_METADATA, VIDEO_SUFFIXES
-from nfvo.io.layouts.tartanair import TARTANAIR_INTRINSICS, TARTANAIR_SIZE
 from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 
-__all__ = [
-    "DEFAULT_FPS", "IMAGE_SUFFIXES", "SYNTH_METADATA", "TARTANAIR_INTRINSICS", "TARTANAIR_SIZE", "TUM_CAMERAS",
-    "TUM_DEPTH_FACTOR", "VIDEO_SUFFIXES", "Frame", "Sequence", "detect_layout", "open_sequence",
-]
+__all__ = ["TUM_CAMERAS", "Frame", "Sequence", "detect_layout", "open_sequence"]
 
 
 @dataclass(frozen=True)

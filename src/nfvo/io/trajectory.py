@@ -39,7 +39,9 @@ class Trajectory:
 
     Attributes:
         timestamps: (N,) float64 seconds, strictly increasing.
-        poses: (N, 4, 4) float64 camera-to-world ``T_wc``, metres; camera x right, y down, z forward.
+        poses: (N, 4, 4) float64 camera-to-world ``T_wc``, metres; camera x right, y down, z forward (EuRoC
+            files: body-to-world ``T_WB`` in the IMU's axes, as the file gives it;
+            :func:`nfvo.io.groundtruth.body_to_camera` moves it into the camera).
         format: the format it was read from (one of :data:`FORMATS`).
         path: the file it was read from, if any.
         frames: (N,) int frame indices when the file carries no timestamps (then ``timestamps`` are
@@ -179,7 +181,7 @@ def _read_euroc(path: Path, warn) -> Trajectory:
     keep = drop_repeats(path, ns, lines, warn)
     m, ns, lines = m[keep], ns[keep], [n for n, k in zip(lines, keep, strict=True) if k]
     t = ns_to_seconds(ns) if ns.dtype == np.int64 else ns / 1e9
-    q = unit_quaternions(path, m[:, [5, 6, 7, 4]], lines, warn)
+    q = unit_quaternions(path, m[:, [5, 6, 7, 4]], lines, warn, order="qw qx qy qz")
     return Trajectory(t, _poses_tq(m[:, 1:4], q), "euroc", str(path))
 
 
@@ -236,7 +238,8 @@ def read_trajectory(
         times_path: KITTI only: a times file (one timestamp in seconds per frame).
         warn: optional callable(str) for non-fatal problems (near-unit quaternions normalised).
     Returns:
-        A :class:`Trajectory`; poses (N, 4, 4) T_wc in metres, timestamps (N,) seconds.
+        A :class:`Trajectory`; poses (N, 4, 4) T_wc in metres (EuRoC: body-to-world T_WB, see
+        :class:`Trajectory`), timestamps (N,) seconds.
     Raises:
         TrajectoryError: one line naming the file (and line) on bad input.
 

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from nfvo.choices import DELTA_UNITS
 from nfvo.errors import TrajectoryError
 from nfvo.geometry.lie import rotation_angle
 
@@ -87,7 +88,7 @@ def rpe_pairs(
         i = i[i + d < n]
         return np.stack([i, i + d], axis=1)
     if unit != "meters":
-        raise TrajectoryError(f"unknown delta unit {unit!r}; choose frames or meters")
+        raise TrajectoryError(f"unknown delta unit {unit!r}; choose one of {', '.join(DELTA_UNITS)}")
     if delta <= 0:
         raise TrajectoryError(f"`delta` {delta:g} m: must be positive")
     pos = poses[:, :3, 3]

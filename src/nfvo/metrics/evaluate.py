@@ -17,6 +17,7 @@ Each figure is what evo reports with the equivalent flags (``-a`` se3, ``-as`` s
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -193,8 +194,7 @@ def evaluate(est: Trajectory, gt: Trajectory, options: EvalOptions | None = None
         ate_errors=errors,
         rpe=rel,
         kitti=kitti,
-        est_aligned=Trajectory(est.timestamps[a.est_idx], P_aligned, est.format, est.path,
-                               None if est.frames is None else est.frames[a.est_idx]),
+        est_aligned=dataclasses.replace(est.subset(a.est_idx), poses=P_aligned),
         gt_matched=gt.subset(a.gt_idx),
         est_poses_total=len(est),
         gt_poses_total=len(gt),

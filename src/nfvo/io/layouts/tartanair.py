@@ -38,7 +38,7 @@ def read_tartanair(root: Path, request: Request) -> Source:
             depths.append(str(d) if d.is_file() else None)
     gt = None
     if request.own_gt and (root / "pose_left.txt").is_file():
-        gt = read_ground_truth(root / "pose_left.txt", "tartanair", Request(fps=rate, warn=request.warn))
+        gt = read_ground_truth(root / "pose_left.txt", "tartanair", request)
     K, K_size, calib_from = TARTANAIR_INTRINSICS, TARTANAIR_SIZE, "TartanAir default"
     synth = synth_camera(root)
     if synth is not None:
