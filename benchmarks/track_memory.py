@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from _suite import DATA
+
 ROOT = Path(__file__).resolve().parents[1]
-P000 = ROOT.parent / "shared" / "data" / "tartanair" / "P000"
+P000 = DATA / "tartanair" / "P000"
 OUT = ROOT / "benchmarks" / "out" / "memory"
 TARTANAIR = ["--fx", "320", "--fy", "320", "--cx", "320", "--cy", "240"]  # TartanAir's published intrinsics
 
@@ -35,7 +37,7 @@ def make_video(frames: int) -> Path:
         return path
     images = sorted((P000 / "image_left").glob("*.png"))
     if not images:
-        raise SystemExit(f"{P000}: no TartanAir P000 frames (see ../shared/data/README.md)")
+        raise SystemExit(f"{P000}: no TartanAir P000 frames (the development data folder {DATA})")
     grey = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in images]
     order = list(range(len(grey))) + list(range(len(grey) - 2, 0, -1))  # ping-pong without repeated end frames
     OUT.mkdir(parents=True, exist_ok=True)

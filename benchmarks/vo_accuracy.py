@@ -23,10 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
-OUT = ROOT / "benchmarks" / "out"
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from _suite import DATA, OUT, stage_line
 
 
 def sequences(frames: int):
@@ -238,7 +235,6 @@ def print_table(results: dict) -> None:
             print(f"| {name} ({r['frames']} fr, {r['size']}) | {label} | {v['ate']:.4f} | {v['rpe_t']:.4f} | "
                   f"{v['rpe_r']:.3f} | {v['dir_med']:.2f} | {v['rot_med']:.3f} | {v['fps']:.1f} | "
                   f"{v['ate'] / best:.2f} |")
-    from _suite import stage_line
 
     for name, r in results.items():
         d = r["methods"].get("nfvo (default)")

@@ -1,4 +1,4 @@
-"""Shared fixtures: where the real data lives, and a skip marker for tests that need it."""
+"""Shared fixtures: where the real data lives, a skip marker for tests that need it, and the shipped example."""
 
 from __future__ import annotations
 
@@ -9,6 +9,25 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
+EXAMPLE = ROOT / "examples" / "tartanair_p000_val"  # 20 TartanAir P000 frames at 320x240, with their poses
+EXAMPLE_CALIB = {"fx": 160, "fy": 160, "cx": 159.75, "cy": 119.75}  # the example's intrinsics
+
+
+def example_images(n: int | None = None) -> list[np.ndarray]:
+    """The example's first ``n`` frames (all when None), BGR uint8."""
+    import cv2
+
+    return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))[:n]]
+
+
+def write_frames(folder: Path, images) -> Path:
+    """A plain image folder ``folder`` of ``images`` as 000000.png, 000001.png, ..."""
+    import cv2
+
+    folder.mkdir()
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), img)
+    return folder
 
 
 def shared_path(*parts: str) -> Path:

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import EXAMPLE, EXAMPLE_CALIB, example_images, write_frames
 from nfvo.cli import cli
 from nfvo.io.trajectory import read_trajectory
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
-CALIB = ["--fx", "160", "--fy", "160", "--cx", "159.75", "--cy", "119.75"]
+CALIB = [x for k, v in EXAMPLE_CALIB.items() for x in (f"--{k}", str(v))]
 FAST = ["--flow", "dis-fast", "--scale", "gt", "--max-pixels", "600"]
 
 
@@ -110,18 +110,6 @@ def test_track_with_essential_start_on_the_example(tmp_path):
     assert np.isfinite(read_trajectory(out, "tum").poses).all()
 
 
-def _frames(tmp_path, images, name="frames"):
-    folder = tmp_path / name
-    folder.mkdir()
-    for i, img in enumerate(images):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), img)
-    return folder
-
-
-def _example_images(n=20):
-    return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))[:n]]
-
-
 def test_an_output_another_live_run_holds_is_refused_and_a_dead_runs_lock_is_taken_over(tmp_path):
     import os
     import socket
@@ -145,7 +133,7 @@ def test_an_output_another_live_run_holds_is_refused_and_a_dead_runs_lock_is_tak
 
 def test_total_failure_is_an_error_not_identity_poses(tmp_path):
     black = np.zeros((240, 320, 3), np.uint8)
-    folder = _frames(tmp_path, [black] * 6)
+    folder = write_frames(tmp_path / "frames", [black] * 6)
     out = tmp_path / "traj.txt"
     r = CliRunner().invoke(cli, ["track", str(folder), "--fov", "90", "--flow", "dis-fast", "--out", str(out)])
     assert r.exit_code == 2 and "no pair of the sequence could be measured" in r.stderr, r.output
@@ -153,8 +141,8 @@ def test_total_failure_is_an_error_not_identity_poses(tmp_path):
 
 
 def test_pose_counts_are_what_was_written(tmp_path):
-    images = _example_images(10)
-    folder = _frames(tmp_path, images)
+    images = example_images(10)
+    folder = write_frames(tmp_path / "frames", images)
     (folder / "000004.png").write_bytes(b"not a png")  # one unreadable frame, skipped
     out = tmp_path / "traj.txt"
     r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, "--flow", "dis-fast", "--skip-bad", "--out", str(out),
@@ -180,7 +168,7 @@ def test_kitti_format_output_reads_back(tmp_path):
 
 
 def test_kitti_output_with_a_skipped_frame_is_not_evaluated_against_the_wrong_times(tmp_path):
-    folder = _frames(tmp_path, _example_images(8))
+    folder = write_frames(tmp_path / "frames", example_images(8))
     (folder / "000003.png").write_bytes(b"not a png")  # a gap: KITTI rows alone cannot say where
     out = tmp_path / "k.txt"
     r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, *FAST, "--skip-bad", "--format", "kitti",

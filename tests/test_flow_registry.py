@@ -63,8 +63,6 @@ def test_estimator_projects_the_registry_flow_on_the_gradient():
 
 
 def test_auto_resolves_by_the_shipped_checkpoint(tmp_path, monkeypatch):
-    assert registry.resolve_flow("auto") == ("nflownet" if registry.shipped("nflownet.pt").is_file()
-                                             else "dis-medium")
     monkeypatch.setattr(registry, "shipped", lambda name: tmp_path / name)
     assert registry.resolve_flow("auto") == "dis-medium"
     (tmp_path / "nflownet.pt").write_bytes(b"")

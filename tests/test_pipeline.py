@@ -3,11 +3,10 @@ resume, lock."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from conftest import EXAMPLE
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import relative_poses, rotation_angle
 from nfvo.geometry.motion import discrete_from_velocity, normal_flow_magnitude, velocity_from_discrete
@@ -24,8 +23,6 @@ from nfvo.pipeline.frontend import (
 )
 from nfvo.pipeline.output import TUM_HEADER, pose_line
 from nfvo.pipeline.track import track
-
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
 
 
 @pytest.mark.parametrize("parts", [("tartanair", "P000", "pose_left.txt"), ("kitti", "poses", "s1.txt")])

@@ -3,19 +3,15 @@ resume identity, and degenerate stretches (a standing camera, a textureless stre
 
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from conftest import EXAMPLE, EXAMPLE_CALIB, example_images, write_frames
 from nfvo.geometry.lie import relative_poses
 from nfvo.io.sequences import open_sequence
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.track import track
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "tartanair_p000_val"
-CALIB = {"fx": 160, "fy": 160, "cx": 159.75, "cy": 119.75}
 FAST = {"flow": "dis-fast", "max_pixels": 600}
 
 
@@ -62,42 +58,26 @@ def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch):
     monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint at every consistent point
     from conftest import interrupted_then_resumed
 
-    _, summary, full, resumed = interrupted_then_resumed(open_sequence(EXAMPLE, **CALIB), TrackConfig(**FAST, window=4),
-                                                         tmp_path, 11)
+    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
+    _, summary, full, resumed = interrupted_then_resumed(seq, TrackConfig(**FAST, window=4), tmp_path, 11)
     assert 0 < summary.resumed_from <= 11  # the window's checkpoint is the last consistent point before the kill
     assert resumed == full
 
 
-def _folder(tmp_path, images) -> Path:
-    import cv2
-
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i, img in enumerate(images):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), img)
-    return folder
-
-
-def _example_images():
-    import cv2
-
-    return [cv2.imread(str(p)) for p in sorted((EXAMPLE / "image_left").glob("*.png"))]
-
-
 def test_a_standing_camera_gives_finite_zero_steps(tmp_path):
-    images = _example_images()
-    folder = _folder(tmp_path, [images[0]] * 6)
-    poses = _steps(open_sequence(folder, **CALIB), TrackConfig(**FAST, window=4), tmp_path)
+    images = example_images()
+    folder = write_frames(tmp_path / "frames", [images[0]] * 6)
+    poses = _steps(open_sequence(folder, **EXAMPLE_CALIB), TrackConfig(**FAST, window=4), tmp_path)
     assert len(poses) == 6 and np.isfinite([p.T_wc for p in poses]).all()
     assert {p.pair.policy for p in poses[1:]} == {"static"}
     np.testing.assert_allclose(np.array([p.T_wc for p in poses]), np.tile(np.eye(4), (6, 1, 1)), atol=1e-12)
 
 
 def test_a_textureless_stretch_re_anchors_and_flags(tmp_path):
-    images = _example_images()
+    images = example_images()
     grey = np.full_like(images[0], 128)
-    folder = _folder(tmp_path, images[:6] + [grey] * 3 + images[6:12])
-    poses = _steps(open_sequence(folder, **CALIB), TrackConfig(**FAST, window=4), tmp_path)
+    folder = write_frames(tmp_path / "frames", images[:6] + [grey] * 3 + images[6:12])
+    poses = _steps(open_sequence(folder, **EXAMPLE_CALIB), TrackConfig(**FAST, window=4), tmp_path)
     assert len(poses) == 15 and np.isfinite([p.T_wc for p in poses]).all()
     policies = [p.pair.policy for p in poses[1:]]
     assert policies[6:9] == ["repeat-previous"] * 3  # from a grey frame: no gradient, nothing to measure
@@ -114,4 +94,3 @@ def test_fast_handheld_rotation_keeps_steps_bounded(shared_data, tmp_path):
     assert len(poses) == 30 and np.isfinite([p.T_wc for p in poses]).all()
     steps = np.array([p.pair.scale for p in poses[1:]])
     assert steps.max() < 20 * max(np.median(steps), 1e-9)
-    shutil.rmtree(tmp_path, ignore_errors=True)
