@@ -5,7 +5,8 @@ played forwards then backwards (ping-pong, so the motion stays continuous) until
 under benchmarks/out/memory/. `nfvo track` (the installed CLI, default settings, TartanAir intrinsics) runs in a
 subprocess; its resident set size (VmRSS) is read from /proc every --every seconds beside the number of poses
 written so far (lines of OUT.partial). Prints RSS at checkpoints, the peak, the ratio of the final RSS to the RSS
-at the first checkpoint, and the run's frames/s.
+at the first checkpoint, the run's frames/s, and how the trajectory's scale wanders along the run (step lengths
+against P000's ground truth in the video's order, per block of 250 poses).
 
     .venv/bin/python benchmarks/track_memory.py [--frames 10000] [--every 2]
 """
@@ -26,6 +27,7 @@ from _suite import DATA
 ROOT = Path(__file__).resolve().parents[1]
 P000 = DATA / "tartanair" / "P000"
 OUT = ROOT / "benchmarks" / "out" / "memory"
+SCALE_BLOCK = 250  # poses per row of the scale-along-the-run table
 TARTANAIR = ["--fx", "320", "--fy", "320", "--cx", "320", "--cy", "240"]  # TartanAir's published intrinsics
 
 
@@ -39,15 +41,40 @@ def make_video(frames: int) -> Path:
     if not images:
         raise SystemExit(f"{P000}: no TartanAir P000 frames (the development data folder {DATA})")
     grey = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in images]
-    order = list(range(len(grey))) + list(range(len(grey) - 2, 0, -1))  # ping-pong without repeated end frames
+    order = pingpong(len(grey), frames)
     OUT.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".partial.avi")
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"MJPG"), 10, grey[0].shape[::-1], False)
-    for i in range(frames):
-        writer.write(grey[order[i % len(order)]])
+    for i in order:
+        writer.write(grey[i])
     writer.release()
     tmp.rename(path)
     return path
+
+
+def pingpong(count: int, frames: int) -> np.ndarray:
+    """(frames,) source frame of each video frame: forwards then backwards, without repeated end frames."""
+    cycle = list(range(count)) + list(range(count - 2, 0, -1))
+    return np.array([cycle[i % len(cycle)] for i in range(frames)])
+
+
+def scale_along_run(traj: Path, frames: int) -> list[tuple[int, float]]:
+    """(first pose of the block, median estimated / true step length over the block's moving pairs, divided by
+    the first block's) per block of SCALE_BLOCK poses: how the trajectory's scale wanders over a long run. The
+    truth is P000's ground-truth positions in the video's order (step lengths need no frame convention)."""
+    from nfvo.io.trajectory import read_trajectory
+
+    truth = np.loadtxt(P000 / "pose_left.txt")[:, :3][pingpong(100, frames)]
+    est = read_trajectory(traj, "tum").poses[:, :3, 3]
+    true_step = np.linalg.norm(np.diff(truth, axis=0), axis=1)[: len(est) - 1]
+    ratio = np.linalg.norm(np.diff(est, axis=0), axis=1) / np.maximum(true_step, 1e-12)
+    moving = true_step > 0.01  # metres: P000's slowest pairs (~3 mm) mostly turn
+    blocks = []
+    for start in range(0, len(ratio), SCALE_BLOCK):
+        sel = moving[start:start + SCALE_BLOCK]
+        if sel.any():
+            blocks.append((start, float(np.median(ratio[start:start + SCALE_BLOCK][sel]))))
+    return [(b, r / blocks[0][1]) for b, r in blocks]
 
 
 def rss_mb(pid: int) -> float | None:
@@ -105,7 +132,10 @@ def main() -> int:
             print(f"| {int(r[i, 1])} | {r[i, 2]:.0f} |")
     print(f"peak RSS {r[:, 2].max():.0f} MB; last reading {r[-1, 2]:.0f} MB at {int(r[-1, 1])} poses; "
           f"last / first checkpoint = {r[-1, 2] / first:.3f}")
-    (OUT / "track_memory.json").write_text(json.dumps({"readings": readings, "summary": summary}, default=float))
+    scale = scale_along_run(out, a.frames)
+    print("\nscale along the run (median estimated / true step, over the first block's):")
+    print(" ".join(f"{b}: {r:.2f}" for b, r in scale))
+    (OUT / "track_memory.json").write_text(json.dumps({"readings": readings, "summary": summary, "scale": scale}, default=float))
     return 0
 
 

@@ -20,6 +20,7 @@ from nfvo.geometry import (
     ned_to_camera,
     relative_poses,
     rotation_angle,
+    rotational_normal_flow,
     tq_to_matrix,
     velocity_from_discrete,
 )
@@ -110,6 +111,23 @@ def test_motion_field_is_the_limit_of_discrete_projection():
     X1 = (X - T_rel[:3, 3]) @ T_rel[:3, :3]
     fd = (X1[:, :2] / X1[:, 2:] - xy) / eps
     np.testing.assert_allclose(motion_field(xy, 1.0 / Z, V, W), fd, rtol=1e-4, atol=1e-6)
+
+
+def test_rotational_normal_flow_is_the_projection_of_the_rotated_ray():
+    """Independent of the module: the rotated ray through scipy's rotation, projected; the first-order model
+    agrees only for small angles."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-0.6, 0.6, size=(300, 2))
+    g = rng.normal(size=(300, 2))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    for w in (np.array([1e-5, -2e-5, 1e-5]), np.array([0.05, -0.1, 0.04])):
+        R = Rotation.from_rotvec(w).as_matrix()
+        ray = R.T @ np.column_stack([xy, np.ones(300)]).T
+        exact = (g * (ray[:2] / ray[2]).T).sum(1) - (g * xy).sum(1)
+        np.testing.assert_allclose(rotational_normal_flow(g, xy, R), exact, atol=1e-12)
+        first_order = (g * (B_matrix(xy) @ w)).sum(1)
+        gap = np.abs(first_order - exact).max() / np.abs(exact).max()
+        assert gap < 1e-4 if np.abs(w).max() < 1e-3 else gap > 0.05  # 6.6 deg: the first order is off
 
 
 def test_motion_matrices_torch_matches_numpy():

@@ -94,3 +94,26 @@ def test_fast_handheld_rotation_keeps_steps_bounded(shared_data, tmp_path):
     assert len(poses) == 30 and np.isfinite([p.T_wc for p in poses]).all()
     steps = np.array([p.pair.scale for p in poses[1:]])
     assert steps.max() < 20 * max(np.median(steps), 1e-9)
+
+
+def test_a_turn_on_the_spot_gets_no_step(tmp_path):
+    """A hand-held camera that stops translating for ~30 frames while it keeps turning 4 deg/frame: with exact
+    flow, the pairs of the turn get no step (a fast turn's flow is not taken for parallax), and the first step
+    after a turn that leaves no patch in view is re-anchored near the steps before it and flagged."""
+    from nfvo.synth.layouts import synthesize
+
+    out = tmp_path / "hand"
+    synthesize(out, "tartanair", profile="handheld", rot_rate=4.0, speed=0.015, frames=100, size=(320, 240),
+               seed=1002)
+    seq = open_sequence(out)
+    gt = np.linalg.norm(relative_poses(seq.ground_truth.poses)[:, :3, 3], axis=1)
+    turn = np.flatnonzero(gt < 1e-4)
+    assert len(turn) > 20 and np.ptp(turn) == len(turn) - 1  # one stretch of turning on the spot
+    poses = _steps(seq, TrackConfig(flow="groundtruth"), tmp_path)
+    est = np.array([p.pair.scale for p in poses[1:]])
+    assert np.isfinite([p.T_wc for p in poses]).all()
+    moving = np.median(est[gt > 0.01])
+    assert est[turn].max() < 0.01 * moving  # measured: 0 (the old first-order test gave ~0.3 of a moving step)
+    after = next(k for k in range(turn[-1], len(est)) if est[k] > 0)
+    assert poses[after + 1].window["scale_reset"]  # 4 deg/frame for 30+ frames: no patch stays in view
+    assert 0.5 < est[after] / gt[after] / np.median((est / np.maximum(gt, 1e-12))[5:20]) < 2.0

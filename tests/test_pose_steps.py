@@ -19,6 +19,7 @@ from nfvo.pose.steps import (
     scan_step,
     solve_steps,
     transfer_weights,
+    translation_evidence,
 )
 
 
@@ -135,3 +136,31 @@ def test_transfer_weights_follow_the_composed_rotations():
             expected = (Rjt[k, t].T @ V[k])[2] if k < t else 0.0
             assert W[k, t] == pytest.approx(expected, abs=1e-12)
     np.testing.assert_allclose(Rjt[0, 3], R[0] @ R[1] @ R[2], atol=1e-12)
+
+
+def _pair_rows(V, Om, step, seed=0, P=40, M=6, noise=1e-3):
+    """One pair's exact normal flow (plus noise) at P patches of M pixels, points at 2-6 m, unit sigma = noise."""
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform(-0.5, 0.5, (P, 2))
+    Z = rng.uniform(2.0, 6.0, P)
+    R = so3_exp(np.asarray(Om)[None])[0]
+    xy = np.repeat(centre, M, 0) + rng.normal(size=(P * M, 2)) * 0.01
+    Zr = np.repeat(Z, M)
+    X1 = (np.column_stack([xy * Zr[:, None], Zr]) - step * np.asarray(V)) @ R
+    g = rng.normal(size=(P * M, 2))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    n = (g * (X1[:, :2] / X1[:, 2:] - xy)).sum(1) + noise * rng.normal(size=P * M)
+    return n, g, xy, np.full(P * M, 1.0 / noise), np.repeat(np.arange(P), M)
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.08, 0.14])  # up to 8 deg/frame
+def test_translation_evidence_tells_a_turn_from_a_slow_step(turn):
+    """A pure rotation leaves below 1 per patch (each depth fits noise) at any rate; a 2 cm step at 2-6 m
+    (a few expected errors of parallax per pixel) stands well clear of it. Omega is given 0.1 deg off, as a
+    solved rotation is: the evidence's own rotation correction takes it."""
+    Om = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5]) * turn
+    off = Om + np.radians(0.1) * np.array([1.0, 0.0, 0.0])
+    V = np.array([0.6, 0.0, 0.8])
+    still = translation_evidence(*_pair_rows(V, Om, 0.0), 40, V, off)
+    moving = translation_evidence(*_pair_rows(V, Om, 0.02), 40, V, off)
+    assert still < 1.5 and moving > 5.0, (still, moving)

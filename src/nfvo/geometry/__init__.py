@@ -24,6 +24,7 @@ from nfvo.geometry.motion import (
     gradient_rows,
     motion_field,
     normal_flow_magnitude,
+    rotational_normal_flow,
     tangent_basis,
     velocity_from_discrete,
 )
@@ -47,6 +48,7 @@ __all__ = [
     "tangent_basis",
     "motion_field",
     "normal_flow_magnitude",
+    "rotational_normal_flow",
     "discrete_from_velocity",
     "velocity_from_discrete",
     "ned_to_camera",

@@ -101,6 +101,20 @@ def normal_flow_magnitude(g, xy, inv_depth, V, Omega):
     return (g * u).sum(-1)
 
 
+def rotational_normal_flow(g: np.ndarray, xy: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Signed normal flow (N,) of a pure rotation, exact at any angle: n = g . (proj(R^T (x, y, 1)) - x).
+
+    Args:
+        g: (N, 2) unit gradient directions, calibrated.
+        xy: (N, 2) calibrated coordinates in the first frame.
+        R: (3, 3) the second camera's orientation in the first's frame (``exp(Omega)``).
+    The first-order model's g.B(x) Omega is this to first order; at 5 deg/frame their difference is tens of
+    percent of the translational flow a slowly moving camera sees.
+    """
+    q = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ np.asarray(R, np.float64)  # R^T (x, 1), row by row
+    return (g * (q[:, :2] / q[:, 2:] - xy)).sum(1)
+
+
 def velocity_from_discrete(T_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(V, Omega) of discrete relative poses T_rel (N, 4, 4): V = t (metres), Omega = log R (radians)."""
     T_rel = np.asarray(T_rel, dtype=np.float64).reshape(-1, 4, 4)

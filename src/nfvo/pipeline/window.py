@@ -13,7 +13,10 @@ Gauge and degenerate stretches: the first moving pair's step is the frontend's (
 otherwise 1). A pair that shares no patch with a pair of known step (after a stop longer than the patches
 live, a textureless stretch, a failed pair) cannot be measured against the trajectory: its step is re-anchored
 to the median of the last :data:`REFERENCE_STEPS` measured steps and the pose is flagged ``scale_reset``.
-Static and pure-rotation pairs have no step; a guessed pair (``prior``, ``repeat-previous``) repeats the
+Static and pure-rotation pairs have no step, and neither has a pair whose flow a pure rotation explains as
+well as a translation does (:func:`nfvo.pose.steps.translation_evidence`; a hand-held turn on the spot, which
+the frontend solves with a spurious translation): the patches in view keep their points, so the scale survives
+the turn where they stay in view. A guessed pair (``prior``, ``repeat-previous``) repeats the
 previous step and ends every patch (no point can be carried through a guessed motion).
 """
 
@@ -36,6 +39,7 @@ from nfvo.pose.steps import (
     pair_rotations,
     scan_step,
     solve_steps,
+    translation_evidence,
 )
 
 HOST_PATCHES = 48  # patches a moving pair hosts
@@ -44,6 +48,8 @@ MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that 
 MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
 TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of its depths since its host frame
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
+# translation_evidence below which a pair only turns (or stands): chosen on the validation suite among 1, 2, 4
+MIN_TRANSLATION_EVIDENCE = 2.0
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -130,7 +136,8 @@ class WindowBackend:
         elif rec.kind == "moving":
             self._observe(rec, grid)
             measured = self._start_step(rec)
-            if not self._host(rec, grid, sample) and not measured:
+            translates = self._host(rec, grid, sample)
+            if translates is False or (translates is None and not measured):
                 self._stand(rec)
         self._track(nf, 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)))
         self.pairs.append(rec)
@@ -212,20 +219,21 @@ class WindowBackend:
         keep = self.patches["host"] != rec.serial
         self.patches = {k: v[keep] for k, v in self.patches.items()}
 
-    def _host(self, rec: _Pair, grid, s) -> bool:
+    def _host(self, rec: _Pair, grid, s) -> bool | None:
         """New patches at this pair's first frame: its best pixels ``s`` (the frontend's refinement sample),
         grouped on the refinement's patch grid, each with enough parallax to have a depth. Returns whether the
-        pair shows parallax at all (a quarter of its candidate patches above MIN_PARALLAX)."""
+        pair's flow shows a translation (:func:`nfvo.pose.steps.translation_evidence` of its candidate patches at
+        least MIN_TRANSLATION_EVIDENCE; a pair that does not hosts nothing), None where there are no candidates."""
         from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
 
         if s is None or len(s) == 0:
-            return False
+            return None
         label = grid_patches(s.uv, PATCH_FRACTION * self.work.width)
         counts = np.bincount(label)
         order = np.argsort(-counts, kind="stable")
         chosen = order[counts[order] >= MIN_PATCH_PIXELS][:HOST_PATCHES]
         if len(chosen) == 0:
-            return False
+            return None
         offsets = np.full((len(chosen), PATCH_PIXELS, 2), np.nan)
         centers = np.zeros((len(chosen), 2))
         for i, lab in enumerate(chosen):
@@ -234,6 +242,11 @@ class WindowBackend:
             offsets[i, : len(uv)] = uv - centers[i]
         index = np.arange(len(chosen))
         rows = grid.rows(index, centers[:, None, :] + offsets)
+        if len(rows["uid"]) == 0:
+            return None
+        if translation_evidence(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"], len(index),
+                                rec.pair.V, rec.pair.Omega) < MIN_TRANSLATION_EVIDENCE:
+            return False
         d_unit, _ = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"],
                                        len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step
         # parallax against the flow's error and the rotation's: a turn measured 0.05 deg/frame off leaves a
@@ -244,8 +257,8 @@ class WindowBackend:
                                          rec.pair.V, rec.pair.Omega, 1.0)
         seen = np.bincount(rows["uid"], minlength=len(index)) > 0
         keep = seen & (parallax >= MIN_PARALLAX)
-        if not keep.any() or keep.sum() < 0.25 * seen.sum():
-            return False
+        if not keep.any():
+            return True
         uids = np.full(len(index), -1)
         uids[keep] = np.arange(self.next_uid, self.next_uid + int(keep.sum()))
         self.next_uid += int(keep.sum())

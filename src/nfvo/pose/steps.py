@@ -31,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.geometry.motion import gradient_rows
+from nfvo.geometry.lie import so3_exp
+from nfvo.geometry.motion import gradient_rows, rotational_normal_flow
 
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
 MIN_DEPTH_RATIO = 0.05  # a depth below this fraction of the anchor's e / d: the point would pass the camera
@@ -125,7 +126,8 @@ def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: 
     :func:`solve_steps`), and each patch's parallax (count,): the RMS of its translational normal flow in units
     of the expected error (below ~1 its depth is noise).
 
-    Each patch's least-squares rho = s / Z of the first-order model n = rho (a.V) + b.Omega, clipped to be
+    Each patch's least-squares rho = s / Z of the first-order model n = rho (a.V) + b.Omega (the model the
+    layer fitted Omega with: measured on KITTI, the exact rotational flow here cost 5 % of ATE), clipped to be
     positive, whose depth after the step, Z - s V_z = s / rho, gives d = 1 / Z. Rows as in :class:`StepRows`;
     V (3,) unit, Omega (3,) rad/frame.
     """
@@ -137,6 +139,30 @@ def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: 
     rho = np.maximum(num / np.maximum(den, np.finfo(float).tiny), 1e-6)
     parallax = rho * np.sqrt(den / np.maximum(np.bincount(patch, minlength=count), 1))
     return 1.0 / (step * np.maximum(1.0 / rho + V[2], 1e-3)), parallax
+
+
+def translation_evidence(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: np.ndarray, patch: np.ndarray,
+                         count: int, V: np.ndarray, Omega: np.ndarray) -> float:
+    """How much a translation along V explains of a pair's normal flow beyond a pure rotation: the drop of the
+    sum of squared residuals (in expected errors, each capped at 3) per observed patch when every patch gets
+    its own inverse depth, both models with a small rotation correction of their own.
+
+    A pure rotation leaves below 1 (each patch's depth fits a little noise); a moving camera tens (measured on
+    the validation suite: 2-50 on moving pairs, -1 to 1.5 on turns on the spot and stops).
+    Both models start from the exact rotational flow of Omega, so a fast turn's second-order flow is not taken
+    for parallax. Rows as in :func:`host_inverse_depth` (patch ids 0..count-1); V (3,) unit, Omega (3,) rad/frame.
+    """
+    a, b = gradient_rows(g, xy)
+    c = (n - rotational_normal_flow(g, xy, so3_exp(np.asarray(Omega)[None])[0])) * inv_sigma
+    rotation = b * inv_sigma[:, None]
+    depths = np.zeros((len(n), count))
+    depths[np.arange(len(n)), patch] = (a @ V) * inv_sigma
+    costs = []
+    for design in (rotation, np.concatenate([rotation, depths], 1)):
+        x = np.linalg.lstsq(design, c, rcond=None)[0]
+        x[3:] = np.maximum(x[3:], 0.0)  # depths are positive
+        costs.append(np.minimum((c - design @ x) ** 2, 9.0).sum())
+    return float((costs[0] - costs[1]) / max(len(np.unique(patch)), 1))
 
 
 class _Problem:
