@@ -8,7 +8,9 @@ Conventions: poses camera-to-world ``T_wc`` (metres; camera x right, y down, z f
 Degenerate pairs (the layer's flags) never give a NaN pose (:func:`degenerate_policy`):
 
 - ``no_motion`` (static pair): identity motion.
-- ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined).
+- ``pure_rotation``: the layer's Omega, translation zero (the direction is undetermined). A solve the layer
+  calls unreliable whose flow a pure rotation explains as well as a translation does (:func:`only_turns`) is
+  flagged so too: a hand-held or drone camera turning on the spot, where the layer's spurious direction fails.
 - ``rotation_jump`` (every solution of the layer left the rotation trust region around the reference start):
   the reference start's pose, policy ``prior``.
 - ``too_few_pixels``, ``bad_start``, ``solver_error`` (a numerical failure inside the layer), non-finite output,
@@ -22,7 +24,7 @@ region's reference) and :func:`select_in_trust_region` (which solution is kept).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -226,6 +228,22 @@ def patch_costs(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -
     prob = PatchProblem(sample.n.astype(np.float64), sample.g.astype(np.float64), sample.xy.astype(np.float64),
                         patches, 1.0 / sample.sigma.astype(np.float64))
     return np.array([prob.cost(v / max(np.linalg.norm(v), 1e-12), o, 1.0) for v, o in zip(V, Omega, strict=True)])
+
+
+def only_turns(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -> bool:
+    """Whether a pure rotation explains the refinement's pixels as well as a translation along V (unit, camera
+    frame at i) does: :func:`nfvo.pose.steps.translation_evidence` below its threshold, Omega (3,) rad/frame.
+    False where the motion is not finite or the sample is too small to tell."""
+    from nfvo.pose.cheirality import MIN_PIXELS
+    from nfvo.pose.steps import TURN_EVIDENCE, translation_evidence
+
+    if len(sample) < MIN_PIXELS or not (np.isfinite(V).all() and np.isfinite(Omega).all()):
+        return False
+    labels, patch = np.unique(patches, return_inverse=True)
+    return translation_evidence(sample.n.astype(np.float64), sample.g.astype(np.float64),
+                                sample.xy.astype(np.float64), 1.0 / sample.sigma.astype(np.float64), patch,
+                                len(labels),
+                                V / max(np.linalg.norm(V), 1e-12), Omega) < TURN_EVIDENCE
 
 
 def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om: np.ndarray,
@@ -433,6 +451,8 @@ class Frontend:
         if cfg.refine == "patch" and not layer.flags and np.isfinite(V).all() and np.isfinite(Om).all():
             V, Om, refined = refine_pose(cfg, fine, patches, V, Om, None if ref is None else ref.centres)
         clock.lap("refine")
+        if not layer.reliable and not layer.flags and only_turns(fine, patches, V, Om):
+            layer = replace(layer, flags=("pure_rotation",))
         scale = step_length(cfg.scale, f0, f1, prior, self.prev)
         V, scale, Om, policy = degenerate_policy(V, scale, Om, layer.flags, layer.reliable, self.prev,
                                                  self.prev_reliable)

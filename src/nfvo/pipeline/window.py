@@ -33,6 +33,7 @@ from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.pair import PairResult
 from nfvo.pose.steps import (
     LOG_D_LIMIT,
+    TURN_EVIDENCE,
     StepPrior,
     StepRows,
     host_inverse_depth,
@@ -48,8 +49,6 @@ MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that 
 MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
 TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of its depths since its host frame
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
-# translation_evidence below which a pair only turns (or stands): chosen on the validation suite among 1, 2, 4
-MIN_TRANSLATION_EVIDENCE = 2.0
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -223,7 +222,7 @@ class WindowBackend:
         """New patches at this pair's first frame: its best pixels ``s`` (the frontend's refinement sample),
         grouped on the refinement's patch grid, each with enough parallax to have a depth. Returns whether the
         pair's flow shows a translation (:func:`nfvo.pose.steps.translation_evidence` of its candidate patches at
-        least MIN_TRANSLATION_EVIDENCE; a pair that does not hosts nothing), None where there are no candidates."""
+        least TURN_EVIDENCE; a pair that does not hosts nothing), None where there are no candidates."""
         from nfvo.pose.patchdepth import PATCH_FRACTION, grid_patches
 
         if s is None or len(s) == 0:
@@ -245,7 +244,7 @@ class WindowBackend:
         if len(rows["uid"]) == 0:
             return None
         if translation_evidence(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"], len(index),
-                                rec.pair.V, rec.pair.Omega) < MIN_TRANSLATION_EVIDENCE:
+                                rec.pair.V, rec.pair.Omega) < TURN_EVIDENCE:
             return False
         d_unit, _ = host_inverse_depth(rows["n"], rows["g"], rows["xy"], rows["inv_sigma"], rows["uid"],
                                        len(index), rec.pair.V, rec.pair.Omega, 1.0)  # d at a unit step

@@ -141,6 +141,9 @@ def host_inverse_depth(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: 
     return 1.0 / (step * np.maximum(1.0 / rho + V[2], 1e-3)), parallax
 
 
+TURN_EVIDENCE = 2.0  # translation_evidence below which a pair only turns (or stands): chosen on the suite (1, 2, 4)
+
+
 def translation_evidence(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma: np.ndarray, patch: np.ndarray,
                          count: int, V: np.ndarray, Omega: np.ndarray) -> float:
     """How much a translation along V explains of a pair's normal flow beyond a pure rotation: the drop of the
