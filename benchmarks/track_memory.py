@@ -106,15 +106,17 @@ def main() -> int:
     nfvo = Path(sys.executable).with_name("nfvo")
     cmd = [str(nfvo), "track", str(video), "--out", str(out), *TARTANAIR, "--json"]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    summary_file = OUT / "track_summary.json"  # a file, not a pipe: the summary of a long run outgrows a pipe's buffer
     readings = []  # (seconds, poses written, RSS MB)
-    while proc.poll() is None:
-        mb = rss_mb(proc.pid)
-        if mb is not None:  # OUT.partial is renamed at the end: the count never goes back
-            done = max(count_lines(partial), readings[-1][1] if readings else 0)
-            readings.append((time.perf_counter() - t0, done, mb))
-        time.sleep(a.every)
-    stdout = proc.stdout.read()
+    with open(summary_file, "w") as sink:
+        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.DEVNULL, text=True)
+        while proc.poll() is None:
+            mb = rss_mb(proc.pid)
+            if mb is not None:  # OUT.partial is renamed at the end: the count never goes back
+                done = max(count_lines(partial), readings[-1][1] if readings else 0)
+                readings.append((time.perf_counter() - t0, done, mb))
+            time.sleep(a.every)
+    stdout = summary_file.read_text()
     if proc.returncode != 0:
         raise SystemExit(f"nfvo track failed with exit {proc.returncode}: {' '.join(cmd)}")
     summary = json.loads(stdout)

@@ -9,13 +9,20 @@ import pytest
 from conftest import EXAMPLE
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import relative_poses, rotation_angle
-from nfvo.geometry.motion import discrete_from_velocity, normal_flow_magnitude, velocity_from_discrete
+from nfvo.geometry.motion import (
+    discrete_from_velocity,
+    gradient_rows,
+    normal_flow_magnitude,
+    rotational_normal_flow,
+    velocity_from_discrete,
+)
 from nfvo.io.trajectory import read_trajectory
 from nfvo.pipeline.backend import chain
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import (
     Frontend,
     degenerate_policy,
+    only_turns,
     refine_pose,
     refine_sample,
     select_in_trust_region,
@@ -301,3 +308,32 @@ def test_unknown_refine_is_refused():
 
     with pytest.raises(NfvoError, match="`refine`"):
         Frontend(Camera(300.0, 300.0, 159.5, 119.5, 320, 240), TrackConfig(refine="bundle", flow="dis-fast"))
+
+
+@pytest.mark.parametrize("turn_deg", [0.5, 6.0])
+def test_only_turns_tells_a_turn_on_the_spot_from_a_slow_step(turn_deg):
+    """The check behind an unreliable pair's ``pure-rotation`` policy: the refinement's pixels (patches of 6
+    sharing a depth at 1-4 m, 0.5 px of noise at f = 320) of a turn with no translation, against the same turn
+    with a 3 cm step; the rotation is given 0.1 deg off, as a solved one is."""
+    from nfvo.geometry.lie import so3_exp
+    from nfvo.pose.sampling import PixelSample
+
+    rng = np.random.default_rng(5)
+    P, M, noise = 150, 6, 0.5 / 320
+    xy = np.repeat(rng.uniform(-0.8, 0.6, (P, 2)), M, 0) + rng.normal(size=(P * M, 2)) * 0.01
+    g = rng.normal(size=(P * M, 2))
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    inv_z = np.repeat(1.0 / rng.uniform(1.0, 4.0, P), M)
+    Om = np.radians(turn_deg) * np.array([0.2, 0.9, 0.4]) / np.linalg.norm([0.2, 0.9, 0.4])
+    V = np.array([0.3, 0.0, 0.95]) / np.linalg.norm([0.3, 0.0, 0.95])
+    patches = np.repeat(np.arange(P), M) * 7  # labels need not be contiguous
+    off = Om + np.radians(0.1) * np.array([0.0, 0.0, 1.0])
+    verdicts = []
+    for step in (0.0, 0.03):
+        a, _ = gradient_rows(g, xy)
+        n = rotational_normal_flow(g, xy, so3_exp(Om[None])[0]) + step * inv_z * (a @ V) + noise * rng.normal(
+            size=P * M)
+        s = PixelSample(n.astype(np.float32), g.astype(np.float32), xy.astype(np.float32),
+                        np.ones(P * M, np.float32), np.zeros((P * M, 2), int), np.full(P * M, noise, np.float32))
+        verdicts.append(only_turns(s, patches, V, off))
+    assert verdicts == [True, False]
