@@ -240,10 +240,10 @@ def only_turns(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) ->
     if len(sample) < MIN_PIXELS or not (np.isfinite(V).all() and np.isfinite(Omega).all()):
         return False
     labels, patch = np.unique(patches, return_inverse=True)
-    return translation_evidence(sample.n.astype(np.float64), sample.g.astype(np.float64),
-                                sample.xy.astype(np.float64), 1.0 / sample.sigma.astype(np.float64), patch,
-                                len(labels),
-                                V / max(np.linalg.norm(V), 1e-12), Omega) < TURN_EVIDENCE
+    evidence = translation_evidence(sample.n.astype(np.float64), sample.g.astype(np.float64),
+                                    sample.xy.astype(np.float64), 1.0 / sample.sigma.astype(np.float64), patch,
+                                    len(labels), V / max(np.linalg.norm(V), 1e-12), Omega)
+    return evidence < TURN_EVIDENCE
 
 
 def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om: np.ndarray,
