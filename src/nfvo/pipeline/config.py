@@ -45,7 +45,8 @@ class TrackConfig:
         refine, refine_keep, refine_pixels: ``patch`` refines the layer's pose with :mod:`nfvo.pose.patchdepth`
             (one positive inverse depth per patch, residuals in expected errors) on its own sample: the best
             ``refine_keep`` of the pixels by ``score``, at most ``refine_pixels``; ``none`` skips it.
-        threads: torch threads while the pipeline runs (1 is fastest for the layer's small batches).
+        threads: torch's and the BLAS library's threads while the pipeline runs (1 is fastest for the layer's
+            small batches and the window's sparse solves).
         prefetch: the next pair's normal flow is computed in a second thread while this pair is solved (the
             output is the same bytes either way).
         device: ``cpu`` or ``cuda`` (networks only; the layer's small solves stay on the CPU).

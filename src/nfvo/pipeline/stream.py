@@ -38,14 +38,19 @@ class StreamState:
 
 
 @contextlib.contextmanager
-def torch_threads(count: int):
-    """torch's intra-op thread count set to ``count`` for the duration (restored after)."""
+def compute_threads(count: int):
+    """torch's intra-op threads and the BLAS pools of NumPy/SciPy set to ``count`` for the duration (restored
+    after). The BLAS pool matters as much: OpenBLAS's idle threads spin after each call of the window's solve,
+    and on 2 cores they took the time of the flow thread and the layer (P000, 1 thread: 7.3 fps with the pool at
+    its default, 10.1 with it at 1)."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     old = torch.get_num_threads()
     torch.set_num_threads(count)
     try:
-        yield
+        with threadpool_limits(limits=count, user_api="blas"):
+            yield
     finally:
         torch.set_num_threads(old)
 
@@ -87,7 +92,7 @@ class PoseStream:
 
     def __iter__(self) -> Iterator[FramePose]:
         with contextlib.ExitStack() as stack:
-            stack.enter_context(torch_threads(self.config.threads))
+            stack.enter_context(compute_threads(self.config.threads))
             pool = None
             if self.config.prefetch:
                 from concurrent.futures import ThreadPoolExecutor
