@@ -190,11 +190,16 @@ def write(path: Path, results: dict) -> None:
 
 def peer_pool(runs: list[dict]) -> dict:
     """sequence -> {peer key: row}: the peers of these runs, else those of benchmarks/out/vo_suite.json (the peers
-    depend on the frames only, so a tuning run with ``--methods nfvo`` is scored against them)."""
+    depend on the frames only, so a tuning run with ``--methods nfvo`` is scored against them); a sequence of the
+    same name at another length or size (``--frames 300``) takes no peers from a run of the other."""
     pool: dict = {}
+    shape: dict = {}
     extra = [json.loads(DEFAULT_JSON.read_text())] if DEFAULT_JSON.is_file() else []
     for run in [*runs, *extra]:
         for name, entry in run["sequences"].items():
+            frames = (entry["info"]["frames"], entry["info"]["size"])
+            if shape.setdefault(name, frames) != frames:
+                continue
             for k in PEERS:
                 if k in entry["methods"]:
                     pool.setdefault(name, {}).setdefault(k, entry["methods"][k])
