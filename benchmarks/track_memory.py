@@ -64,7 +64,8 @@ def scale_along_run(traj: Path, frames: int) -> list[tuple[int, float]]:
     truth is P000's ground-truth positions in the video's order (step lengths need no frame convention)."""
     from nfvo.io.trajectory import read_trajectory
 
-    truth = np.loadtxt(P000 / "pose_left.txt")[:, :3][pingpong(100, frames)]
+    positions = np.loadtxt(P000 / "pose_left.txt")[:, :3]
+    truth = positions[pingpong(len(positions), frames)]
     est = read_trajectory(traj, "tum").poses[:, :3, 3]
     true_step = np.linalg.norm(np.diff(truth, axis=0), axis=1)[: len(est) - 1]
     ratio = np.linalg.norm(np.diff(est, axis=0), axis=1) / np.maximum(true_step, 1e-12)

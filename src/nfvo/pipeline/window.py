@@ -17,9 +17,9 @@ Static and pure-rotation pairs have no step, and neither has a pair whose flow a
 well as a translation does (:func:`nfvo.pose.steps.translation_evidence`; a hand-held turn on the spot, which
 the frontend solves with a spurious translation): the patches in view keep their points, so the scale survives
 the turn where they stay in view. A guessed pair (``prior``, ``repeat-previous``) repeats the
-previous step; the flow still carries the patches through it where the layer's solve was only unreliable (its
-points move with the guessed motion, and a re-anchored step after a near-stop is what made the scale grow on long
-runs), and every patch ends where nothing could be measured (no usable pixels, a solver failure).
+previous step; the flow still carries the patches through it where the layer's solve was only unreliable (their
+points move with the guessed motion: ending them would force a re-anchored step, which after a near-stop is too
+long), and every patch ends where nothing could be measured (no usable pixels, a solver failure).
 """
 
 from __future__ import annotations

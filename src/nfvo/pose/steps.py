@@ -157,15 +157,21 @@ def translation_evidence(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma
     """
     a, b = gradient_rows(g, xy)
     c = (n - rotational_normal_flow(g, xy, so3_exp(np.asarray(Omega)[None])[0])) * inv_sigma
-    rotation = b * inv_sigma[:, None]
-    depths = np.zeros((len(n), count))
-    depths[np.arange(len(n)), patch] = (a @ V) * inv_sigma
-    costs = []
-    for design in (rotation, np.concatenate([rotation, depths], 1)):
-        x = np.linalg.lstsq(design, c, rcond=None)[0]
-        x[3:] = np.maximum(x[3:], 0.0)  # depths are positive
-        costs.append(np.minimum((c - design @ x) ** 2, 9.0).sum())
-    return float((costs[0] - costs[1]) / max(len(np.unique(patch)), 1))
+    B = b * inv_sigma[:, None]
+    alone = np.linalg.lstsq(B, c, rcond=None)[0]
+    # with a depth per patch: each patch's column touches its rows only, so the depths are projected out patch by
+    # patch (the normal equations' Schur complement) and the rotation correction solved on what is left
+    d = (a @ V) * inv_sigma
+    dd = np.maximum(np.bincount(patch, d * d, count), np.finfo(float).tiny)
+
+    def project(col):
+        return col - d * (np.bincount(patch, d * col, count) / dd)[patch]
+
+    delta = np.linalg.lstsq(np.stack([project(B[:, k]) for k in range(3)], 1), project(c), rcond=None)[0]
+    left = c - B @ delta
+    rho = np.maximum(np.bincount(patch, d * left, count) / dd, 0.0)  # depths are positive
+    costs = [np.minimum((c - B @ alone) ** 2, 9.0).sum(), np.minimum((left - d * rho[patch]) ** 2, 9.0).sum()]
+    return float((costs[0] - costs[1]) / max(np.count_nonzero(np.bincount(patch, minlength=count)), 1))
 
 
 class _Problem:
