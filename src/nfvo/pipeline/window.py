@@ -49,7 +49,10 @@ HOST_PATCHES = 48  # patches a moving pair hosts
 PATCH_PIXELS = 6  # pixels observed per patch
 MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that pair
 MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
-TRAVEL_LIMIT = 1.0  # a patch ends once the camera has travelled this many of its depths since its host frame
+# a patch ends once the camera has travelled this many of its depths since its host frame: on a forward drive the
+# steps measured through older patches come out short with estimated flow (1.0: -12 % over 100 frames of the
+# rendered drive, 0.15: within +-6 %; exact flow holds either way); chosen on the suite among 0.05-1
+TRAVEL_LIMIT = 0.15
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
