@@ -4,7 +4,7 @@ lengths solved together (:func:`nfvo.pose.steps.solve_steps`), and poses handed 
 Each moving pair hosts up to :data:`HOST_PATCHES` patches (its refinement's best pixels, :data:`PATCH_PIXELS`
 per patch). A patch's centre is carried into the next frame by the flow estimator's own optical flow, and the
 pixels around it are observed in every later pair's normal flow while it stays in the image (at most
-:data:`MAX_PATCH_AGE` frames, until the camera has travelled :data:`TRAVEL_LIMIT` of its depth). A patch's
+:data:`MAX_PATCH_AGE` frames, until the camera has come :data:`APPROACH_LIMIT` of its depth nearer). A patch's
 depth is solved while its host pair is in the window; when the host leaves, its 3D point is frozen and keeps
 measuring the steps of the pairs that still see it, which is what carries the scale from one window to the
 next.
@@ -49,10 +49,12 @@ HOST_PATCHES = 48  # patches a moving pair hosts
 PATCH_PIXELS = 6  # pixels observed per patch
 MIN_PATCH_PIXELS = 3  # fewer valid pixels: no observation of the patch in that pair
 MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
-# a patch ends once the camera has travelled this many of its depths since its host frame: on a forward drive the
-# steps measured through older patches come out short with estimated flow (1.0: -12 % over 100 frames of the
-# rendered drive, 0.15: within +-6 %; exact flow holds either way); chosen on the suite among 0.05-1
-TRAVEL_LIMIT = 0.15
+# a patch ends once the camera has come this fraction of its depth nearer since its host frame: on a forward drive
+# the steps measured through older patches come out short with estimated flow (a limit of 1: -12 % over 100 frames
+# of the rendered drive, 0.15: within +-6 %; exact flow holds either way). Only the approach counts: limiting the
+# path travelled instead (backward and sideways steps too) gave the same suite but let a P000 ping-pong video's
+# scale grow x24 over 750 frames (x3 with this). Chosen on the suite among 0.05-1.
+APPROACH_LIMIT = 0.15
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
@@ -65,6 +67,7 @@ REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
 STEP_SCAN = np.log(np.geomspace(1e-3, 10.0, 16))  # a new step against the last, scanned first (x1.85)
 
 # log_d_unit: a patch's host estimate of log inverse depth at a unit step (log_d = log_d_unit - log step)
+# travel: how much nearer the camera has come along its optical axis since the patch's host frame
 _PATCH_FIELDS = ("uid", "host", "anchor", "B", "log_d", "log_d_unit", "depth", "travel", "frozen", "solved",
                  "alive", "center", "offsets")
 
@@ -143,7 +146,9 @@ class WindowBackend:
             translates = self._host(rec, grid, sample)
             if translates is False or (translates is None and not measured):
                 self._stand(rec)
-        self._track(nf, 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)))
+        # how much nearer the pair brings the camera to what lies ahead (a backward or sideways step brings none)
+        approach = 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)) * max(float(rec.V[2]), 0.0)
+        self._track(nf, approach)
         self.pairs.append(rec)
         self._solve()
         out = []
@@ -280,13 +285,13 @@ class WindowBackend:
         rec.obs = {k: np.concatenate([rec.obs[k], rows[k]]) if rec.obs else rows[k] for k in rows}
         return True
 
-    def _track(self, nf, step: float) -> None:
-        """Carry the alive patches' centres into the next frame with the pair's optical flow (the pair moves the
-        camera by ``step``); a patch ends when it leaves the image, the camera has travelled TRAVEL_LIMIT of its
-        depths since its host frame (its look has changed), or after MAX_PATCH_AGE frames. A standing camera
-        keeps its patches: they carry the scale through a stop."""
+    def _track(self, nf, approach: float) -> None:
+        """Carry the alive patches' centres into the next frame with the pair's optical flow (the pair brings the
+        camera ``approach`` nearer along its optical axis, trajectory units); a patch ends when it leaves the
+        image, the camera has come APPROACH_LIMIT of its depth nearer since its host frame, or after MAX_PATCH_AGE
+        frames. A standing camera keeps its patches: they carry the scale through a stop."""
         p = self.patches
-        p["travel"][p["alive"]] += step
+        p["travel"][p["alive"]] += approach
         live = np.flatnonzero(p["alive"])
         if nf.flow is None:
             p["alive"][:] = False
@@ -304,7 +309,7 @@ class WindowBackend:
         c = p["center"][live]
         lost = ~np.isfinite(step).all(1) | (c[:, 0] < BORDER) | (c[:, 0] > W - 1 - BORDER) | (c[:, 1] < BORDER) | (
             c[:, 1] > H - 1 - BORDER) | (self.serial - p["host"][live] >= MAX_PATCH_AGE) | (
-            p["travel"][live] > TRAVEL_LIMIT * p["depth"][live])
+            p["travel"][live] > APPROACH_LIMIT * p["depth"][live])
         p["alive"][live[lost]] = False
         live = np.flatnonzero(p["alive"])
         p["alive"][live[: max(0, len(live) - MAX_ALIVE)]] = False  # uids grow with age: the first are the oldest
