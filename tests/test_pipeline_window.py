@@ -117,3 +117,43 @@ def test_a_turn_on_the_spot_gets_no_step(tmp_path):
     after = next(k for k in range(turn[-1], len(est)) if est[k] > 0)
     assert poses[after + 1].window["scale_reset"]  # 4 deg/frame for 30+ frames: no patch stays in view
     assert 0.5 < est[after] / gt[after] / np.median((est / np.maximum(gt, 1e-12))[5:20]) < 2.0
+
+
+def _patch_pair(V, log_s=np.log(0.5), kind="moving"):
+    from nfvo.pipeline.pair import LayerPose, PairResult
+    from nfvo.pipeline.window import _Pair
+
+    pair = PairResult(index0=0, index1=1, t0=0.0, t1=0.1, V=np.asarray(V, float), scale=1.0, Omega=np.zeros(3),
+                      T_rel=np.eye(4), layer=LayerPose.failed("test"), policy="solved", valid_pixels=100)
+    return _Pair(0, pair, kind, log_s)
+
+
+def test_only_the_approach_ends_a_patch():
+    """A patch measures steps until the camera has come APPROACH_LIMIT of its depth nearer; a step backwards or
+    sideways (or a stop) does not wear it out (limiting the path travelled let long runs' scale grow x24)."""
+    from types import SimpleNamespace
+
+    from nfvo.pipeline.window import APPROACH_LIMIT, WindowBackend, _empty_patches
+
+    assert _patch_pair((0, 0, 1)).approach == pytest.approx(0.5)
+    assert _patch_pair((0.6, 0, 0.8)).approach == pytest.approx(0.4)
+    assert _patch_pair((0, 0, -1)).approach == 0.0 and _patch_pair((1, 0, 0)).approach == 0.0
+    assert _patch_pair((0, 0, 1), kind="still").approach == 0.0
+
+    backend = WindowBackend(TrackConfig(), None)
+    depth = 10.0
+    patches = _empty_patches()
+    patches.update(uid=np.array([0]), host=np.array([0]), anchor=np.array([0]), B=np.array([[0.0, 0.0, 1.0]]),
+                   log_d=np.array([-np.log(depth)]), log_d_unit=np.array([0.0]), depth=np.array([depth]),
+                   travel=np.zeros(1), frozen=np.zeros(1, bool), solved=np.ones(1, bool), alive=np.ones(1, bool),
+                   center=np.array([[160.0, 120.0]]), offsets=np.zeros((1, 6, 2)))
+    backend.patches = patches
+    nf = SimpleNamespace(flow=np.zeros((240, 320, 2), np.float32), mask=np.ones((240, 320), bool))
+    for _ in range(50):  # backing away 50 x 0.5 = 2.5 depths
+        backend._track(nf, _patch_pair((0, 0, -1)).approach)
+    assert backend.patches["alive"][0]
+    step = 0.4 * APPROACH_LIMIT * depth
+    backend._track(nf, step), backend._track(nf, step)
+    assert backend.patches["alive"][0]  # 0.8 of the limit
+    backend._track(nf, step)
+    assert not backend.patches["alive"][0]  # 1.2 of the limit

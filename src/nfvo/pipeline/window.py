@@ -104,6 +104,12 @@ class _Pair:
     def V(self) -> np.ndarray:
         return self.pair.V if self.kind != "still" else np.zeros(3)
 
+    @property
+    def approach(self) -> float:
+        """How much nearer the pair brings the camera to what lies ahead, along camera t's optical axis
+        (trajectory units): the step's +z part; a still, backward or sideways step brings none."""
+        return 0.0 if self.kind == "still" else float(np.exp(self.log_s)) * max(float(self.V[2]), 0.0)
+
     def to_state(self) -> dict:
         d = dataclasses.asdict(self)
         d["pair"] = self.pair.to_state()
@@ -146,9 +152,7 @@ class WindowBackend:
             translates = self._host(rec, grid, sample)
             if translates is False or (translates is None and not measured):
                 self._stand(rec)
-        # how much nearer the pair brings the camera to what lies ahead (a backward or sideways step brings none)
-        approach = 0.0 if rec.kind == "still" else float(np.exp(rec.log_s)) * max(float(rec.V[2]), 0.0)
-        self._track(nf, approach)
+        self._track(nf, rec.approach)
         self.pairs.append(rec)
         self._solve()
         out = []
