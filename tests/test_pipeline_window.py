@@ -119,13 +119,13 @@ def test_a_turn_on_the_spot_gets_no_step(tmp_path):
     assert 0.5 < est[after] / gt[after] / np.median((est / np.maximum(gt, 1e-12))[5:20]) < 2.0
 
 
-def _patch_pair(V, log_s=np.log(0.5), kind="moving"):
+def _patch_pair(V, step=0.5, kind="moving"):
     from nfvo.pipeline.pair import LayerPose, PairResult
     from nfvo.pipeline.window import _Pair
 
     pair = PairResult(index0=0, index1=1, t0=0.0, t1=0.1, V=np.asarray(V, float), scale=1.0, Omega=np.zeros(3),
                       T_rel=np.eye(4), layer=LayerPose.failed("test"), policy="solved", valid_pixels=100)
-    return _Pair(0, pair, kind, log_s)
+    return _Pair(0, pair, kind, float(np.log(step)))
 
 
 def test_only_the_approach_ends_a_patch():
