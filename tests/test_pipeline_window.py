@@ -52,14 +52,16 @@ def test_window_measures_steps_through_a_stop_with_exact_flow(stop_and_go, tmp_p
     assert est[stood].max() < 0.02 * np.median(est[gt > 0.2])
 
 
-def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch):
+@pytest.mark.parametrize("rotation", [False, True])
+def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch, rotation):
     from nfvo.pipeline import track as track_module
 
     monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint at every consistent point
     from conftest import interrupted_then_resumed
 
     seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
-    _, summary, full, resumed = interrupted_then_resumed(seq, TrackConfig(**FAST, window=4), tmp_path, 11)
+    config = TrackConfig(**FAST, window=4, window_rotation=rotation)
+    _, summary, full, resumed = interrupted_then_resumed(seq, config, tmp_path, 11)
     assert 0 < summary.resumed_from <= 11  # the window's checkpoint is the last consistent point before the kill
     assert resumed == full
 
@@ -157,3 +159,17 @@ def test_only_the_approach_ends_a_patch():
     assert backend.patches["alive"][0]  # 0.8 of the limit
     backend._track(nf, step)
     assert not backend.patches["alive"][0]  # 1.2 of the limit
+
+
+def test_window_rotation_stays_near_the_frontends(tmp_path):
+    """With window_rotation the window's rotations are its own, held near the frontend's by its prior."""
+    from nfvo.pipeline.window import WINDOW_ROTATION_SIGMA
+
+    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
+    plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
+    turned = _steps(seq, TrackConfig(**FAST, window=4, window_rotation=True), tmp_path)
+    change = np.array([np.linalg.norm(a.pair.Omega - b.pair.Omega) for a, b in zip(plain[1:], turned[1:],
+                                                                                   strict=True)])
+    # measured (dis-fast flow on the example frames): 0-9.6 sigma, median 3.2 (sigma = 0.0125 deg/frame)
+    assert np.median(change) > WINDOW_ROTATION_SIGMA  # refined
+    assert change.max() < 20 * WINDOW_ROTATION_SIGMA  # and held near the frontend's

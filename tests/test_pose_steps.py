@@ -38,8 +38,7 @@ def scene(seed=0, K=6, P=50, M=6, steps=None, noise=0.0, scale=1.0):
     centre = rng.uniform(-0.5, 0.5, (P, 2))
     Z0 = scale * rng.uniform(5, 20, P)
     X0 = np.c_[centre * Z0[:, None], Z0]
-    Rjt = pair_rotations(R)
-    rows = {k: [] for k in ("patch", "pair", "xy", "g", "n", "inv_sigma", "e")}
+    rows = {k: [] for k in ("patch", "pair", "xy", "g", "n", "inv_sigma")}
     for p in range(P):
         for t in range(K):
             Xt = (inverse(T[t]) @ np.r_[X0[p], 1.0])[:3]
@@ -50,9 +49,9 @@ def scene(seed=0, K=6, P=50, M=6, steps=None, noise=0.0, scale=1.0):
                 g /= np.linalg.norm(g)
                 n = (Xn[:2] / Xn[2] - x) @ g + noise * rng.normal()
                 for key, value in (("patch", p), ("pair", t), ("xy", x), ("g", g), ("n", n),
-                                   ("inv_sigma", 1.0 / max(noise, 1e-4)), ("e", (Rjt[0, t].T @ np.r_[centre[p], 1])[2])):
+                                   ("inv_sigma", 1.0 / max(noise, 1e-4))):
                     rows[key].append(value)
-    r = StepRows(**{k: np.array(v) for k, v in rows.items()}, anchor=np.zeros(P, int))
+    r = StepRows(**{k: np.array(v) for k, v in rows.items()}, B=np.c_[centre, np.ones(P)], anchor=np.zeros(P, int))
     return r, R, V, Om, steps, 1.0 / Z0
 
 
@@ -76,9 +75,11 @@ def test_jacobian_matches_central_differences():
     rows, R, V, Om, steps, d = scene(P=12, noise=1e-3)
     free_s = np.array([False, True, True, False, True, True])
     free_d = np.arange(len(d)) % 3 != 0
+    free_r = np.array([True, False, True, True, False, True])  # the rotations turn later pairs' points too
     prior = [StepPrior((1, 2), (-1.0, 1.0), 0.0, 0.5), StepPrior((3, 4, 5), (1 / 3, 1 / 3, 1 / 3), 0.1, 0.01)]
-    prob = _Problem(rows, R, V, np.log(steps) + 0.05, np.log(d) - 0.1, free_s, free_d, prior)
-    x = prob.x0()
+    prob = _Problem(rows, R, V, np.log(steps) + 0.05, np.log(d) - 0.1, free_s, free_d, prior, free_r,
+                    np.full((6, 3), 1e-3), 1e-3)
+    x = prob.x0()  # rotation corrections at 0, where solve_steps linearises them (it folds them in after a step)
     J = prob.jacobian(x).toarray()
     num = np.zeros_like(J)
     for i in range(len(x)):
@@ -86,6 +87,26 @@ def test_jacobian_matches_central_differences():
         dx[i] = 1e-6
         num[:, i] = (prob.residuals(x + dx) - prob.residuals(x - dx)) / 2e-6
     np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_rotations_off_by_a_tenth_of_a_degree_are_corrected():
+    """The frontend's rotations off by 0.1 deg: with them free the window returns the true rotations and steps;
+    held, the steps absorb the error."""
+    rows, R, V, Om, steps, d = scene(noise=1e-4)
+    rng = np.random.default_rng(3)
+    off = rng.normal(size=(6, 3))
+    off *= np.radians(0.1) / np.linalg.norm(off, axis=1, keepdims=True)
+    off[0] = 0.0  # the gauge pair keeps its (true) rotation
+    R_off = R @ so3_exp(off)
+    free_s, free_r = np.r_[False, np.ones(5, bool)], np.r_[False, np.ones(5, bool)]
+    start = np.log(steps) + np.r_[0.0, np.full(5, 0.05)]  # the gauge (pair 0) holds its true step
+    held = solve_steps(rows, R_off, V, start, np.log(d), free_s, np.ones(len(d), bool), max_iterations=30,
+                       tol=1e-12)
+    sol = solve_steps(rows, R_off, V, start, np.log(d), free_s, np.ones(len(d), bool), free_r=free_r,
+                      rotation_sigma=np.radians(1.0), max_iterations=30, tol=1e-12)
+    np.testing.assert_allclose(R_off @ so3_exp(sol.delta), R, atol=np.radians(0.002))
+    np.testing.assert_allclose(np.exp(sol.log_s), steps, rtol=2e-3)
+    assert np.abs(np.exp(held.log_s) / steps - 1).max() > 5 * np.abs(np.exp(sol.log_s) / steps - 1).max()
 
 
 @settings(max_examples=6, deadline=None)
@@ -106,7 +127,7 @@ def test_scan_finds_a_hundredfold_slower_step():
     rows, R, V, Om, steps, d = scene(K=3, steps=[1.0, 1.0, 0.01])
     last = rows.pair == 2
     sub = StepRows(rows.patch[last], rows.pair[last], rows.xy[last], rows.g[last], rows.n[last],
-                   rows.inv_sigma[last], rows.e[last], rows.anchor)
+                   rows.inv_sigma[last], rows.B, rows.anchor)
     log_s = np.log(steps).copy()
     log_s[2] = 0.0
     found = scan_step(sub, R, V, log_s, np.log(d), 2, np.log(np.geomspace(1e-3, 10, 31)))

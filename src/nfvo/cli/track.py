@@ -40,6 +40,9 @@ _PIPELINE = [
     click.option("--window", type=click.IntRange(min=2), default=_D.window, show_default=True,
                  help="Frames whose step lengths are solved together with --scale window; a pose is written "
                       "once it leaves the window."),
+    click.option("--window-rotation/--no-window-rotation", default=_D.window_rotation, show_default=True,
+                 help="Refine each pair's rotation in the window too (held near the frontend's); helps fast "
+                      "turns on rendered footage, costs KITTI's ATE; doubles the window's cost."),
     click.option("--work-width", type=click.IntRange(min=32), default=_D.work_width, show_default=True,
                  help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
                       "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),

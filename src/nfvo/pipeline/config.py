@@ -26,6 +26,9 @@ class TrackConfig:
             ground truth: evaluation protocol), ``none`` (unit steps).
         window: frames solved together for ``scale=window`` (2 = each new pair against the patches of the pairs
             before it only); poses are written once they leave the window.
+        window_rotation: the window refines each pair's rotation with its steps (held near the frontend's);
+            off by default: on the suite it helps the rendered footage and costs KITTI's ATE and P000's rotation
+            (docs/BENCHMARKS.md), and doubles the window's cost.
         posenet: load PoseNet for ``init=auto`` (one more start) and ``scale=window`` (its first step sets the
             trajectory's unit, roughly metric where PoseNet is right); ``init=posenet`` and ``scale=posenet``
             load it anyway.
@@ -57,6 +60,7 @@ class TrackConfig:
     init: str = "auto"
     scale: str = "window"
     window: int = 6
+    window_rotation: bool = False
     posenet: bool = False
     posenet_weights: str | None = None
     work_width: int = 640

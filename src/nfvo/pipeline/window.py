@@ -25,11 +25,10 @@ long), and every patch ends where nothing could be measured (no usable pixels, a
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_exp
+from nfvo.geometry.lie import so3_exp, so3_log
 from nfvo.geometry.motion import discrete_from_velocity, gradient_rows
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.pair import PairResult
@@ -39,7 +38,6 @@ from nfvo.pose.steps import (
     StepPrior,
     StepRows,
     host_inverse_depth,
-    pair_rotations,
     scan_step,
     solve_steps,
     translation_evidence,
@@ -56,6 +54,10 @@ MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
 # scale grow x24 over 750 frames (x3 with this). Chosen on the suite among 0.05-1.
 APPROACH_LIMIT = 0.15
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
+# rad/frame: the prior holding a rotation the window refines (window_rotation) near the frontend's; chosen among
+# 1/4, 1/2 and 1 x ROTATION_NOISE on the suite: at 1 a stop-and-go drive's scale collapsed after its stop (a
+# rotation explained the restart's parallax)
+WINDOW_ROTATION_SIGMA = ROTATION_NOISE / 4
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -94,11 +96,17 @@ class _Pair:
     solved: bool = False
     cost: float = float("nan")
     obs: dict = dataclasses.field(default_factory=dict)  # uid, xy, g, n, inv_sigma (one row per pixel)
+    refined_omega: list | None = None  # the window's rotation vector (rad/frame) where it refined the frontend's
 
-    @functools.cached_property
+    @property
+    def Omega(self) -> np.ndarray:
+        """(3,) rad/frame, camera frame t: the window's rotation where it refined it, else the frontend's."""
+        return self.pair.Omega if self.refined_omega is None else np.asarray(self.refined_omega, np.float64)
+
+    @property
     def R(self) -> np.ndarray:
-        """(3, 3) the pair's rotation exp(Omega) (its frontend result is not changed in the window)."""
-        return so3_exp(self.pair.Omega[None])[0]
+        """(3, 3) the pair's rotation exp(Omega)."""
+        return so3_exp(self.Omega[None])[0]
 
     @property
     def V(self) -> np.ndarray:
@@ -352,10 +360,8 @@ class WindowBackend:
         idx, patch = np.unique(table[keep], return_inverse=True)
         pair = pair[keep]
         j = p["anchor"][idx] - first
-        Rjt = pair_rotations(self._motions()[0])
-        e = np.einsum("ri,ri->r", p["B"][idx][patch], Rjt[j[patch], pair][:, :, 2])
         cat = {k: np.concatenate([self.pairs[m].obs[k] for m in use])[keep] for k in ("xy", "g", "n", "inv_sigma")}
-        return StepRows(patch, pair, cat["xy"], cat["g"], cat["n"], cat["inv_sigma"], e, j), idx
+        return StepRows(patch, pair, cat["xy"], cat["g"], cat["n"], cat["inv_sigma"], p["B"][idx], j), idx
 
     def _solve(self) -> None:
         rows, idx = self._rows()
@@ -371,10 +377,19 @@ class WindowBackend:
         moving = [k for k in range(K) if self.pairs[k].kind == "moving"]
         smooth = [StepPrior((a, b), (-1.0, 1.0), 0.0, SMOOTH_SIGMA)
                   for a, b in zip(moving, moving[1:], strict=False) if b == a + 1]
-        sol = solve_steps(rows, *self._motions(), log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth)
+        R, V = self._motions()
+        turn = {}
+        if self.config.window_rotation:  # each rotation held near the frontend's: the prior's centre returns to it
+            front = so3_exp(np.stack([p.pair.Omega for p in self.pairs]))
+            turn = dict(free_r=free_s, rotation_prior=so3_log(np.einsum("kji,kjl->kil", R, front)),
+                        rotation_sigma=WINDOW_ROTATION_SIGMA)
+        sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn)
+        refined = so3_log(R @ so3_exp(sol.delta)) if turn else None
         for k, p in enumerate(self.pairs):
             if free_s[k]:
                 p.log_s, p.solved, p.cost = float(sol.log_s[k]), sol.success, sol.cost
+                if turn:
+                    p.refined_omega = refined[k].tolist()
         self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
         self.patches["depth"][idx[free_d]] = np.exp(-sol.log_d[free_d])
         self.patches["solved"][idx[free_d]] = True
@@ -431,12 +446,12 @@ class WindowBackend:
         """The oldest pair leaves the window: its pose is final; its patches' points are frozen."""
         rec = self.pairs.pop(0)
         s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0  # exp(-inf) = 0: no translation
-        T_rel = discrete_from_velocity(s * rec.V, rec.pair.Omega)[0]
+        T_rel = discrete_from_velocity(s * rec.V, rec.Omega)[0]
         self.T = self.T @ T_rel
         if rec.kind == "moving" and not rec.reset:
             self.recent = [*self.recent, rec.log_s][-REFERENCE_STEPS:]
         self._freeze(rec, s)
-        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel)
+        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel, Omega=rec.Omega.copy())
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
                 "still": rec.kind == "still",
                 "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_exp
+from nfvo.geometry.lie import so3_exp, so3_log
 from nfvo.geometry.motion import gradient_rows, rotational_normal_flow
 
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
@@ -50,7 +50,8 @@ class StepRows:
         g: (R, 2) unit gradient direction there (calibrated).
         n: (R,) signed normal flow n.g, calibrated units per frame.
         inv_sigma: (R,) 1 / expected error of n, calibrated units.
-        e: (R,) [R_jt^T B_patch]_z, the patch point's depth factor in camera t.
+        B: (P, 3) each patch's B in its anchor's frame (the calibrated ray (x, y, 1) of its centre, or its
+            fixed 3D point, trajectory units, with d = 1).
         anchor: (P,) int window position j of each patch's anchor (j <= every pair that observes it).
     """
 
@@ -60,7 +61,7 @@ class StepRows:
     g: np.ndarray
     n: np.ndarray
     inv_sigma: np.ndarray
-    e: np.ndarray
+    B: np.ndarray
     anchor: np.ndarray
 
     def __len__(self) -> int:
@@ -83,7 +84,8 @@ class StepPrior:
 class StepSolution:
     """Result of :func:`solve_steps`: log_s (K,), log_d (P,) (fixed entries as given), the mean robust cost per
     row at the start and at the solution, the residual evaluations used, whether it stopped on its tolerance,
-    and the rows' residuals (R,) at the solution, in expected errors."""
+    the rows' residuals (R,) at the solution, in expected errors, and the rotation corrections delta (K, 3) rad
+    (R_t -> R_t exp([delta_t]x); zero where the rotation was held)."""
 
     log_s: np.ndarray
     log_d: np.ndarray
@@ -92,6 +94,7 @@ class StepSolution:
     evaluations: int
     success: bool
     residuals: np.ndarray
+    delta: np.ndarray
 
 
 def transfer_weights(R: np.ndarray, V: np.ndarray) -> np.ndarray:
@@ -175,83 +178,147 @@ def translation_evidence(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma
 
 
 class _Problem:
-    """Residuals and exact sparse Jacobian of the rows in x = (log s of free pairs, log d of free patches)."""
+    """Residuals and exact sparse Jacobian of the rows in x = (log s of free pairs, log d of free patches,
+    rotation corrections delta (3 each) of the pairs whose rotation is free: R_t -> R_t exp([delta_t]x))."""
 
-    def __init__(self, rows: StepRows, R, V, log_s, log_d, free_s, free_d, priors):
+    def __init__(self, rows: StepRows, R, V, log_s, log_d, free_s, free_d, priors, free_r=None,
+                 rotation_prior=None, rotation_sigma=1.0):
         self.r, self.R, self.V = rows, np.asarray(R, np.float64), np.asarray(V, np.float64)
-        self.W = transfer_weights(self.R, self.V)
         self.log_s, self.log_d = log_s.astype(np.float64).copy(), log_d.astype(np.float64).copy()
+        K = len(log_s)
         self.free_s, self.free_d = np.flatnonzero(free_s), np.flatnonzero(free_d)
-        self.col_s = np.full(len(log_s), -1)
+        self.free_r = np.flatnonzero(np.zeros(K, bool) if free_r is None else free_r)
+        self.col_s = np.full(K, -1)
         self.col_s[self.free_s] = np.arange(len(self.free_s))
         self.col_d = np.full(len(log_d), -1)
         self.col_d[self.free_d] = len(self.free_s) + np.arange(len(self.free_d))
+        self.col_r = np.full(K, -1)
+        self.col_r[self.free_r] = len(self.free_s) + len(self.free_d) + 3 * np.arange(len(self.free_r))
+        self.rotation_prior = np.zeros((K, 3)) if rotation_prior is None else np.asarray(rotation_prior, np.float64)
+        self.rotation_sigma = float(rotation_sigma)
         self.priors = list(priors)
         self.j = rows.anchor[rows.patch]
-        self.R_row = self.R[rows.pair]  # (R, 3, 3) each row's pair rotation
         self.V_row = self.V[rows.pair]
         self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
+        self.B_row = np.asarray(rows.B, np.float64)[rows.patch]
 
     def x0(self) -> np.ndarray:
-        return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d]])
+        return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d], np.zeros(3 * len(self.free_r))])
 
     def unpack(self, x):
+        """(log_s (K,), log_d (P,), delta (K, 3): zero where the rotation is not free)."""
         log_s, log_d = self.log_s.copy(), self.log_d.copy()
-        log_s[self.free_s] = x[: len(self.free_s)]
-        log_d[self.free_d] = x[len(self.free_s):]
-        return log_s, log_d
+        n_s, n_d = len(self.free_s), len(self.free_d)
+        log_s[self.free_s] = x[:n_s]
+        log_d[self.free_d] = x[n_s:n_s + n_d]
+        delta = np.zeros((len(log_s), 3))
+        delta[self.free_r] = x[n_s + n_d:].reshape(-1, 3)
+        return log_s, log_d, delta
+
+    def fold(self, x) -> np.ndarray:
+        """x with its rotation corrections moved into the pairs' rotations (and the prior's centres), so that
+        the Jacobian, exact at delta = 0, stays exact at the next step."""
+        _, _, delta = self.unpack(x)
+        self.R = self.rotations(delta)
+        self.rotation_prior = self.rotation_prior - delta
+        x = x.copy()
+        x[len(self.free_s) + len(self.free_d):] = 0.0
+        return x
+
+    def rotations(self, delta: np.ndarray) -> np.ndarray:
+        """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
+        return self.R @ so3_exp(delta) if len(self.free_r) else self.R
 
     def _terms(self, x):
         """Everything the residuals and the Jacobian share at x."""
-        log_s, log_d = self.unpack(x)
+        log_s, log_d, delta = self.unpack(x)
         s, r = np.exp(log_s), self.r
-        M = s[:, None] * self.W  # M[k, t] = s_k W[k, t]
+        R = self.rotations(delta)
+        Rjt = pair_rotations(R)
+        W = transfer_weights(R, self.V)
+        M = s[:, None] * W  # M[k, t] = s_k W[k, t]
         S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
-        Z = r.e / d - S[self.j, r.pair]
+        e = np.einsum("ri,ri->r", self.B_row, Rjt[self.j, r.pair][:, :, 2])  # [R_jt^T B]_z
+        Z = e / d - S[self.j, r.pair]
         ray = self.ray
         P = ray * Z[:, None] - s[r.pair, None] * self.V_row
-        Q = np.einsum("ri,rij->rj", P, self.R_row)  # R_t^T P, row by row
+        R_row = R[r.pair]
+        Q = np.einsum("ri,rij->rj", P, R_row)  # R_t^T P, row by row
         # a point that would pass (nearly) behind the camera is a row the model cannot explain: a fixed bad
         # residual with no gradient, so that no step can improve the cost by pushing rows there
-        behind = (Z < MIN_DEPTH_RATIO * r.e / d) | (Q[:, 2] < MIN_DEPTH_RATIO * np.abs(Z))
+        behind = (Z < MIN_DEPTH_RATIO * e / d) | (Q[:, 2] < MIN_DEPTH_RATIO * np.abs(Z))
         Qz = np.where(behind, 1.0, Q[:, 2])
         pred = np.where(behind, r.n - BEHIND_RESIDUAL / r.inv_sigma, (r.g * (Q[:, :2] / Qz[:, None] - r.xy)).sum(1))
         # d pred / d P = R_t (d pred / d Q), d pred / d Q = (g_x / Qz, g_y / Qz, -(g . Q_xy) / Qz^2)
         G = np.concatenate([r.g / Qz[:, None], -((r.g * Q[:, :2]).sum(1) / Qz ** 2)[:, None]], 1)
-        H = np.where(behind[:, None], 0.0, np.einsum("rij,rj->ri", self.R_row, G))
-        return log_s, s, d, Z, ray, pred, H
+        G = np.where(behind[:, None], 0.0, G)
+        H = np.einsum("rij,rj->ri", R_row, G)
+        return dict(log_s=log_s, s=s, d=d, e=e, Z=Z, pred=pred, H=H, G=G, Q=Q, R=R, Rjt=Rjt, W=W, delta=delta)
 
     def residuals(self, x) -> np.ndarray:
-        log_s, *_, pred, _ = self._terms(x)
-        data = self.r.inv_sigma * (self.r.n - pred)
-        prior = [(np.dot(q.weights, log_s[list(q.pairs)]) - q.target) / q.sigma for q in self.priors]
-        return np.concatenate([data, prior])
+        t = self._terms(x)
+        data = self.r.inv_sigma * (self.r.n - t["pred"])
+        prior = [(np.dot(q.weights, t["log_s"][list(q.pairs)]) - q.target) / q.sigma for q in self.priors]
+        rot = ((t["delta"] - self.rotation_prior)[self.free_r] / self.rotation_sigma).ravel()
+        return np.concatenate([data, prior, rot])
 
     def jacobian(self, x):
         from scipy.sparse import coo_matrix
 
-        _, s, d, Z, ray, pred, H = self._terms(x)
+        t = self._terms(x)
+        s, d, H, W = t["s"], t["d"], t["H"], t["W"]
         r, n_rows = self.r, len(self.r)
-        Hray = (H * ray).sum(1)  # d pred / d Z
+        Hray = (H * self.ray).sum(1)  # d pred / d Z
         HV = (H * self.V_row).sum(1)
         rows, cols, vals = [], [], []
         for k in self.free_s:
             own = np.flatnonzero(r.pair == k)  # d P / d log s_t = -s_t V_t
             earlier = np.flatnonzero((self.j <= k) & (r.pair > k))  # d Z / d log s_k = -s_k W[k, t]
-            v = np.concatenate([-s[k] * HV[own], -s[k] * self.W[k, r.pair[earlier]] * Hray[earlier]])
+            v = np.concatenate([-s[k] * HV[own], -s[k] * W[k, r.pair[earlier]] * Hray[earlier]])
             idx = np.concatenate([own, earlier])
             rows.append(idx), cols.append(np.full(len(idx), self.col_s[k])), vals.append(-r.inv_sigma[idx] * v)
         free = np.flatnonzero(self.col_d[r.patch] >= 0)  # d Z / d log d = -e / d
         rows.append(free), cols.append(self.col_d[r.patch[free]])
-        vals.append(r.inv_sigma[free] * (r.e[free] / d[free]) * Hray[free])
+        vals.append(r.inv_sigma[free] * (t["e"][free] / d[free]) * Hray[free])
+        self._rotation_columns(t, Hray, rows, cols, vals)
+        n_prior = len(self.priors)
         for i, q in enumerate(self.priors):
             free = [(self.col_s[k], w) for k, w in zip(q.pairs, q.weights, strict=True) if self.col_s[k] >= 0]
             if free:
                 rows.append(np.full(len(free), n_rows + i)), cols.append(np.array([c for c, _ in free]))
                 vals.append(np.array([w / q.sigma for _, w in free]))
-        shape = (n_rows + len(self.priors), len(self.free_s) + len(self.free_d))
+        n_rot = 3 * len(self.free_r)
+        rows.append(n_rows + n_prior + np.arange(n_rot))
+        cols.append(self.col_r[self.free_r][:, None].repeat(3, 1).ravel() + np.tile(np.arange(3), len(self.free_r)))
+        vals.append(np.full(n_rot, 1.0 / self.rotation_sigma))
+        shape = (n_rows + n_prior + n_rot, len(self.free_s) + len(self.free_d) + n_rot)
         return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape).tocsr()
+
+    def _rotation_columns(self, t, Hray, rows, cols, vals) -> None:
+        """d residual / d delta_m: a pair's own rows through Q = (R_m exp(delta))^T P (d Q = Q x delta), later
+        rows through the point's depth, which R_m turns in frame m+1 (d Z_u = (R_{m+1,u} e_z x X_{m+1}) . delta)."""
+        r, s, d, Rjt = self.r, t["s"], t["d"], t["Rjt"]
+        K = len(self.log_s)
+        for m in self.free_r:
+            own = np.flatnonzero(r.pair == m)
+            dpred = np.cross(t["G"][own], t["Q"][own])
+            later = np.flatnonzero((self.j <= m) & (r.pair > m))
+            if len(later) and m + 1 < K:
+                j = self.j[later]
+                # X_{m+1} = R_{j,m+1}^T B / d - sum_{k=j..m} s_k R_{k,m+1}^T V_k
+                moved = np.stack([Rjt[k, m + 1].T @ self.V[k] * s[k] for k in range(m + 1)])  # (m+1, 3)
+                tail = np.flip(np.cumsum(np.flip(moved, 0), 0), 0)  # tail[j] = sum_{k=j..m}
+                X = np.einsum("rji,rj->ri", Rjt[j, m + 1], self.B_row[later]) / d[later, None] - tail[j]
+                c = Rjt[m + 1, r.pair[later]][:, :, 2]
+                dZ = np.cross(c, X)
+                dpred = np.concatenate([dpred, Hray[later, None] * dZ])
+                idx = np.concatenate([own, later])
+            else:
+                idx = own
+            for a in range(3):
+                rows.append(idx), cols.append(np.full(len(idx), self.col_r[m] + a))
+                vals.append(-r.inv_sigma[idx] * dpred[:, a])
 
 
 def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray, k: int,
@@ -267,7 +334,8 @@ def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, l
 
 
 def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray,
-                free_s: np.ndarray, free_d: np.ndarray, *, priors=(),
+                free_s: np.ndarray, free_d: np.ndarray, *, priors=(), free_r: np.ndarray | None = None,
+                rotation_prior: np.ndarray | None = None, rotation_sigma: float = 1.0,
                 max_iterations: int = 6, tol: float = 1e-3) -> StepSolution:
     """Step lengths and patch depths of a window that explain its rows best (see the module docstring).
 
@@ -283,6 +351,9 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             others. log_d: (P,) log inverse depths of the patches (1 / trajectory units), likewise.
         free_s: (K,) bool, pairs whose step is solved. free_d: (P,) bool, patches whose depth is solved.
         priors: :class:`StepPrior` residuals on the log steps.
+        free_r: (K,) bool, pairs whose rotation gets a correction delta (R_t -> R_t exp([delta]x), rad), held
+            near ``rotation_prior`` (K, 3) rad (default 0) by a residual (delta - prior) / ``rotation_sigma``
+            per component (None: every rotation fixed).
         max_iterations: LM iterations; tol: relative decrease of the robust cost at which it stops.
     Returns:
         :class:`StepSolution`; the start unchanged when nothing is free or there are no rows.
@@ -290,16 +361,23 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
     from scipy.sparse import diags
     from scipy.sparse.linalg import spsolve
 
-    prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors)
+    prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors, free_r, rotation_prior, rotation_sigma)
     x = prob.x0()
     if len(x) == 0 or len(rows) == 0:
-        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False, np.zeros(len(rows)))
+        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False, np.zeros(len(rows)),
+                            np.zeros((len(log_s), 3)))
+    robust = len(rows) + len(priors)  # the rows and the step priors are Cauchy; the rotation priors quadratic
+
+    def robust_cost(f):
+        return float(np.sum(np.log1p(f[:robust] ** 2)) + np.sum(f[robust:] ** 2))
+
     f = prob.residuals(x)
-    cost = start = float(np.sum(np.log1p(f * f)))
+    cost = start = robust_cost(f)
     lam, evaluations, converged = 1e-4, 1, False
     for _ in range(max_iterations):
         J = prob.jacobian(x)
-        w = 1.0 / (1.0 + f * f)  # Cauchy: the weight of a residual in units of its expected error
+        w = np.ones(len(f))
+        w[:robust] = 1.0 / (1.0 + f[:robust] ** 2)  # Cauchy: the weight of a residual in units of its expected error
         grad = J.T @ (w * f)
         H = (J.T @ J.multiply(w[:, None]).tocsr()).tocsc()  # an arrow: each row sees one depth and a few steps
         diag = H.diagonal()
@@ -307,7 +385,7 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
         while True:
             step = spsolve((H + lam * damp).tocsc(), -grad)
             f_new = prob.residuals(x + step)
-            cost_new = float(np.sum(np.log1p(f_new * f_new)))
+            cost_new = robust_cost(f_new)
             evaluations += 1
             if cost_new < cost or lam > 1e8:
                 break
@@ -316,10 +394,11 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             converged = True  # no step lowers the cost: a minimum
             break
         decrease = (cost - cost_new) / max(cost, 1e-300)
-        x, f, cost, lam = x + step, f_new, cost_new, max(lam / 3.0, 1e-7)
+        x, f, cost, lam = prob.fold(x + step), f_new, cost_new, max(lam / 3.0, 1e-7)
         if decrease < tol:
             converged = True
             break
-    log_s_new, log_d_new = prob.unpack(x)
+    log_s_new, log_d_new, _ = prob.unpack(x)
+    delta = so3_log(np.einsum("kji,kjl->kil", np.asarray(R, np.float64), prob.R))  # R_t^T R_t', folded
     n = len(f)
-    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)])
+    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)], delta)
