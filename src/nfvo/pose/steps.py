@@ -14,15 +14,18 @@ normal flow is predicted exactly, without the first-order motion model:
 
     n = g . (proj(R_t^T ((x, 1) Z - s_t V_t)) - x).
 
-The directions and rotations come from the pair frontend and stay fixed; the unknowns are log s_t of the free
-pairs and log d of the free patches (both positive by construction: depth positivity stays a constraint).
+The directions come from the pair frontend and stay fixed, and so do the rotations unless some are freed; the
+unknowns are log s_t of the free pairs and log d of the free patches (both positive by construction: depth
+positivity stays a constraint), and for freed rotations a correction R_t -> R_t exp([delta_t]x), which moves
+the rows of pair t and, through R_jt and W, the depths of the points that later pairs see.
 Fixed steps, or patches whose points are known, fix the gauge; every other step is measured against them
 through the depths it shares with them.
 
 :func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error by
 Levenberg-Marquardt on Cauchy-reweighted rows (an exact sparse Jacobian, scipy's sparse direct solver), plus
 linear priors on the log steps (:class:`StepPrior`: a weak smoothness prior decides only where the flow does
-not; a gauge holds the mean of a group of steps).
+not; a gauge holds the mean of a group of steps) and a quadratic prior holding each freed rotation near a
+given one.
 """
 
 from __future__ import annotations
@@ -399,6 +402,7 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             converged = True
             break
     log_s_new, log_d_new, _ = prob.unpack(x)
-    delta = so3_log(np.einsum("kji,kjl->kil", np.asarray(R, np.float64), prob.R))  # R_t^T R_t', folded
+    delta = (so3_log(np.einsum("kji,kjl->kil", np.asarray(R, np.float64), prob.R)) if len(prob.free_r)
+             else np.zeros((len(log_s), 3)))  # R_t^T R_t': the corrections folded in along the way
     n = len(f)
     return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)], delta)
