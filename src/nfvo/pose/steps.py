@@ -204,6 +204,7 @@ class _Problem:
         self.V_row = self.V[rows.pair]
         self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
         self.B_row = np.asarray(rows.B, np.float64)[rows.patch]
+        self._fixed_chain = None  # (R_jt, W) where no rotation is free: they never change
 
     def x0(self) -> np.ndarray:
         return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d], np.zeros(3 * len(self.free_r))])
@@ -228,6 +229,15 @@ class _Problem:
         x[len(self.free_s) + len(self.free_d):] = 0.0
         return x
 
+    def _chain(self, R):
+        """(R_jt (K, K, 3, 3), W (K, K)) of rotations R; computed once where no rotation is free."""
+        if self._fixed_chain is not None:
+            return self._fixed_chain
+        chain = pair_rotations(R), transfer_weights(R, self.V)
+        if len(self.free_r) == 0:
+            self._fixed_chain = chain
+        return chain
+
     def rotations(self, delta: np.ndarray) -> np.ndarray:
         """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
         return self.R @ so3_exp(delta) if len(self.free_r) else self.R
@@ -237,8 +247,7 @@ class _Problem:
         log_s, log_d, delta = self.unpack(x)
         s, r = np.exp(log_s), self.r
         R = self.rotations(delta)
-        Rjt = pair_rotations(R)
-        W = transfer_weights(R, self.V)
+        Rjt, W = self._chain(R)
         M = s[:, None] * W  # M[k, t] = s_k W[k, t]
         S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
