@@ -181,3 +181,15 @@ def test_quaternions_and_angles_match_scipy(seed):
     np.testing.assert_allclose(rotation_angle(R), rot.magnitude(), atol=1e-12)
     tiny = Rotation.from_rotvec(rng.normal(size=(5, 3)) * 1e-7)
     np.testing.assert_allclose(rotation_angle(tiny.as_matrix()), tiny.magnitude(), rtol=1e-8)
+
+
+def test_so3_between_is_the_turn_in_the_first_frame():
+    from scipy.spatial.transform import Rotation
+
+    from nfvo.geometry.lie import so3_between
+
+    rng = np.random.default_rng(4)
+    A = Rotation.random(5, random_state=1).as_matrix()
+    w = rng.normal(size=(5, 3)) * 0.3
+    B = A @ Rotation.from_rotvec(w).as_matrix()
+    np.testing.assert_allclose(so3_between(A, B), w, atol=1e-12)

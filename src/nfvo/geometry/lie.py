@@ -74,6 +74,13 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)).as_rotvec()
 
 
+def so3_between(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3), radians, of A_n^T B_n for rotation matrices A, B (N, 3, 3): the turn that takes
+    A to B in A's own frame (B = A exp([w]x))."""
+    return so3_log(np.einsum("nji,njl->nil", np.asarray(A, np.float64).reshape(-1, 3, 3),
+                             np.asarray(B, np.float64).reshape(-1, 3, 3)))
+
+
 def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of quaternions (N, 4) ``qx qy qz qw`` (normalised here, as scipy does)."""
     q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)

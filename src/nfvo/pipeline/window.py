@@ -28,7 +28,7 @@ import dataclasses
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_exp, so3_log
+from nfvo.geometry.lie import so3_between, so3_exp, so3_log
 from nfvo.geometry.motion import discrete_from_velocity, gradient_rows
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.pair import PairResult
@@ -381,7 +381,7 @@ class WindowBackend:
         turn = {}
         if self.config.window_rotation:  # each rotation held near the frontend's: the prior's centre returns to it
             front = so3_exp(np.stack([p.pair.Omega for p in self.pairs]))
-            turn = dict(free_r=free_s, rotation_prior=so3_log(np.einsum("kji,kjl->kil", R, front)),
+            turn = dict(free_r=free_s, rotation_prior=so3_between(R, front),
                         rotation_sigma=WINDOW_ROTATION_SIGMA)
         sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn)
         refined = so3_log(R @ so3_exp(sol.delta)) if turn else None

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_exp, so3_log
+from nfvo.geometry.lie import so3_between, so3_exp
 from nfvo.geometry.motion import gradient_rows, rotational_normal_flow
 
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
@@ -100,15 +100,16 @@ class StepSolution:
     delta: np.ndarray
 
 
-def transfer_weights(R: np.ndarray, V: np.ndarray) -> np.ndarray:
+def transfer_weights(R: np.ndarray, V: np.ndarray, R_kt: np.ndarray | None = None) -> np.ndarray:
     """W (K, K): W[k, t] = [R_kt^T V_k]_z for k < t (0 elsewhere), R_kt = R_k ... R_{t-1}.
 
     Args:
         R: (K, 3, 3) rotation of each pair (camera t+1's orientation in camera t).
         V: (K, 3) unit translation direction of each pair, camera t's frame.
+        R_kt: :func:`pair_rotations` of R where already formed.
     """
     K = len(V)
-    R_kt = pair_rotations(R)
+    R_kt = pair_rotations(R) if R_kt is None else R_kt
     W = np.zeros((K, K))
     for k in range(K):
         for t in range(k + 1, K):
@@ -204,7 +205,7 @@ class _Problem:
         self.V_row = self.V[rows.pair]
         self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
         self.B_row = np.asarray(rows.B, np.float64)[rows.patch]
-        self._fixed_chain = None  # (R_jt, W) where no rotation is free: they never change
+        self.held_chain = None if len(self.free_r) else self.chain(self.R)  # it never changes then
 
     def x0(self) -> np.ndarray:
         return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d], np.zeros(3 * len(self.free_r))])
@@ -229,14 +230,10 @@ class _Problem:
         x[len(self.free_s) + len(self.free_d):] = 0.0
         return x
 
-    def _chain(self, R):
-        """(R_jt (K, K, 3, 3), W (K, K)) of rotations R; computed once where no rotation is free."""
-        if self._fixed_chain is not None:
-            return self._fixed_chain
-        chain = pair_rotations(R), transfer_weights(R, self.V)
-        if len(self.free_r) == 0:
-            self._fixed_chain = chain
-        return chain
+    def chain(self, R):
+        """(R_jt (K, K, 3, 3), W (K, K)) of the pairs' rotations R (K, 3, 3)."""
+        R_jt = pair_rotations(R)
+        return R_jt, transfer_weights(R, self.V, R_jt)
 
     def rotations(self, delta: np.ndarray) -> np.ndarray:
         """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
@@ -247,7 +244,7 @@ class _Problem:
         log_s, log_d, delta = self.unpack(x)
         s, r = np.exp(log_s), self.r
         R = self.rotations(delta)
-        Rjt, W = self._chain(R)
+        Rjt, W = self.held_chain or self.chain(R)
         M = s[:, None] * W  # M[k, t] = s_k W[k, t]
         S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
@@ -411,7 +408,6 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             converged = True
             break
     log_s_new, log_d_new, _ = prob.unpack(x)
-    delta = (so3_log(np.einsum("kji,kjl->kil", np.asarray(R, np.float64), prob.R)) if len(prob.free_r)
-             else np.zeros((len(log_s), 3)))  # R_t^T R_t': the corrections folded in along the way
+    delta = so3_between(R, prob.R) if len(prob.free_r) else np.zeros((len(log_s), 3))  # folded in along the way
     n = len(f)
     return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)], delta)
