@@ -26,6 +26,7 @@ from nfvo.pipeline.frontend import (
     refine_pose,
     refine_sample,
     select_in_trust_region,
+    solve_layer,
     working_camera,
 )
 from nfvo.pipeline.output import TUM_HEADER, pose_line
@@ -175,6 +176,35 @@ def test_rotation_trust_region_rejects_far_solutions():
     assert select_in_trust_region(Omega, np.array([np.nan, 1e-5]), 1, ref, 20.0) == (1, False)
     V, s, Om, p = degenerate_policy(np.array([0.0, 0, 1]), 0.4, ref, ("rotation_jump",), False, None, False)
     assert p == "prior" and s == 0.4 and np.allclose(Om, ref)
+
+
+def test_a_start_the_rank_prefers_to_every_solution_is_kept():
+    from nfvo.pipeline.pair import Reference
+    from nfvo.pose.init import Start
+    from nfvo.pose.sampling import PixelSample
+
+    V, Om = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.01, 0.0])
+    n, g, xy = _synthetic_pixels(V, Om)
+    s = PixelSample(n.astype(np.float32), g.astype(np.float32), xy.astype(np.float32),
+                    np.ones(len(n), np.float32), np.zeros((len(n), 2), int))
+    off = np.array([np.sin(0.5), 0.0, np.cos(0.5)])  # 29 deg off the truth: the layer walks away from it
+    start = Start(np.stack([V, off]), np.stack([Om, Om]), ["essential", "previous"])
+    ref = Reference(V, Om, "essential", start.Omega)
+    # a rank that prefers the direction of the second start (as the refinement's cost preferred a start over the
+    # spurious minimum the layer found from it, on a KITTI pair)
+    rank = lambda Vs, Os: np.degrees(np.arccos(np.clip(Vs @ off / np.linalg.norm(Vs, axis=1), -1, 1)))  # noqa: E731
+    cfg = TrackConfig()
+    pose = solve_layer(cfg, s, start, ref, rank)
+    assert pose.init == "previous-kept" and not pose.flags
+    np.testing.assert_allclose(pose.V, off, atol=1e-12)
+    np.testing.assert_allclose(pose.Omega, Om, atol=1e-12)
+    layer = solve_layer(cfg, s, start, ref)  # the layer's own loss ranks its solutions only
+    assert layer.init in ("essential", "previous") and np.degrees(np.arccos(layer.V @ V)) < 2.0
+    assert pose.iterations == solve_layer(cfg, s, Start(off[None], Om[None], ["previous"]), None).iterations
+    # the trust region holds for a kept start too: one far from every centre is not taken
+    far = Start(np.stack([V, off]), np.array([Om, [0.0, 0.2, 0.0]]), ["essential", "previous"])
+    pose = solve_layer(cfg, s, far, Reference(V, Om, "essential", Om[None]), rank)
+    assert pose.init != "previous-kept"
 
 
 def test_prefetch_gives_the_same_bytes(tmp_path):

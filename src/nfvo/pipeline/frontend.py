@@ -180,6 +180,10 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     """The layer from every start (one batch), the trust region, and the chosen solution as a LayerPose.
 
     ``rank(V (K, 3), Omega (K, 3)) -> (K,)`` scores the solutions (lower = better; None: the layer's own loss).
+    With a rank the starts themselves compete too: the layer's objective has spurious minima that it can walk
+    into from a good start (a KITTI pair went 20 deg off from both of its starts, each of which the refinement's
+    cost preferred). A start kept so is named ``<start>-kept``; its diagnostics are those of the layer's solve
+    from it (so an unreliable solve still counts as one).
     """
     import torch
 
@@ -190,15 +194,22 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
             res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
     except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
         return LayerPose.failed("solver_error")
-    Omega = res.Omega.double().numpy()
-    score = res.loss.double().numpy() if rank is None else rank(res.V.double().numpy(), Omega)
-    k = int(np.argmin(np.where(np.isfinite(score), score, np.inf))) if rank is not None else k
+    V, Omega = res.V.double().numpy(), res.Omega.double().numpy()
+    names = list(start.names)
+    if rank is None:
+        score = res.loss.double().numpy()
+    else:
+        V = np.concatenate([V, start.V / np.linalg.norm(start.V, axis=1, keepdims=True)])
+        Omega = np.concatenate([Omega, start.Omega])
+        names += [f"{name}-kept" for name in start.names]
+        score = rank(V, Omega)
+        k = int(np.argmin(np.where(np.isfinite(score), score, np.inf)))
     k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.centres, cfg.max_rotation_change)
-    row = res[k]
+    row = res[k % len(start.names)]
     flags = tuple(f for f in LAYER_FLAGS if row[f])
-    pose = LayerPose(np.asarray(row["V"], np.float64), np.asarray(row["Omega"], np.float64), float(row["loss"]),
+    pose = LayerPose(np.asarray(V[k], np.float64), np.asarray(Omega[k], np.float64), float(row["loss"]),
                      float(row["violation_rate"]), int(row["iterations"]), bool(row["converged"]),
-                     bool(row["reliable"]), flags, start.names[k])
+                     bool(row["reliable"]), flags, names[k])
     if not jumped:
         return pose
     # every solution left the trust region: keep the reference start
