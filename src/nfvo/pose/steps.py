@@ -239,6 +239,21 @@ class _Problem:
         """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
         return self.R @ so3_exp(delta) if len(self.free_r) else self.R
 
+    def project(self, s_row, Z, anchor_z, R_row):
+        """(pred, Q, Qz, behind) of every row: its point, at depth Z along the row's ray before pair t's step
+        s_row V_t and rotation R_row, seen from camera t+1. s_row may carry a leading axis of candidates
+        (C, R); anchor_z: (R,) the point's depth in its anchor's frame (e / d)."""
+        r = self.r
+        P = self.ray * Z[:, None] - np.asarray(s_row)[..., None] * self.V_row
+        Q = np.einsum("...ri,rij->...rj", P, R_row)  # R_t^T P, row by row
+        # a point that would pass (nearly) behind the camera is a row the model cannot explain: a fixed bad
+        # residual with no gradient, so that no step can improve the cost by pushing rows there
+        behind = (Z < MIN_DEPTH_RATIO * anchor_z) | (Q[..., 2] < MIN_DEPTH_RATIO * np.abs(Z))
+        Qz = np.where(behind, 1.0, Q[..., 2])
+        pred = np.where(behind, r.n - BEHIND_RESIDUAL / r.inv_sigma,
+                        (r.g * (Q[..., :2] / Qz[..., None] - r.xy)).sum(-1))
+        return pred, Q, Qz, behind
+
     def _terms(self, x):
         """Everything the residuals and the Jacobian share at x."""
         log_s, log_d, delta = self.unpack(x)
@@ -250,15 +265,8 @@ class _Problem:
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
         e = np.einsum("ri,ri->r", self.B_row, Rjt[self.j, r.pair][:, :, 2])  # [R_jt^T B]_z
         Z = e / d - S[self.j, r.pair]
-        ray = self.ray
-        P = ray * Z[:, None] - s[r.pair, None] * self.V_row
         R_row = R[r.pair]
-        Q = np.einsum("ri,rij->rj", P, R_row)  # R_t^T P, row by row
-        # a point that would pass (nearly) behind the camera is a row the model cannot explain: a fixed bad
-        # residual with no gradient, so that no step can improve the cost by pushing rows there
-        behind = (Z < MIN_DEPTH_RATIO * e / d) | (Q[:, 2] < MIN_DEPTH_RATIO * np.abs(Z))
-        Qz = np.where(behind, 1.0, Q[:, 2])
-        pred = np.where(behind, r.n - BEHIND_RESIDUAL / r.inv_sigma, (r.g * (Q[:, :2] / Qz[:, None] - r.xy)).sum(1))
+        pred, Q, Qz, behind = self.project(s[r.pair], Z, e / d, R_row)
         # d pred / d P = R_t (d pred / d Q), d pred / d Q = (g_x / Qz, g_y / Qz, -(g . Q_xy) / Qz^2)
         G = np.concatenate([r.g / Qz[:, None], -((r.g * Q[:, :2]).sum(1) / Qz ** 2)[:, None]], 1)
         G = np.where(behind[:, None], 0.0, G)
@@ -334,11 +342,17 @@ def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, l
               candidates: np.ndarray) -> float:
     """The log step of pair k among ``candidates`` (log values) whose rows cost least (Cauchy), every other
     step and every depth held: a global start for :func:`solve_steps` where a step may have changed by orders
-    of magnitude (a car stopping). Arguments as in :func:`solve_steps`."""
+    of magnitude (a car stopping). ``rows``: pair k's own rows (the points they see do not depend on its
+    step, so every candidate is scored at once); other arguments as in :func:`solve_steps`."""
+    if not np.all(rows.pair == k):
+        raise ValueError("scan_step takes the rows of pair k only")
     free_s = np.zeros(len(log_s), bool)
     free_s[k] = True
     prob = _Problem(rows, R, V, log_s, log_d, free_s, np.zeros(len(log_d), bool), ())
-    costs = [np.sum(np.log1p(prob.residuals(np.array([c])) ** 2)) for c in candidates]
+    t = prob._terms(np.array([log_s[k]]))
+    pred, *_ = prob.project(np.exp(np.asarray(candidates, np.float64))[:, None], t["Z"],
+                            t["e"] / t["d"], t["R"][rows.pair])
+    costs = np.log1p((rows.inv_sigma * (rows.n - pred)) ** 2).sum(1)
     return float(candidates[int(np.argmin(costs))])
 
 
