@@ -69,7 +69,7 @@ def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
     ``auto`` offers every start there is (the five-point essential matrix of the flow's own optical flow,
     PoseNet's pose with ``posenet``, the previous pair's motion; where the essential matrix fails, the best
     pure rotation and the coarse search), accepts a solution near any of them but the search's
-    (:func:`trust_excess`), and lets the refinement's own cost choose among the layer's solutions
+    (:func:`trust_excess`), and lets the refinement's own cost choose among the layer's solutions and the starts
     (:func:`patch_costs`). ``posenet``, ``essential`` and ``constant-velocity`` put their start first (the
     reference), followed by the previous pair's; ``search`` needs no prior at all.
 
@@ -454,7 +454,7 @@ class Frontend:
             layer = LayerPose.failed("too_few_pixels")
         elif is_static(nf, sample):
             layer = LayerPose(np.zeros(3), np.zeros(3), 0.0, 0.0, 0, True, False, ("no_motion",), "none")
-        else:  # "auto" lets the refinement's own cost choose among the layer's solutions
+        else:  # "auto" lets the refinement's own cost choose among the layer's solutions and the starts
             rank = (lambda V, O: patch_costs(fine, patches, V, O)) if cfg.init == "auto" else None
             layer = solve_layer(cfg, sample, start, ref, rank)
         clock.lap("solve")
