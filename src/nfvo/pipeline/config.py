@@ -29,6 +29,8 @@ class TrackConfig:
         window_rotation: the window refines each pair's rotation with its steps (held near the frontend's);
             off by default: on the suite it helps the rendered footage and costs KITTI's ATE and P000's rotation
             (docs/BENCHMARKS.md), and doubles the window's cost.
+        window_direction: the window refines each pair's translation direction with its steps (held near the
+            frontend's).
         posenet: load PoseNet for ``init=auto`` (one more start) and ``scale=window`` (its first step sets the
             trajectory's unit, roughly metric where PoseNet is right); ``init=posenet`` and ``scale=posenet``
             load it anyway.
@@ -61,6 +63,7 @@ class TrackConfig:
     scale: str = "window"
     window: int = 6
     window_rotation: bool = False
+    window_direction: bool = False
     posenet: bool = False
     posenet_weights: str | None = None
     work_width: int = 640

@@ -58,6 +58,7 @@ ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is tak
 # 1/4, 1/2 and 1 x ROTATION_NOISE on the suite: at 1 a stop-and-go drive's scale collapsed after its stop (a
 # rotation explained the restart's parallax)
 WINDOW_ROTATION_SIGMA = ROTATION_NOISE / 4
+WINDOW_DIRECTION_SIGMA = np.radians(2.0)  # rad: the prior holding a direction the window refines near the frontend's
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -97,6 +98,7 @@ class _Pair:
     cost: float = float("nan")
     obs: dict = dataclasses.field(default_factory=dict)  # uid, xy, g, n, inv_sigma (one row per pixel)
     refined_omega: list | None = None  # the window's rotation vector (rad/frame) where it refined the frontend's
+    refined_v: list | None = None  # the window's unit direction where it refined the frontend's
 
     @property
     def Omega(self) -> np.ndarray:
@@ -110,7 +112,10 @@ class _Pair:
 
     @property
     def V(self) -> np.ndarray:
-        return self.pair.V if self.kind != "still" else np.zeros(3)
+        """(3,) unit direction, camera frame t (zero for a still pair): the window's where it refined it."""
+        if self.kind == "still":
+            return np.zeros(3)
+        return self.pair.V if self.refined_v is None else np.asarray(self.refined_v, np.float64)
 
     @property
     def approach(self) -> float:
@@ -378,18 +383,24 @@ class WindowBackend:
         smooth = [StepPrior((a, b), (-1.0, 1.0), 0.0, SMOOTH_SIGMA)
                   for a, b in zip(moving, moving[1:], strict=False) if b == a + 1]
         R, V = self._motions()
-        turn = {}
+        turn, heading = {}, {}
         if self.config.window_rotation:  # each rotation held near the frontend's: the prior's centre returns to it
             front = so3_exp(np.stack([p.pair.Omega for p in self.pairs]))
             turn = dict(free_r=free_s, rotation_prior=so3_between(R, front),
                         rotation_sigma=WINDOW_ROTATION_SIGMA)
-        sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn)
+        if self.config.window_direction:
+            front = np.stack([p.pair.V if p.kind != "still" else np.zeros(3) for p in self.pairs])
+            heading = dict(free_v=free_s, direction_prior=front, direction_sigma=WINDOW_DIRECTION_SIGMA)
+        sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn,
+                          **heading)
         refined = so3_log(R @ so3_exp(sol.delta)) if turn else None
         for k, p in enumerate(self.pairs):
             if free_s[k]:
                 p.log_s, p.solved, p.cost = float(sol.log_s[k]), sol.success, sol.cost
                 if turn:
                     p.refined_omega = refined[k].tolist()
+                if heading:
+                    p.refined_v = sol.V[k].tolist()
         self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
         self.patches["depth"][idx[free_d]] = np.exp(-sol.log_d[free_d])
         self.patches["solved"][idx[free_d]] = True
@@ -451,7 +462,8 @@ class WindowBackend:
         if rec.kind == "moving" and not rec.reset:
             self.recent = [*self.recent, rec.log_s][-REFERENCE_STEPS:]
         self._freeze(rec, s)
-        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel, Omega=rec.Omega.copy())
+        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel, Omega=rec.Omega.copy(),
+                                   V=rec.V.copy() if rec.kind != "still" else rec.pair.V)
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
                 "still": rec.kind == "still",
                 "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}
