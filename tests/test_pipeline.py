@@ -205,6 +205,9 @@ def test_a_start_the_rank_prefers_to_every_solution_is_kept():
     far = Start(np.stack([V, off]), np.array([Om, [0.0, 0.2, 0.0]]), ["essential", "previous"])
     pose = solve_layer(cfg, s, far, Reference(V, Om, "essential", Om[None]), rank)
     assert pose.init != "previous-kept"
+    # a grid point of the coarse search only seeds the layer: it is never kept
+    pose = solve_layer(cfg, s, Start(start.V, start.Omega, ["essential", "search"]), ref, rank)
+    assert pose.init in ("essential", "search", "essential-kept")
 
 
 def test_prefetch_gives_the_same_bytes(tmp_path):

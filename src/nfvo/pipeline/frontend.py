@@ -180,10 +180,11 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     """The layer from every start (one batch), the trust region, and the chosen solution as a LayerPose.
 
     ``rank(V (K, 3), Omega (K, 3)) -> (K,)`` scores the solutions (lower = better; None: the layer's own loss).
-    With a rank the starts themselves compete too: the layer's objective has spurious minima that it can walk
-    into from a good start (a KITTI pair went 20 deg off from both of its starts, each of which the refinement's
-    cost preferred). A start kept so is named ``<start>-kept``; its diagnostics are those of the layer's solve
-    from it (so an unreliable solve still counts as one).
+    With a rank the starts themselves compete too (but the coarse search's grid points, which only seed the
+    layer): the layer's objective has spurious minima that it can walk into from a good start (a KITTI pair went
+    20 deg off from both of its starts, each of which the refinement's cost preferred). A start kept so is named
+    ``<start>-kept``; its diagnostics are those of the layer's solve from it (so an unreliable solve still counts
+    as one).
     """
     import torch
 
@@ -195,17 +196,19 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
         return LayerPose.failed("solver_error")
     V, Omega = res.V.double().numpy(), res.Omega.double().numpy()
-    names = list(start.names)
+    names, source = list(start.names), np.arange(len(start.names))  # the layer row each candidate comes from
     if rank is None:
         score = res.loss.double().numpy()
     else:
-        V = np.concatenate([V, start.V / np.linalg.norm(start.V, axis=1, keepdims=True)])
-        Omega = np.concatenate([Omega, start.Omega])
-        names += [f"{name}-kept" for name in start.names]
+        kept = np.flatnonzero([name != "search" for name in start.names])
+        V = np.concatenate([V, start.V[kept] / np.linalg.norm(start.V[kept], axis=1, keepdims=True)])
+        Omega = np.concatenate([Omega, start.Omega[kept]])
+        names += [f"{start.names[i]}-kept" for i in kept]
+        source = np.concatenate([source, kept])
         score = rank(V, Omega)
         k = int(np.argmin(np.where(np.isfinite(score), score, np.inf)))
     k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.centres, cfg.max_rotation_change)
-    row = res[k % len(start.names)]
+    row = res[int(source[k])]
     flags = tuple(f for f in LAYER_FLAGS if row[f])
     pose = LayerPose(np.asarray(V[k], np.float64), np.asarray(Omega[k], np.float64), float(row["loss"]),
                      float(row["violation_rate"]), int(row["iterations"]), bool(row["converged"]),
