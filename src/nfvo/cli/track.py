@@ -44,7 +44,8 @@ _PIPELINE = [
                  help="Refine each pair's rotation in the window too (held near the frontend's); helps fast "
                       "turns on rendered footage, costs KITTI's ATE; doubles the window's cost."),
     click.option("--window-direction/--no-window-direction", default=_D.window_direction, show_default=True,
-                 help="Refine each pair's translation direction in the window too (held near the frontend's)."),
+                 help="Refine each pair's translation direction in the window too (held near the frontend's); with "
+                      "--window-rotation the window solves each pair's SE(3). Worse per-pair directions on KITTI."),
     click.option("--work-width", type=click.IntRange(min=32), default=_D.work_width, show_default=True,
                  help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
                       "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),

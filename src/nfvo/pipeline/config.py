@@ -30,7 +30,8 @@ class TrackConfig:
             off by default: on the suite it helps the rendered footage and costs KITTI's ATE and P000's rotation
             (docs/BENCHMARKS.md), and doubles the window's cost.
         window_direction: the window refines each pair's translation direction with its steps (held near the
-            frontend's).
+            frontend's); off by default: on the suite it makes the per-pair direction worse on KITTI and the
+            drives (docs/BENCHMARKS.md). With ``window_rotation`` the window solves each pair's SE(3).
         posenet: load PoseNet for ``init=auto`` (one more start) and ``scale=window`` (its first step sets the
             trajectory's unit, roughly metric where PoseNet is right); ``init=posenet`` and ``scale=posenet``
             load it anyway.
