@@ -95,7 +95,8 @@ def test_fast_handheld_rotation_keeps_steps_bounded(shared_data, tmp_path):
     poses = _steps(seq, TrackConfig(), tmp_path)
     assert len(poses) == 30 and np.isfinite([p.T_wc for p in poses]).all()
     steps = np.array([p.pair.scale for p in poses[1:]])
-    assert steps.max() < 20 * max(np.median(steps), 1e-9)
+    moving = steps[steps > 0]  # most pairs there only turn: they get no step
+    assert len(moving) >= 3 and steps.max() < 20 * np.median(moving)
 
 
 def test_a_turn_on_the_spot_gets_no_step(tmp_path):
@@ -191,3 +192,37 @@ def test_window_direction_stays_near_the_frontends(tmp_path):
     assert np.median(change) > 0.25 * WINDOW_DIRECTION_SIGMA  # refined
     assert change.max() < 10 * WINDOW_DIRECTION_SIGMA  # and held near the frontend's
     np.testing.assert_allclose(headed[-1].T_wc[:3, :3] @ headed[-1].T_wc[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_the_window_takes_an_alternative_its_points_prefer(tmp_path, monkeypatch):
+    """A pair whose frontend pose trades its direction for a yaw (as a drone's sideways drift can): where the true
+    motion is among the frontend's alternatives, the points whose depths the window knows pick it; where it is
+    not, the pose stays the frontend's."""
+    import dataclasses
+
+    from nfvo.pipeline import frontend
+
+    solve = frontend.Frontend.__call__
+    target = 8
+
+    def traded(offer):
+        def call(self, f0, f1, ms=None, evidence=None):
+            r = solve(self, f0, f1, ms, evidence)
+            if r.index0 != target:
+                return r
+            V = r.V + np.array([0.5, 0.0, 0.0])
+            layer = dataclasses.replace(r.layer, alternatives=((r.init, r.V, r.Omega),) if offer else ())
+            return dataclasses.replace(r, V=V / np.linalg.norm(V), Omega=r.Omega + [0.0, 0.02, 0.0], layer=layer)
+        return call
+
+    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
+    plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
+    assert plain.policy == "solved"
+    monkeypatch.setattr(frontend.Frontend, "__call__", traded(True))
+    offered = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
+    monkeypatch.setattr(frontend.Frontend, "__call__", traded(False))
+    kept = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
+    assert offered.init == f"{plain.init}-window"
+    np.testing.assert_allclose(offered.V, plain.V, atol=1e-12)
+    np.testing.assert_allclose(offered.Omega, plain.Omega, atol=1e-12)
+    assert kept.init == plain.init and np.degrees(np.arccos(kept.V @ plain.V)) > 20
