@@ -170,7 +170,8 @@ def test_window_rotation_stays_near_the_frontends(tmp_path):
     plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
     turned = _steps(seq, TrackConfig(**FAST, window=4, window_rotation=True), tmp_path)
     change = np.array([np.linalg.norm(a.pair.Omega - b.pair.Omega) for a, b in zip(plain[1:], turned[1:],
-                                                                                   strict=True)])
+                                                                                   strict=True)
+                       if not (a.pair.init + b.pair.init).count("-window")])  # the same frontend pose in both
     # measured (dis-fast flow on the example frames): 0-9.6 sigma, median 3.2 (sigma = 0.0125 deg/frame)
     assert np.median(change) > WINDOW_ROTATION_SIGMA  # refined
     assert change.max() < 20 * WINDOW_ROTATION_SIGMA  # and held near the frontend's
@@ -183,7 +184,8 @@ def test_window_direction_stays_near_the_frontends(tmp_path):
     seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
     plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
     headed = _steps(seq, TrackConfig(**FAST, window=4, window_direction=True), tmp_path)
-    moving = [(a.pair.V, b.pair.V) for a, b in zip(plain[1:], headed[1:], strict=True) if np.linalg.norm(b.pair.V)]
+    moving = [(a.pair.V, b.pair.V) for a, b in zip(plain[1:], headed[1:], strict=True)
+              if np.linalg.norm(b.pair.V) and not (a.pair.init + b.pair.init).count("-window")]
     assert len(moving) > 10
     V0, V1 = (np.array(v) for v in zip(*moving, strict=True))
     np.testing.assert_allclose(np.linalg.norm(V1, axis=1), 1.0, atol=1e-9)

@@ -239,18 +239,23 @@ class WindowBackend:
         trials = [rec] + [dataclasses.replace(rec, pair=dataclasses.replace(
             rec.pair, V=V, Omega=Om, layer=dataclasses.replace(rec.pair.layer, init=f"{name}-window")))
             for name, V, Om in rec.pair.layer.alternatives]
-        measured = [self._measure(trial) for trial in trials]
-        if measured[0] is None:
+        if len(trials) > 1:  # compared at their best scanned steps: the scan scores all steps in one pass
+            scanned = [self._measure(trial, solve=False) for trial in trials]
+            if scanned[0] is None:
+                return False
+            best = min(range(len(trials)), key=lambda i: scanned[i][1])
+            if scanned[best][1] <= RESELECT_RATIO * scanned[0][1]:
+                rec.pair = trials[best].pair
+        measured = self._measure(rec)
+        if measured is None:
             return False
-        best = min(range(len(trials)), key=lambda i: measured[i][1])
-        if not measured[best][1] <= RESELECT_RATIO * measured[0][1]:
-            best = 0
-        rec.pair, rec.log_s = trials[best].pair, measured[best][0]
+        rec.log_s = measured[0]
         return True
 
-    def _measure(self, rec: _Pair) -> tuple[float, float] | None:
+    def _measure(self, rec: _Pair, solve: bool = True) -> tuple[float, float] | None:
         """(log step, mean robust cost per row) of the newest pair ``rec`` against the points whose depths are
-        known, every other step and depth held; None where it sees none."""
+        known, every other step and depth held (solve=False: the step scan's best, without the solve); None
+        where it sees none."""
         self.pairs.append(rec)
         try:
             rows, idx = self._rows(only_last=True)
@@ -260,7 +265,9 @@ class WindowBackend:
             free_s[-1] = True
             log_s = np.array([p.log_s if np.isfinite(p.log_s) else 0.0 for p in self.pairs])  # V = 0 where not finite
             log_d = self.patches["log_d"][idx]
-            log_s[-1] = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
+            log_s[-1], cost = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
+            if not solve:
+                return float(log_s[-1]), cost
             sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
             step = float(sol.log_s[-1]) if np.isfinite(sol.log_s[-1]) else rec.log_s
             return step, float(sol.cost) if np.isfinite(sol.cost) else np.inf
