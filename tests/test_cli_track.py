@@ -57,8 +57,7 @@ def test_pose_csv_and_json(tmp_path):
         V = np.array([float(row[k]) for k in ("vx", "vy", "vz")])
         assert row["policy"] != "solved" or abs(np.linalg.norm(V) - 1) < 1e-6
         starts = ("essential", "rotation", "previous")  # a start the layer did not improve on is kept as itself
-        chosen = (*starts, "search", "none", *(f"{s}-kept" for s in starts))  # the window may take an alternative
-        assert float(row["scale"]) >= 0 and row["init"] in (*chosen, *(f"{s}-window" for s in chosen))
+        assert float(row["scale"]) >= 0 and row["init"] in (*starts, "search", "none", *(f"{s}-kept" for s in starts))
     assert json.loads(r.stdout)["pairs"][0].keys() == rows[0].keys()
 
 

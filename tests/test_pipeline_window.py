@@ -95,8 +95,7 @@ def test_fast_handheld_rotation_keeps_steps_bounded(shared_data, tmp_path):
     poses = _steps(seq, TrackConfig(), tmp_path)
     assert len(poses) == 30 and np.isfinite([p.T_wc for p in poses]).all()
     steps = np.array([p.pair.scale for p in poses[1:]])
-    moving = steps[steps > 0]  # most pairs there only turn: they get no step
-    assert len(moving) >= 3 and steps.max() < 20 * np.median(moving)
+    assert steps.max() < 20 * max(np.median(steps), 1e-9)
 
 
 def test_a_turn_on_the_spot_gets_no_step(tmp_path):
@@ -170,8 +169,7 @@ def test_window_rotation_stays_near_the_frontends(tmp_path):
     plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
     turned = _steps(seq, TrackConfig(**FAST, window=4, window_rotation=True), tmp_path)
     change = np.array([np.linalg.norm(a.pair.Omega - b.pair.Omega) for a, b in zip(plain[1:], turned[1:],
-                                                                                   strict=True)
-                       if not (a.pair.init + b.pair.init).count("-window")])  # the same frontend pose in both
+                                                                                   strict=True)])
     # measured (dis-fast flow on the example frames): 0-9.6 sigma, median 3.2 (sigma = 0.0125 deg/frame)
     assert np.median(change) > WINDOW_ROTATION_SIGMA  # refined
     assert change.max() < 20 * WINDOW_ROTATION_SIGMA  # and held near the frontend's
@@ -184,8 +182,7 @@ def test_window_direction_stays_near_the_frontends(tmp_path):
     seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
     plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
     headed = _steps(seq, TrackConfig(**FAST, window=4, window_direction=True), tmp_path)
-    moving = [(a.pair.V, b.pair.V) for a, b in zip(plain[1:], headed[1:], strict=True)
-              if np.linalg.norm(b.pair.V) and not (a.pair.init + b.pair.init).count("-window")]
+    moving = [(a.pair.V, b.pair.V) for a, b in zip(plain[1:], headed[1:], strict=True) if np.linalg.norm(b.pair.V)]
     assert len(moving) > 10
     V0, V1 = (np.array(v) for v in zip(*moving, strict=True))
     np.testing.assert_allclose(np.linalg.norm(V1, axis=1), 1.0, atol=1e-9)
@@ -194,37 +191,3 @@ def test_window_direction_stays_near_the_frontends(tmp_path):
     assert np.median(change) > 0.25 * WINDOW_DIRECTION_SIGMA  # refined
     assert change.max() < 10 * WINDOW_DIRECTION_SIGMA  # and held near the frontend's
     np.testing.assert_allclose(headed[-1].T_wc[:3, :3] @ headed[-1].T_wc[:3, :3].T, np.eye(3), atol=1e-9)
-
-
-def test_the_window_takes_an_alternative_its_points_prefer(tmp_path, monkeypatch):
-    """A pair whose frontend pose trades its direction for a yaw (as a drone's sideways drift can): where the true
-    motion is among the frontend's alternatives, the points whose depths the window knows pick it; where it is
-    not, the pose stays the frontend's."""
-    import dataclasses
-
-    from nfvo.pipeline import frontend
-
-    solve = frontend.Frontend.__call__
-    target = 8
-
-    def traded(offer):
-        def call(self, f0, f1, ms=None, evidence=None):
-            r = solve(self, f0, f1, ms, evidence)
-            if r.index0 != target:
-                return r
-            V = r.V + np.array([0.5, 0.0, 0.0])
-            layer = dataclasses.replace(r.layer, alternatives=((r.init, r.V, r.Omega),) if offer else ())
-            return dataclasses.replace(r, V=V / np.linalg.norm(V), Omega=r.Omega + [0.0, 0.02, 0.0], layer=layer)
-        return call
-
-    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
-    plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
-    assert plain.policy == "solved"
-    monkeypatch.setattr(frontend.Frontend, "__call__", traded(True))
-    offered = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
-    monkeypatch.setattr(frontend.Frontend, "__call__", traded(False))
-    kept = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)[target + 1].pair
-    assert offered.init == f"{plain.init}-window"
-    np.testing.assert_allclose(offered.V, plain.V, atol=1e-12)
-    np.testing.assert_allclose(offered.Omega, plain.Omega, atol=1e-12)
-    assert kept.init == plain.init and np.degrees(np.arccos(kept.V @ plain.V)) > 20

@@ -157,8 +157,7 @@ def test_scan_finds_a_hundredfold_slower_step():
                    rows.inv_sigma[last], rows.B, rows.anchor)
     log_s = np.log(steps).copy()
     log_s[2] = 0.0
-    found, cost = scan_step(sub, R, V, log_s, np.log(d), 2, np.log(np.geomspace(1e-3, 10, 31)))
-    assert 0 <= cost < scan_step(sub, R, V, log_s, np.log(d), 2, np.zeros(1))[1]  # a step of 1: 100x too long
+    found = scan_step(sub, R, V, log_s, np.log(d), 2, np.log(np.geomspace(1e-3, 10, 31)))
     assert abs(found - np.log(0.01)) < np.log(10 ** (4 / 30)) / 2 + 1e-9  # the grid point nearest the truth
 
 

@@ -10,14 +10,13 @@ from nfvo.cli._common import console, print_json, progress
 from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 from nfvo.cli.track import config_from, open_checked, pipeline_options
 
-_COLUMNS_HELP = """Columns: index0 index1 t0 t1 (frames, seconds); vx vy vz (unit translation direction, camera frame of the
-first frame: x right, y down, z forward); scale (metres/frame applied to V); wx wy wz (rotation, rad/frame);
+_COLUMNS_HELP = """Columns: index0 index1 t0 t1 (frames, seconds); vx vy vz (unit translation direction, camera frame of
+the first frame: x right, y down, z forward); scale (metres/frame applied to V); wx wy wz (rotation, rad/frame);
 loss violation_rate iterations converged reliable flags (the cheirality layer's); init (which start won;
-`<start>-kept`: the start itself, not the layer's solution from it; `...-window`: the window's known points
-preferred this alternative to the frontend's pose); policy (solved | static | pure-rotation | prior |
-repeat-previous); valid_pixels; refined (the patch-depth refinement was taken); window_solved window_cost
-scale_reset (with --scale window: the window's solve converged, its mean robust cost, the step was
-re-anchored)."""
+`<start>-kept`: the start itself, not the layer's solution from it); policy (solved | static | pure-rotation
+| prior | repeat-previous); valid_pixels; refined (the patch-depth refinement was taken); window_solved
+window_cost scale_reset (with --scale window: the window's solve converged, its mean robust cost, the step
+was re-anchored)."""
 
 
 @click.command("pose", help=f"""Relative pose of every consecutive frame pair of SEQ, as CSV.

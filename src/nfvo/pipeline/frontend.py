@@ -207,17 +207,12 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
         source = np.concatenate([source, kept])
         score = rank(V, Omega)
         k = int(np.argmin(np.where(np.isfinite(score), score, np.inf)))
-    centres = None if ref is None else ref.centres
-    k, jumped = select_in_trust_region(Omega, score, k, centres, cfg.max_rotation_change)
+    k, jumped = select_in_trust_region(Omega, score, k, None if ref is None else ref.centres, cfg.max_rotation_change)
     row = res[int(source[k])]
     flags = tuple(f for f in LAYER_FLAGS if row[f])
-    inside = np.isfinite(score) if centres is None or cfg.max_rotation_change is None else np.isfinite(score) & (
-        trust_excess(Omega, centres, cfg.max_rotation_change) <= 0)
-    alternatives = tuple((names[i], V[i].copy(), Omega[i].copy()) for i in np.flatnonzero(inside) if i != k
-                         and res[int(source[i])]["reliable"]) if rank is not None else ()
     pose = LayerPose(np.asarray(V[k], np.float64), np.asarray(Omega[k], np.float64), float(row["loss"]),
                      float(row["violation_rate"]), int(row["iterations"]), bool(row["converged"]),
-                     bool(row["reliable"]), flags, names[k], alternatives)
+                     bool(row["reliable"]), flags, names[k])
     if not jumped:
         return pose
     # every solution left the trust region: keep the reference start

@@ -16,9 +16,7 @@ _LAYER_FIELDS = ("loss", "violation_rate", "iterations", "converged", "reliable"
 class LayerPose:
     """The layer's chosen solution of one pair: V (3,) unit and Omega (3,) rad/frame (camera frame at i), its
     diagnostics (loss, violation rate, iterations, converged, reliable), the flags that were set (the layer's,
-    ``solver_error``, ``rotation_jump``, ``no_motion``), the name of the start it came from, and the other
-    motions that competed inside the trust region, ``alternatives``: (name, V (3,) unit, Omega (3,) rad/frame)
-    each, same frame (a later stage with more evidence, the window, may prefer one)."""
+    ``solver_error``, ``rotation_jump``, ``no_motion``) and the name of the start it came from."""
 
     V: np.ndarray
     Omega: np.ndarray
@@ -29,7 +27,6 @@ class LayerPose:
     reliable: bool
     flags: tuple[str, ...]
     init: str
-    alternatives: tuple = ()
 
     @classmethod
     def failed(cls, flag: str) -> LayerPose:
@@ -39,14 +36,11 @@ class LayerPose:
 
     def to_state(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
-        return {**d, "V": self.V.tolist(), "Omega": self.Omega.tolist(), "flags": list(self.flags),
-                "alternatives": [[name, list(map(float, V)), list(map(float, O))] for name, V, O in self.alternatives]}
+        return {**d, "V": self.V.tolist(), "Omega": self.Omega.tolist(), "flags": list(self.flags)}
 
     @classmethod
     def from_state(cls, d: dict) -> LayerPose:
-        alternatives = tuple((name, np.array(V), np.array(O)) for name, V, O in d.get("alternatives", ()))
-        return cls(**{**d, "V": np.array(d["V"]), "Omega": np.array(d["Omega"]), "flags": tuple(d["flags"]),
-                      "alternatives": alternatives})
+        return cls(**{**d, "V": np.array(d["V"]), "Omega": np.array(d["Omega"]), "flags": tuple(d["flags"])})
 
 
 @dataclass

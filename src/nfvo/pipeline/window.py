@@ -9,11 +9,6 @@ depth is solved while its host pair is in the window; when the host leaves, its 
 measuring the steps of the pairs that still see it, which is what carries the scale from one window to the
 next.
 
-The points whose depths are known also check the frontend's pose: where one of the other motions the frontend
-found inside its trust region (``LayerPose.alternatives``) explains the new pair's rows against them at most
-:data:`RESELECT_RATIO` times as badly, it replaces the pose (``init`` ends in ``-window``): a pair's own flow can
-trade a sideways translation for a yaw (the bas-relief ambiguity of a narrow field of view), known depths cannot.
-
 Gauge and degenerate stretches: the first moving pair's step is the frontend's (PoseNet's with ``--posenet``,
 otherwise 1). A pair that shares no patch with a pair of known step (after a stop longer than the patches
 live, a textureless stretch, a failed pair) cannot be measured against the trajectory: its step is re-anchored
@@ -64,11 +59,6 @@ ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is tak
 # rotation explained the restart's parallax)
 WINDOW_ROTATION_SIGMA = ROTATION_NOISE / 4
 WINDOW_DIRECTION_SIGMA = np.radians(2.0)  # rad: the prior holding a direction the window refines near the frontend's
-# an alternative motion of the frontend replaces its pose only where its rows cost at most this fraction of the
-# pose's against the known points. Chosen among 0.3, 0.5 and 0.7 on the suite: near-equal motions differ by ~10 %
-# by noise; at 0.5 P000's rotation rose 13 %, at 0.7 a pair of a fast turn on the spot took a translating
-# alternative (0.66 of the cost there) and with it a step
-RESELECT_RATIO = 0.3
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -231,46 +221,21 @@ class WindowBackend:
 
     def _start_step(self, rec: _Pair) -> bool:
         """This pair's step from the patches it sees whose depths are known (depths fixed), before they are
-        solved together: a good start keeps the joint solve in the right basin. Where the frontend left other
-        motions inside its trust region (``layer.alternatives``), the one whose rows cost least against those
-        points is taken: the points' depths are evidence the pair's own flow lacks (a drone's sideways drift
-        that the pair's flow alone trades for a yaw). The pair's ``init`` then ends in ``-window``.
-        False: no such patch."""
-        trials = [rec] + [dataclasses.replace(rec, pair=dataclasses.replace(
-            rec.pair, V=V, Omega=Om, layer=dataclasses.replace(rec.pair.layer, init=f"{name}-window")))
-            for name, V, Om in rec.pair.layer.alternatives]
-        if len(trials) > 1:  # compared at their best scanned steps: the scan scores all steps in one pass
-            scanned = [self._measure(trial, solve=False) for trial in trials]
-            if scanned[0] is None:
-                return False
-            best = min(range(len(trials)), key=lambda i: scanned[i][1])
-            if scanned[best][1] <= RESELECT_RATIO * scanned[0][1]:
-                rec.pair = trials[best].pair
-        measured = self._measure(rec)
-        if measured is None:
-            return False
-        rec.log_s = measured[0]
-        return True
-
-    def _measure(self, rec: _Pair, solve: bool = True) -> tuple[float, float] | None:
-        """(log step, mean robust cost per row) of the newest pair ``rec`` against the points whose depths are
-        known, every other step and depth held (solve=False: the step scan's best, without the solve); None
-        where it sees none."""
+        solved together: a good start keeps the joint solve in the right basin. False: no such patch."""
         self.pairs.append(rec)
         try:
             rows, idx = self._rows(only_last=True)
             if rows is None:
-                return None
+                return False
             free_s = np.zeros(len(self.pairs), bool)
             free_s[-1] = True
             log_s = np.array([p.log_s if np.isfinite(p.log_s) else 0.0 for p in self.pairs])  # V = 0 where not finite
             log_d = self.patches["log_d"][idx]
-            log_s[-1], cost = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
-            if not solve:
-                return float(log_s[-1]), cost
+            log_s[-1] = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
             sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
-            step = float(sol.log_s[-1]) if np.isfinite(sol.log_s[-1]) else rec.log_s
-            return step, float(sol.cost) if np.isfinite(sol.cost) else np.inf
+            if np.isfinite(sol.log_s[-1]):
+                rec.log_s = float(sol.log_s[-1])
+            return True
         finally:
             self.pairs.pop()
 

@@ -398,12 +398,11 @@ class _Problem:
 
 
 def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray, k: int,
-              candidates: np.ndarray) -> tuple[float, float]:
-    """(log step, mean Cauchy cost per row there): the log step of pair k among ``candidates`` (log values)
-    whose rows cost least, every other step and every depth held: a global start for :func:`solve_steps` where a
-    step may have changed by orders of magnitude (a car stopping). ``rows``: pair k's own rows (the points they
-    see do not depend on its step, so every candidate is scored at once); other arguments as in
-    :func:`solve_steps`."""
+              candidates: np.ndarray) -> float:
+    """The log step of pair k among ``candidates`` (log values) whose rows cost least (Cauchy), every other
+    step and every depth held: a global start for :func:`solve_steps` where a step may have changed by orders
+    of magnitude (a car stopping). ``rows``: pair k's own rows (the points they see do not depend on its
+    step, so every candidate is scored at once); other arguments as in :func:`solve_steps`."""
     if not np.all(rows.pair == k):
         raise ValueError("scan_step takes the rows of pair k only")
     free_s = np.zeros(len(log_s), bool)
@@ -413,8 +412,7 @@ def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, l
     pred, *_ = prob.project(np.exp(np.asarray(candidates, np.float64))[:, None], t["Z"],
                             t["e"] / t["d"], t["R"][rows.pair], t["V"][rows.pair])
     costs = np.log1p((rows.inv_sigma * (rows.n - pred)) ** 2).sum(1)
-    best = int(np.argmin(costs))
-    return float(candidates[best]), float(costs[best]) / max(len(rows), 1)
+    return float(candidates[int(np.argmin(costs))])
 
 
 def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray,
