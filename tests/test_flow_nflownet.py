@@ -63,6 +63,22 @@ def test_correlation_peaks_at_the_displacement():
     assert (dx - 3, dy - 3) == (-1, 2)
 
 
+def test_correlation_of_a_large_frame_is_the_direct_mean():
+    """Above CORRELATION_ROWS_PIXELS the volume is formed row by row: it is still the 3x3 mean of a(x) b(x + d)
+    (border replicated), computed here directly with NumPy."""
+    from nfvo.flow.nflownet import CORRELATION_ROWS_PIXELS
+
+    rng = np.random.default_rng(0)
+    H, W = 100, CORRELATION_ROWS_PIXELS // 100 + 7
+    a, b = rng.normal(size=(H, W)), rng.normal(size=(H, W))
+    vol = correlation(torch.from_numpy(a)[None, None], torch.from_numpy(b)[None, None], 2)[0].numpy()
+    bp = np.pad(b, 2, mode="edge")
+    for c, (dy, dx) in enumerate((dy, dx) for dy in range(5) for dx in range(5)):
+        prod = np.pad(a * bp[dy : dy + H, dx : dx + W], 1, mode="edge")
+        mean = sum(prod[i : i + H, j : j + W] for i in range(3) for j in range(3)) / 9
+        np.testing.assert_allclose(vol[c], mean, atol=1e-12)
+
+
 @settings(max_examples=15, deadline=None)
 @given(gain=st.floats(0.7, 1.5), offset=st.floats(-40, 40))
 def test_contrast_normalisation_ignores_exposure(gain, offset):

@@ -86,12 +86,26 @@ def contrast_normalise(x: torch.Tensor, k: int = 7, eps: float = 2.0) -> torch.T
     return d / torch.sqrt(_box(d * d, k) + eps * eps)
 
 
+# pixels above which the correlation volume is formed one row of displacements at a time: the whole 49-channel
+# volume of KITTI's half-resolution frame (7 MB) leaves the cache and its box filter took 15 ms instead of 7
+CORRELATION_ROWS_PIXELS = 30_000
+
+
 def correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Tensor:
     """Local correlation volume (B, (2r+1)^2, H, W): mean over 3x3 of a(x) b(x + d) for |d|_inf <= r."""
     H, W = a.shape[-2:]
+    k = 2 * radius + 1
     bp = F.pad(b, (radius,) * 4, mode="replicate")
-    vols = [a * bp[..., dy : dy + H, dx : dx + W] for dy in range(2 * radius + 1) for dx in range(2 * radius + 1)]
-    return _box(torch.cat(vols, dim=1), 3)
+
+    def row(dy):  # the displacements (dy, 0..k-1), channel order dy-major
+        return torch.cat([a * bp[..., dy : dy + H, dx : dx + W] for dx in range(k)], dim=1)
+
+    if H * W <= CORRELATION_ROWS_PIXELS:
+        return _box(torch.cat([row(dy) for dy in range(k)], dim=1), 3)
+    out = a.new_empty(a.shape[0], k * k, H, W)
+    for dy in range(k):  # the box filter is per channel: the same numbers as the whole volume's
+        out[:, dy * k : (dy + 1) * k] = _box(row(dy), 3)
+    return out
 
 
 def warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
