@@ -103,7 +103,9 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
     gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
     if o["gt_sensor"]:
-        gt_traj = _in_camera_frame(gt_traj, o["gt_sensor"])
+        from nfvo.io.groundtruth import body_to_camera_of
+
+        gt_traj = body_to_camera_of(gt_traj, o["gt_sensor"])
     options = EvalOptions(
         align=o["align"],
         align_first=o["align_first"],
@@ -158,20 +160,6 @@ def _check_numbers(o: dict) -> None:
         raise InputError(f"--fps must be positive, got {o['fps']:g}")
     if o["align_first"] is not None and o["align_first"] < 1:
         raise InputError(f"--align-first must be at least 1, got {o['align_first']}")
-
-
-def _in_camera_frame(gt_traj, sensor_yaml: str):
-    """GT body poses moved into the camera of ``sensor_yaml`` (the same transform ``nfvo track --gt`` applies)."""
-    from nfvo.errors import CalibrationError
-    from nfvo.io.groundtruth import body_to_camera
-    from nfvo.io.layouts.euroc import read_sensor
-
-    if not Path(sensor_yaml).is_file():
-        raise CalibrationError(f"{sensor_yaml}: no such sensor.yaml; check --gt-sensor")
-    sensor = read_sensor(sensor_yaml)
-    if not sensor.has_T_BS:
-        raise CalibrationError(f"{sensor_yaml}: no T_BS in it; pass the camera's sensor.yaml (mav0/camN/sensor.yaml)")
-    return body_to_camera(gt_traj, sensor.T_BS)
 
 
 def _gate_failures(result, o) -> list[str]:

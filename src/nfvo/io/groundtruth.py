@@ -49,6 +49,20 @@ def body_to_camera(traj, T_BS: np.ndarray):
                       None if traj.frames is None else traj.frames.copy())
 
 
+def body_to_camera_of(traj, sensor_yaml: str | os.PathLike):
+    """``traj`` (body-to-world poses, metres) moved into the camera of an EuRoC ``sensor_yaml`` (its ``T_BS``, as
+    the EuRoC layout's own ground truth is); CalibrationError for a missing file or one without ``T_BS``."""
+    from nfvo.errors import CalibrationError
+    from nfvo.io.layouts.euroc import read_sensor
+
+    if not Path(sensor_yaml).is_file():
+        raise CalibrationError(f"{sensor_yaml}: no such sensor.yaml; check --gt-sensor")
+    sensor = read_sensor(sensor_yaml)
+    if not sensor.has_T_BS:
+        raise CalibrationError(f"{sensor_yaml}: no T_BS in it; pass the camera's sensor.yaml (mav0/camN/sensor.yaml)")
+    return body_to_camera(traj, sensor.T_BS)
+
+
 def _by_row(traj, n_all: int, selection: np.ndarray, name: str, note) -> np.ndarray:
     """(N, 4, 4) poses of the selected frames, row i of ``traj`` being frame i (or its frame index)."""
     poses = np.full((len(selection), 4, 4), np.nan)
