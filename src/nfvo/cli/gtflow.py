@@ -10,69 +10,6 @@ from nfvo.cli._common import _clean, console, print_json, progress
 from nfvo.errors import InputError
 
 
-def _preview(normal_flow, valid, gray0, max_flow: float):
-    """BGR uint8 picture: frame i in grey, valid normal flow ((H, W, 2) pixels of frame i) coloured by direction
-    (hue) and length (value, full at ``max_flow`` px)."""
-    import cv2
-    import numpy as np
-
-    mag, ang = cv2.cartToPolar(np.ascontiguousarray(normal_flow[..., 0]), np.ascontiguousarray(normal_flow[..., 1]))
-    hsv = np.zeros(normal_flow.shape[:2] + (3,), np.uint8)
-    hsv[..., 0] = (ang * 90 / np.pi).astype(np.uint8)
-    hsv[..., 1] = 255
-    hsv[..., 2] = np.clip(mag / max(max_flow, 1e-6) * 255, 0, 255).astype(np.uint8)
-    colour = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
-    grey = cv2.cvtColor(np.clip(gray0, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR) // 2
-    shown = valid & (mag > 0.05)
-    return np.where(shown[..., None], colour, grey)
-
-
-def _write_pairs(sequence, folder, pairs, optical: bool, png: bool, shown: bool) -> list[dict]:
-    """Write each pair's files into ``folder``; one row of figures per pair (flows in pixels, grey levels)."""
-    import cv2
-    import numpy as np
-
-    from nfvo.flow.groundtruth import photometric_check
-
-    rows = []
-    with progress("ground truth", len(pairs), enabled=shown, unit="pairs") as bar:
-        for i in pairs:
-            gt = sequence.pair(i)
-            g0, g1 = sequence.gray(i), sequence.gray(i + 1)
-            check = photometric_check(g0, g1, gt.flow, gt.valid)
-            np.save(folder / f"{i:06d}.npy", gt.normal_flow)
-            cv2.imwrite(str(folder / f"{i:06d}_valid.png"), gt.valid.astype(np.uint8) * 255)
-            if optical:
-                np.save(folder / f"{i:06d}_flow.npy", gt.flow)
-            mag = np.linalg.norm(gt.flow, axis=-1)[gt.valid]
-            if png:
-                top = float(np.percentile(mag, 95)) if mag.size else 1
-                cv2.imwrite(str(folder / f"{i:06d}_preview.png"), _preview(gt.normal_flow, gt.grad_mask, g0, top))
-            rows.append({"pair": i, "valid_fraction": float(gt.valid.mean()),
-                         "mean_flow_px": float(mag.mean()) if mag.size else float("nan"),
-                         "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,
-                         "photometric_median_before": check.median_before,
-                         "photometric_median_after": check.median_after})
-            bar.update(len(rows))
-    return rows
-
-
-def _summary(sequence, out, rows: list[dict]) -> dict:
-    import numpy as np
-
-    cam = sequence.camera
-    return {
-        "sequence": str(sequence.root), "out": str(out), "pairs": len(rows), "camera": cam.to_dict(),
-        "mean_flow_px": float(np.nanmean([r["mean_flow_px"] for r in rows])),
-        "valid_fraction": float(np.mean([r["valid_fraction"] for r in rows])),
-        "photometric_mean_before": float(np.nanmean([r["photometric_mean_before"] for r in rows])),
-        "photometric_mean_after": float(np.nanmean([r["photometric_mean_after"] for r in rows])),
-        "photometric_median_before": float(np.nanmedian([r["photometric_median_before"] for r in rows])),
-        "photometric_median_after": float(np.nanmedian([r["photometric_median_after"] for r in rows])),
-        "per_pair": rows,
-    }
-
-
 @click.command("gt-flow")
 @click.argument("seq", type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(), required=True, help="Folder to write (must not exist or be empty).")
@@ -91,7 +28,7 @@ def gt_flow(seq: str, out_dir: str, start: int, stop: int | None, optical: bool,
     with the photometric check (frame i+1 warped by the flow onto frame i, mean |error| before and after).
     Static scenes only: moving objects get the camera's flow.
     """
-    from nfvo.flow.groundtruth import TartanAirSequence
+    from nfvo.flow.groundtruth import TartanAirSequence, export_pairs, export_summary
     from nfvo.io.files import atomic_folder, refuse_non_empty
 
     refuse_non_empty(out_dir, force)
@@ -101,8 +38,9 @@ def gt_flow(seq: str, out_dir: str, start: int, stop: int | None, optical: bool,
     if start >= stop:
         raise InputError(f"--start {start} --stop {stop} selects no pairs of {n_pairs}")
     with atomic_folder(out_dir, force) as tmp:
-        rows = _write_pairs(sequence, tmp, range(start, stop), optical, png, shown=not as_json)
-        summary = _summary(sequence, out_dir, rows)
+        with progress("ground truth", stop - start, enabled=not as_json, unit="pairs") as bar:
+            rows = export_pairs(sequence, tmp, range(start, stop), optical, png, on_pair=bar.update)
+        summary = export_summary(sequence, out_dir, rows)
         (tmp / "summary.json").write_text(json.dumps(_clean(summary), indent=1) + "\n")
     if as_json:
         print_json({k: v for k, v in summary.items() if k != "per_pair"})

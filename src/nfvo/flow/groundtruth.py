@@ -1,4 +1,5 @@
-"""Normal-flow ground truth of real sequences with depth and poses (TartanAir layout): the accuracy reference.
+"""Normal-flow ground truth of real sequences with depth and poses (TartanAir layout): the accuracy reference, and
+its export to files (`nfvo gt-flow`).
 
 For a pair (i, i+1): optical flow from frame i's depth and the relative pose ``T_wc(i)^{-1} T_wc(i+1)`` with
 the occlusion test against frame i+1's depth (:func:`nfvo.geometry.warp.flow_from_depth`, docs/EVALUATION.md),
@@ -137,3 +138,65 @@ class TartanAirSequence:
         stop = len(self) - 1 if stop is None else min(stop, len(self) - 1)
         for i in range(start, stop):
             yield self.pair(i)
+
+
+# ------------------------------------------------------------------------------------------------ export
+def preview_image(normal_flow, valid, gray0, max_flow: float):
+    """BGR uint8 picture: frame i in grey, valid normal flow ((H, W, 2) pixels of frame i) coloured by direction
+    (hue) and length (value, full at ``max_flow`` px)."""
+    import cv2
+
+    mag, ang = cv2.cartToPolar(np.ascontiguousarray(normal_flow[..., 0]), np.ascontiguousarray(normal_flow[..., 1]))
+    hsv = np.zeros(normal_flow.shape[:2] + (3,), np.uint8)
+    hsv[..., 0] = (ang * 90 / np.pi).astype(np.uint8)
+    hsv[..., 1] = 255
+    hsv[..., 2] = np.clip(mag / max(max_flow, 1e-6) * 255, 0, 255).astype(np.uint8)
+    colour = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    grey = cv2.cvtColor(np.clip(gray0, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR) // 2
+    shown = valid & (mag > 0.05)
+    return np.where(shown[..., None], colour, grey)
+
+
+def export_pairs(sequence, folder, pairs, optical: bool, png: bool, on_pair=None) -> list[dict]:
+    """Write the ground truth of ``pairs`` (indices i of pairs (i, i+1) of a :class:`TartanAirSequence`) into
+    ``folder``: NNNNNN.npy (normal flow, pixels), NNNNNN_valid.png, with ``optical`` NNNNNN_flow.npy, with ``png``
+    a colour preview (:func:`preview_image`); one row of figures per pair (flows in pixels, grey levels).
+    ``on_pair(done)`` is called after each pair."""
+    import cv2
+
+    rows = []
+    for i in pairs:
+        gt = sequence.pair(i)
+        g0, g1 = sequence.gray(i), sequence.gray(i + 1)
+        check = photometric_check(g0, g1, gt.flow, gt.valid)
+        np.save(folder / f"{i:06d}.npy", gt.normal_flow)
+        cv2.imwrite(str(folder / f"{i:06d}_valid.png"), gt.valid.astype(np.uint8) * 255)
+        if optical:
+            np.save(folder / f"{i:06d}_flow.npy", gt.flow)
+        mag = np.linalg.norm(gt.flow, axis=-1)[gt.valid]
+        if png:
+            top = float(np.percentile(mag, 95)) if mag.size else 1
+            cv2.imwrite(str(folder / f"{i:06d}_preview.png"), preview_image(gt.normal_flow, gt.grad_mask, g0, top))
+        rows.append({"pair": i, "valid_fraction": float(gt.valid.mean()),
+                     "mean_flow_px": float(mag.mean()) if mag.size else float("nan"),
+                     "photometric_mean_before": check.mean_before, "photometric_mean_after": check.mean_after,
+                     "photometric_median_before": check.median_before,
+                     "photometric_median_after": check.median_after})
+        if on_pair is not None:
+            on_pair(len(rows))
+    return rows
+
+
+def export_summary(sequence, out, rows: list[dict]) -> dict:
+    """The summary.json of an export: the sequence, its camera, the mean figures of ``rows`` and the rows."""
+    cam = sequence.camera
+    return {
+        "sequence": str(sequence.root), "out": str(out), "pairs": len(rows), "camera": cam.to_dict(),
+        "mean_flow_px": float(np.nanmean([r["mean_flow_px"] for r in rows])),
+        "valid_fraction": float(np.mean([r["valid_fraction"] for r in rows])),
+        "photometric_mean_before": float(np.nanmean([r["photometric_mean_before"] for r in rows])),
+        "photometric_mean_after": float(np.nanmean([r["photometric_mean_after"] for r in rows])),
+        "photometric_median_before": float(np.nanmedian([r["photometric_median_before"] for r in rows])),
+        "photometric_median_after": float(np.nanmedian([r["photometric_median_after"] for r in rows])),
+        "per_pair": rows,
+    }
