@@ -203,10 +203,12 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "traj.txt.partial"
-    for _ in range(600):
+    deadline = time.monotonic() + 120  # a loaded machine takes long to start torch and fill the window
+    while time.monotonic() < deadline and proc.poll() is None:
         if partial.exists() and len(partial.read_text().splitlines()) > 3:
             break
         time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, err
