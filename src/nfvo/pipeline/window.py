@@ -63,7 +63,9 @@ MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
 CULL_RMS = 3.0  # expected errors: a patch whose rows the solve leaves worse than this ends
-SMOOTH_SIGMA = 0.5  # log-step change per frame that the smoothness prior calls one sigma
+# log-step change per frame that the smoothness prior calls one sigma; it decides only where the rows do not:
+# 0.1, 0.25 and 2 moved no ATE of the suite by more than 1 %
+SMOOTH_SIGMA = 0.5
 MOVING = ("solved",)  # policies whose motion was measured (``prior`` and ``repeat-previous`` are guesses)
 STILL = ("static", "pure-rotation")  # measured, and without a translation
 REFERENCE_STEPS = 5  # measured steps whose median a re-anchored step takes
