@@ -113,11 +113,16 @@ class _Pair:
         return so3_exp(self.Omega[None])[0]
 
     @property
+    def front_V(self) -> np.ndarray:
+        """(3,) the frontend's unit direction, camera frame t (zero for a still pair)."""
+        return np.zeros(3) if self.kind == "still" else self.pair.V
+
+    @property
     def V(self) -> np.ndarray:
         """(3,) unit direction, camera frame t (zero for a still pair): the window's where it refined it."""
-        if self.kind == "still":
-            return np.zeros(3)
-        return self.pair.V if self.refined_v is None else np.asarray(self.refined_v, np.float64)
+        if self.kind == "still" or self.refined_v is None:
+            return self.front_V
+        return np.asarray(self.refined_v, np.float64)
 
     @property
     def approach(self) -> float:
@@ -233,8 +238,9 @@ class WindowBackend:
             free_s[-1] = True
             log_s = np.array([p.log_s if np.isfinite(p.log_s) else 0.0 for p in self.pairs])  # V = 0 where not finite
             log_d = self.patches["log_d"][idx]
-            log_s[-1] = scan_step(rows, *self._motions(), log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
-            sol = solve_steps(rows, *self._motions(), log_s, log_d, free_s, np.zeros(len(idx), bool))
+            R, V = self._motions()
+            log_s[-1] = scan_step(rows, R, V, log_s, log_d, len(log_s) - 1, rec.log_s + STEP_SCAN)
+            sol = solve_steps(rows, R, V, log_s, log_d, free_s, np.zeros(len(idx), bool))
             if np.isfinite(sol.log_s[-1]):
                 rec.log_s = float(sol.log_s[-1])
             return True
@@ -391,8 +397,8 @@ class WindowBackend:
             turn = dict(free_r=free_s, rotation_prior=so3_between(R, front),
                         rotation_sigma=WINDOW_ROTATION_SIGMA)
         if self.config.window_direction:
-            front = np.stack([p.pair.V if p.kind != "still" else np.zeros(3) for p in self.pairs])
-            heading = dict(free_v=free_s, direction_prior=front, direction_sigma=WINDOW_DIRECTION_SIGMA)
+            heading = dict(free_v=free_s, direction_prior=np.stack([p.front_V for p in self.pairs]),
+                           direction_sigma=WINDOW_DIRECTION_SIGMA)
         sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn,
                           **heading)
         refined = so3_log(R @ so3_exp(sol.delta)) if turn else None
@@ -465,7 +471,7 @@ class WindowBackend:
             self.recent = [*self.recent, rec.log_s][-REFERENCE_STEPS:]
         self._freeze(rec, s)
         pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel, Omega=rec.Omega.copy(),
-                                   V=rec.V.copy() if rec.kind != "still" else rec.pair.V)
+                                   V=rec.pair.V if rec.refined_v is None else rec.V.copy())
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
                 "still": rec.kind == "still",
                 "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}

@@ -210,11 +210,10 @@ class _Problem:
         self.col_d = np.full(len(log_d), -1)
         self.col_d[self.free_d] = len(self.free_s) + np.arange(len(self.free_d))
         self.col_r = np.full(K, -1)
-        self.col_r[self.free_r] = len(self.free_s) + len(self.free_d) + 3 * np.arange(len(self.free_r))
+        self.col_r[self.free_r] = self.n_fixed + 3 * np.arange(len(self.free_r))
         self.free_v = np.flatnonzero(np.zeros(K, bool) if free_v is None else free_v)
         self.col_v = np.full(K, -1)
-        self.col_v[self.free_v] = len(self.free_s) + len(self.free_d) + 3 * len(self.free_r) + 2 * np.arange(
-            len(self.free_v))
+        self.col_v[self.free_v] = self.n_fixed + 3 * len(self.free_r) + 2 * np.arange(len(self.free_v))
         self.direction_prior = self.V.copy() if direction_prior is None else np.asarray(direction_prior, np.float64)
         self.direction_sigma = float(direction_sigma)
         self.E = _tangents(self.V)
@@ -224,8 +223,10 @@ class _Problem:
         self.j = rows.anchor[rows.patch]
         self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
         self.B_row = np.asarray(rows.B, np.float64)[rows.patch]
-        # the chain never changes where every rotation and direction is held
+        # the chain (and with it each row's anchor depth factor e) never changes where every rotation and direction
+        # is held: formed once, not at every evaluation
         self.held_chain = None if len(self.free_r) or len(self.free_v) else self.chain(self.R, self.V)
+        self.held_e = None if self.held_chain is None else self.anchor_factor(self.held_chain[0])
 
     @property
     def n_fixed(self) -> int:
@@ -266,6 +267,10 @@ class _Problem:
         R_jt = pair_rotations(R)
         return R_jt, transfer_weights(R, V, R_jt)
 
+    def anchor_factor(self, Rjt: np.ndarray) -> np.ndarray:
+        """(R,) e = [R_jt^T B]_z of every row: its point's depth factor in camera t (Rjt: :meth:`chain`'s)."""
+        return np.einsum("ri,ri->r", self.B_row, Rjt[self.j, self.r.pair][:, :, 2])
+
     def rotations(self, delta: np.ndarray) -> np.ndarray:
         """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
         return self.R @ so3_exp(delta) if len(self.free_r) else self.R
@@ -303,7 +308,7 @@ class _Problem:
         M = s[:, None] * W  # M[k, t] = s_k W[k, t]
         S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
-        e = np.einsum("ri,ri->r", self.B_row, Rjt[self.j, r.pair][:, :, 2])  # [R_jt^T B]_z
+        e = self.anchor_factor(Rjt) if self.held_e is None else self.held_e
         Z = e / d - S[self.j, r.pair]
         R_row = R[r.pair]
         pred, Q, Qz, behind = self.project(s[r.pair], Z, e / d, R_row, V[r.pair])
