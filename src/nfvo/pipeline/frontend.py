@@ -38,6 +38,7 @@ from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
 STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
 TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
+REFINE_TOL = 1e-6  # the refinement's ftol = xtol = gtol (scipy's least squares); 1e-8 tied on the suite, 1e-5 cost the drone
 
 
 @dataclass
@@ -271,7 +272,7 @@ def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om
     if len(sample) < MIN_PIXELS:
         return V, Om, False
     s = sample
-    r = patch_depth_pose(s.n, s.g, s.xy, patches, V, Om, sigma=s.sigma)
+    r = patch_depth_pose(s.n, s.g, s.xy, patches, V, Om, sigma=s.sigma, tol=REFINE_TOL)
     limit = cfg.max_rotation_change
     if not (np.isfinite(r.V).all() and np.isfinite(r.Omega).all()) or (
             centres is not None and limit is not None and trust_excess(r.Omega, centres, limit)[0] > 0):

@@ -42,6 +42,9 @@ from nfvo.geometry.motion import gradient_rows, rotational_normal_flow, tangent_
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
 MIN_DEPTH_RATIO = 0.05  # a depth below this fraction of the anchor's e / d: the point would pass the camera
 BEHIND_RESIDUAL = 10.0  # expected errors: the residual of such a row (as bad as a clear outlier)
+# at most this many unknowns (a new pair's step alone, a short window): dense normal equations; the sparse
+# matrices' set-up cost several times the whole solve of a single step
+DENSE_UNKNOWNS = 16
 
 
 @dataclass
@@ -227,6 +230,7 @@ class _Problem:
         # is held: formed once, not at every evaluation
         self.held_chain = None if len(self.free_r) or len(self.free_v) else self.chain(self.R, self.V)
         self.held_e = None if self.held_chain is None else self.anchor_factor(self.held_chain[0])
+        self._last = None  # (x, terms) of the last evaluation: the Jacobian is taken where the residuals were
 
     @property
     def n_fixed(self) -> int:
@@ -254,10 +258,12 @@ class _Problem:
         the Jacobian, exact at delta = alpha = 0, stays exact at the next step; the direction prior's centre is
         a direction, so it needs no such move."""
         _, _, delta, alpha = self.unpack(x)
-        self.R = self.rotations(delta)
-        self.rotation_prior = self.rotation_prior - delta
-        self.V = self.directions(alpha)
-        self.E = _tangents(self.V)
+        if len(self.free_r) or len(self.free_v):  # the pairs' motions move: what was evaluated at x no longer holds
+            self.R = self.rotations(delta)
+            self.rotation_prior = self.rotation_prior - delta
+            self.V = self.directions(alpha)
+            self.E = _tangents(self.V)
+            self._last = None
         x = x.copy()
         x[self.n_fixed:] = 0.0
         return x
@@ -300,7 +306,14 @@ class _Problem:
         return pred, Q, Qz, behind
 
     def _terms(self, x):
-        """Everything the residuals and the Jacobian share at x."""
+        """Everything the residuals and the Jacobian share at x (the last evaluation's where x is the same)."""
+        if self._last is not None and np.array_equal(self._last[0], x):
+            return self._last[1]
+        t = self._evaluate(x)
+        self._last = (np.array(x, np.float64), t)
+        return t
+
+    def _evaluate(self, x):
         log_s, log_d, delta, alpha = self.unpack(x)
         s, r = np.exp(log_s), self.r
         R, V = self.rotations(delta), self.directions(alpha)
@@ -466,16 +479,24 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
     f = prob.residuals(x)
     cost = start = robust_cost(f)
     lam, evaluations, converged = 1e-4, 1, False
+    dense = len(x) <= DENSE_UNKNOWNS
     for _ in range(max_iterations):
         J = prob.jacobian(x)
         w = np.ones(len(f))
         w[:robust] = 1.0 / (1.0 + f[:robust] ** 2)  # Cauchy: the weight of a residual in units of its expected error
+        if dense:
+            J = J.toarray()
+            H = J.T @ (w[:, None] * J)
+        else:
+            H = (J.T @ J.multiply(w[:, None]).tocsr()).tocsc()  # an arrow: each row sees one depth and a few steps
         grad = J.T @ (w * f)
-        H = (J.T @ J.multiply(w[:, None]).tocsr()).tocsc()  # an arrow: each row sees one depth and a few steps
         diag = H.diagonal()
-        damp = diags(np.maximum(diag, 1e-9 * max(float(diag.max()), 1e-300)))
+        damp = np.maximum(diag, 1e-9 * max(float(diag.max()), 1e-300))
         while True:
-            step = spsolve((H + lam * damp).tocsc(), -grad)
+            if dense:
+                step = np.linalg.solve(H + lam * np.diag(damp), -grad)
+            else:
+                step = spsolve((H + lam * diags(damp)).tocsc(), -grad)
             f_new = prob.residuals(x + step)
             cost_new = robust_cost(f_new)
             evaluations += 1
