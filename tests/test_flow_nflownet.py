@@ -63,13 +63,11 @@ def test_correlation_peaks_at_the_displacement():
     assert (dx - 3, dy - 3) == (-1, 2)
 
 
-def test_correlation_of_a_large_frame_is_the_direct_mean():
-    """Above CORRELATION_ROWS_PIXELS the volume is formed row by row: it is still the 3x3 mean of a(x) b(x + d)
-    (border replicated), computed here directly with NumPy."""
-    from nfvo.flow.nflownet import CORRELATION_ROWS_PIXELS
-
+def test_correlation_is_the_direct_mean():
+    """The volume (formed row by row, box-filtered by shifted sums) is the 3x3 mean of a(x) b(x + d) with the
+    borders replicated, computed here directly with NumPy."""
     rng = np.random.default_rng(0)
-    H, W = 100, CORRELATION_ROWS_PIXELS // 100 + 7
+    H, W = 37, 52
     a, b = rng.normal(size=(H, W)), rng.normal(size=(H, W))
     vol = correlation(torch.from_numpy(a)[None, None], torch.from_numpy(b)[None, None], 2)[0].numpy()
     bp = np.pad(b, 2, mode="edge")
@@ -77,6 +75,19 @@ def test_correlation_of_a_large_frame_is_the_direct_mean():
         prod = np.pad(a * bp[dy : dy + H, dx : dx + W], 1, mode="edge")
         mean = sum(prod[i : i + H, j : j + W] for i in range(3) for j in range(3)) / 9
         np.testing.assert_allclose(vol[c], mean, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [3, 5, 7])
+def test_box_filter_is_opencvs_mean_with_replicated_borders(k):
+    import cv2
+
+    from nfvo.flow.nflownet import _box
+
+    x = np.random.default_rng(k).normal(size=(2, 23, 31)).astype(np.float32) * 50
+    got = _box(torch.from_numpy(x)[None], k)[0].numpy()
+    for c in range(2):
+        ref = cv2.blur(x[c], (k, k), borderType=cv2.BORDER_REPLICATE)
+        np.testing.assert_allclose(got[c], ref, atol=1e-4)
 
 
 @settings(max_examples=15, deadline=None)

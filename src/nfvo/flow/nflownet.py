@@ -74,10 +74,17 @@ class TransposedResBlock(nn.Module):
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
-    """k x k mean with replicated borders, per channel (a depthwise convolution: 4-7x faster than avg_pool2d)."""
-    C = x.shape[1]
-    weight = torch.full((C, 1, k, k), 1.0 / (k * k), dtype=x.dtype, device=x.device)
-    return F.conv2d(F.pad(x, (k // 2,) * 4, mode="replicate"), weight, groups=C)
+    """k x k mean with replicated borders, per channel: sums of shifted slices, rows then columns (a depthwise
+    convolution took 2-6x as long, avg_pool2d longer still)."""
+    H, W = x.shape[-2:]
+    p = F.pad(x, (k // 2,) * 4, mode="replicate")
+    rows = p[..., 0:H, :] + p[..., 1 : H + 1, :]
+    for i in range(2, k):
+        rows += p[..., i : i + H, :]
+    out = rows[..., 0:W] + rows[..., 1 : W + 1]
+    for i in range(2, k):
+        out += rows[..., i : i + W]
+    return out.mul_(1.0 / (k * k))
 
 
 def contrast_normalise(x: torch.Tensor, k: int = 7, eps: float = 2.0) -> torch.Tensor:
@@ -86,25 +93,19 @@ def contrast_normalise(x: torch.Tensor, k: int = 7, eps: float = 2.0) -> torch.T
     return d / torch.sqrt(_box(d * d, k) + eps * eps)
 
 
-# pixels above which the correlation volume is formed one row of displacements at a time: the whole 49-channel
-# volume of KITTI's half-resolution frame (7 MB) leaves the cache and its box filter took 15 ms instead of 7
-CORRELATION_ROWS_PIXELS = 30_000
-
-
 def correlation(a: torch.Tensor, b: torch.Tensor, radius: int) -> torch.Tensor:
-    """Local correlation volume (B, (2r+1)^2, H, W): mean over 3x3 of a(x) b(x + d) for |d|_inf <= r."""
+    """Local correlation volume (B, (2r+1)^2, H, W): mean over 3x3 of a(x) b(x + d) for |d|_inf <= r.
+
+    Formed one row of displacements at a time (channel order dy-major): the whole volume of a large frame leaves
+    the cache (KITTI's half-resolution 49-channel volume is 7 MB), and the box filter is per channel.
+    """
     H, W = a.shape[-2:]
     k = 2 * radius + 1
     bp = F.pad(b, (radius,) * 4, mode="replicate")
-
-    def row(dy):  # the displacements (dy, 0..k-1), channel order dy-major
-        return torch.cat([a * bp[..., dy : dy + H, dx : dx + W] for dx in range(k)], dim=1)
-
-    if H * W <= CORRELATION_ROWS_PIXELS:
-        return _box(torch.cat([row(dy) for dy in range(k)], dim=1), 3)
     out = a.new_empty(a.shape[0], k * k, H, W)
-    for dy in range(k):  # the box filter is per channel: the same numbers as the whole volume's
-        out[:, dy * k : (dy + 1) * k] = _box(row(dy), 3)
+    for dy in range(k):
+        row = torch.cat([a * bp[..., dy : dy + H, dx : dx + W] for dx in range(k)], dim=1)
+        out[:, dy * k : (dy + 1) * k] = _box(row, 3)
     return out
 
 
