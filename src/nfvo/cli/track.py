@@ -71,8 +71,8 @@ _PIPELINE = [
     click.option("--device", type=click.Choice(DEVICES), default=_D.device, show_default=True,
                  help="Where the networks run."),
     click.option("--prefetch/--no-prefetch", default=_D.prefetch, show_default=True,
-                 help="Compute the next pair's normal flow in a second thread while this pair is solved (same "
-                      "output; faster with a free core, slower on a saturated CPU)."),
+                 help="Compute the next two pairs' normal flows in threads of their own while this pair is solved "
+                      "(same output; faster with a free core, slower on a saturated CPU)."),
 ]
 
 

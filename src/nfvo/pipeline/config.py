@@ -53,8 +53,8 @@ class TrackConfig:
             ``refine_keep`` of the pixels by ``score``, at most ``refine_pixels``; ``none`` skips it.
         threads: torch's and the BLAS library's threads while the pipeline runs (1 is fastest for the layer's
             small batches and the window's sparse solves).
-        prefetch: the next pair's normal flow is computed in a second thread while this pair is solved (the
-            output is the same bytes either way).
+        prefetch: the next pairs' normal flows (:data:`nfvo.pipeline.stream.PREFETCH_PAIRS`) are computed in
+            threads of their own while this pair is solved (the output is the same bytes either way).
         device: ``cpu`` or ``cuda`` (networks only; the layer's small solves stay on the CPU).
     """
 

@@ -19,6 +19,10 @@ from nfvo.pipeline.backend import FramePose, make_backend
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
 
+# pairs whose flow is computed ahead, each in a thread of its own: with one, a frame whose flow costs more than
+# its solve (KITTI's wide frames) left the solving thread waiting; two keep both cores of a 2-core machine busy
+PREFETCH_PAIRS = 2
+
 
 @dataclass
 class StreamState:
@@ -97,13 +101,15 @@ class PoseStream:
             if self.config.prefetch:
                 from concurrent.futures import ThreadPoolExecutor
 
-                pool = ThreadPoolExecutor(1, thread_name_prefix="nfvo-flow")
+                pool = ThreadPoolExecutor(PREFETCH_PAIRS, thread_name_prefix="nfvo-flow")
                 stack.callback(pool.shutdown, wait=True, cancel_futures=True)
             yield from self._run(pool)
 
     def _run(self, pool) -> Iterator[FramePose]:
         frames = self.seq.frames(depth=self.frontend.flow_method == "groundtruth")
-        prev = pending = None  # pending: (f0, f1, read_ms, future) of the pair whose flow is being computed
+        prev = None
+        pending: deque = deque()  # (f0, f1, read_ms, future) of the pairs whose flow is being computed
+        ahead = PREFETCH_PAIRS if pool is not None else 0
         clock = time.perf_counter()
         for frame in frames:
             read_ms = 1e3 * (time.perf_counter() - clock)
@@ -117,16 +123,13 @@ class PoseStream:
                 prev = frame
             elif frame.index > self.last_index:
                 future = pool.submit(self.frontend.timed_evidence, prev, frame) if pool is not None else None
-                if pending is not None:
-                    yield from self._process(*pending)
-                pending = (prev, frame, read_ms, future)
-                if pool is None:
-                    yield from self._process(*pending)
-                    pending = None
+                pending.append((prev, frame, read_ms, future))
+                while len(pending) > ahead:
+                    yield from self._process(*pending.popleft())
                 prev = frame
             clock = time.perf_counter()
-        if pending is not None:
-            yield from self._process(*pending)
+        while pending:
+            yield from self._process(*pending.popleft())
         yield from self._deliver(self.backend.flush())
 
     def _process(self, f0, f1, read_ms: float, future) -> Iterator[FramePose]:
