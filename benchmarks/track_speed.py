@@ -134,9 +134,9 @@ def print_tables(results: dict) -> None:
                   f"{1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
                   f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} |")
     stages = list(next(iter(next(iter(seqs.values()))["threads"].values()))["median"]["nfvo"]["stage_ms"])
-    print("\nnfvo ms/pair by stage (median over the runs). The flow of the next pair runs in a prefetch thread beside "
-          "the solve of this one, so the stages add up to more than the wall time; flow_wait: the solve waiting on "
-          "it.\n")
+    print("\nnfvo ms/pair by stage (median over the runs). The flows of the next two pairs run in prefetch threads "
+          "beside the solve of this one, so the stages add up to more than the wall time; flow_wait: the solve "
+          "waiting on them.\n")
     print("| sequence | threads | " + " | ".join(stages) + " | wall ms/pair |")
     print("|---|---|" + "---|" * (len(stages) + 1))
     for name, v in seqs.items():
