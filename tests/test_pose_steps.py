@@ -93,6 +93,28 @@ def test_jacobian_matches_central_differences():
     np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
 
+@pytest.mark.parametrize("free_depths", [False, True])  # one unknown (a new pair's step) or a window's 55
+def test_dense_and_sparse_normal_equations_agree(monkeypatch, free_depths):
+    import nfvo.pose.steps as steps_module
+
+    rows, R, V, Om, steps, d = scene(noise=1e-3)
+    free_s = np.zeros(len(steps), bool)
+    free_s[-1] = True
+    if free_depths:
+        free_s[1:] = True
+    start = np.log(steps) + 0.3
+    solutions = []
+    for limit in (0, 10**6):
+        monkeypatch.setattr(steps_module, "DENSE_UNKNOWNS", limit)
+        solutions.append(solve_steps(rows, R, V, start, np.log(d) + 0.1 * free_depths, free_s,
+                                     np.full(len(d), free_depths)))
+    sparse, dense = solutions
+    assert sparse.evaluations == dense.evaluations > 1
+    np.testing.assert_allclose(dense.log_s, sparse.log_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dense.log_d, sparse.log_d, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dense.cost, sparse.cost, rtol=1e-9)
+
+
 def test_rotations_off_by_a_tenth_of_a_degree_are_corrected():
     """The frontend's rotations off by 0.1 deg: with them free the window returns the true rotations and steps;
     held, the steps absorb the error."""

@@ -38,7 +38,8 @@ from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 LAYER_FLAGS = ("too_few_pixels", "no_motion", "pure_rotation", "bad_start")  # the layer's own
 STATIC_FLOW_PX = 0.02  # px: the noise a flow without an error model is taken to have (see is_static)
 TRUST_FRACTION = 0.5  # the trust region's radius grows to this fraction of a centre's own rotation
-REFINE_TOL = 1e-6  # the refinement's ftol = xtol = gtol (scipy's least squares); 1e-8 tied on the suite, 1e-5 cost the drone
+# the refinement's ftol = xtol = gtol (scipy's least squares): 1e-8 tied on the suite, 1e-5 cost the drone's ATE
+REFINE_TOL = 1e-6
 
 
 @dataclass
