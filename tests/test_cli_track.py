@@ -199,8 +199,16 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     import sys
     import time
 
+    # the 20 example frames forwards and backwards, 3 times: the run still has most of its frames to go when
+    # the signal comes, however slow the machine (on 20 frames a starved test could signal a finished run)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    images = sorted((EXAMPLE / "image_left").glob("*.png"))
+    order = [*range(20), *range(18, 0, -1)] * 2
+    for k, i in enumerate(order[:60]):
+        (frames / f"{k:06d}.png").symlink_to(images[i])
     out = tmp_path / "traj.txt"
-    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out)]
+    cmd = [sys.executable, "-m", "nfvo", "track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "traj.txt.partial"
     deadline = time.monotonic() + 120  # a loaded machine takes long to start torch and fill the window
@@ -213,8 +221,9 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, err
     assert "--resume" in err and "Aborted" not in err and "Traceback" not in err
-    r = _run(["track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(out), "--resume"])
-    assert r.exit_code == 0 and len(read_trajectory(out, "tum")) == 20
+    assert 3 < len(partial.read_text().splitlines()) < 60
+    r = _run(["track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out), "--resume"])
+    assert r.exit_code == 0 and len(read_trajectory(out, "tum")) == 60
 
 
 def test_pose_summary_is_words_not_a_dict(tmp_path):
