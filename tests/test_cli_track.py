@@ -208,7 +208,10 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     for k, i in enumerate(order[:60]):
         (frames / f"{k:06d}.png").symlink_to(images[i])
     out = tmp_path / "traj.txt"
-    cmd = [sys.executable, "-m", "nfvo", "track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out)]
+    # Ctrl-C's KeyboardInterrupt, which Python installs only where SIGINT was not ignored before it started (a
+    # script's background job, such as a CI runner's, ignores it)
+    main = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from nfvo.cli import main; main()"
+    cmd = [sys.executable, "-c", main, "track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "traj.txt.partial"
     deadline = time.monotonic() + 120  # a loaded machine takes long to start torch and fill the window
