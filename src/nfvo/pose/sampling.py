@@ -89,8 +89,8 @@ def sample_pixels(
     nf,
     camera: Camera,
     *,
-    max_pixels: int = 4000,
-    keep: float = 0.5,
+    max_pixels: int,
+    keep: float,
     score: str = "gradient",
     weighting: str = "uniform",
     border: int = 4,
@@ -107,7 +107,8 @@ def sample_pixels(
         nf: NormalFlow with n (H, W, 2) px, g (H, W, 2), grad_mag (H, W), mask (H, W), confidence or None.
         camera: intrinsics of the frames the flow was computed on.
         max_pixels, keep, score, weighting, border, seed: see above; ``weighting`` is ``uniform``,
-            ``confidence`` (1 / (1 + expected error)) or ``gradient`` (|grad I| / median).
+            ``confidence`` (1 / (1 + expected error)) or ``gradient`` (|grad I| / median). ``max_pixels`` and
+            ``keep`` have no default here: the pipeline's are :class:`~nfvo.pipeline.config.TrackConfig`'s.
     Returns:
         :class:`PixelSample` (possibly empty).
     """
