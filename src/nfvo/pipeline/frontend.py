@@ -193,7 +193,7 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     from nfvo.pose.init import solve_multistart
 
     try:
-        with torch.no_grad():
+        with torch.inference_mode():  # nothing here is differentiated: no autograd bookkeeping per operation
             res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
     except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
         return LayerPose.failed("solver_error")
