@@ -257,8 +257,8 @@ class _Problem:
         """x with its rotation corrections moved into the pairs' rotations (and the prior's centres), so that
         the Jacobian, exact at delta = alpha = 0, stays exact at the next step; the direction prior's centre is
         a direction, so it needs no such move."""
-        _, _, delta, alpha = self.unpack(x)
         if len(self.free_r) or len(self.free_v):  # the pairs' motions move: what was evaluated at x no longer holds
+            _, _, delta, alpha = self.unpack(x)
             self.R = self.rotations(delta)
             self.rotation_prior = self.rotation_prior - delta
             self.V = self.directions(alpha)
@@ -337,9 +337,10 @@ class _Problem:
         data = self.r.inv_sigma * (self.r.n - t["pred"])
         prior = [(np.dot(q.weights, t["log_s"][list(q.pairs)]) - q.target) / q.sigma for q in self.priors]
         rot = ((t["delta"] - self.rotation_prior)[self.free_r] / self.rotation_sigma).ravel()
+        f = self.free_v
         # the prior's direction in the tangent coordinates at the current one (first order: E^T V_prior)
-        toward = np.einsum("kia,ki->ka", self.E, self.direction_prior)
-        direction = ((t["alpha"] - toward)[self.free_v] / self.direction_sigma).ravel()
+        toward = np.einsum("kia,ki->ka", self.E[f], self.direction_prior[f])
+        direction = ((t["alpha"][f] - toward) / self.direction_sigma).ravel()
         return np.concatenate([data, prior, rot, direction])
 
     def jacobian(self, x):
