@@ -207,20 +207,19 @@ class CheiralityModel:
 
 def _dotk(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Dot products of planar rows p (B, 3, N) with K vectors v (B, K, 3): (B, K, N)."""
-    return p[:, None, 0] * v[..., 0:1] + p[:, None, 1] * v[..., 1:2] + p[:, None, 2] * v[..., 2:3]
+    return v @ p
 
 
 # ----------------------------------------------------------------------------------------------- LM solver
 def _damped_step(H, grad, lam, d):
-    """LM step -(H + lam I)^-1 grad (B, 5) in Jacobi-scaled coordinates (P / d, d = sqrt diag of the
+    """LM steps -(H + lam I)^-1 grad (..., 5) in Jacobi-scaled coordinates (P / d, d = sqrt diag of the
     Gauss-Newton matrix), with the scaled H's eigenvalues clamped to >= 1e-6 of its largest: invariant to
-    the units of V and Omega. Zero where the system is singular."""
-    Hs = torch.nan_to_num(H / (d[:, :, None] * d[:, None, :]), nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e8, 1e8)
+    the units of V and Omega. Zero where the system is singular. H (..., 5, 5), grad and d (..., 5), lam (...)."""
+    Hs = torch.nan_to_num(H / (d[..., :, None] * d[..., None, :]), nan=0.0, posinf=0.0, neginf=0.0).clamp(-1e8, 1e8)
     evals, evecs = torch.linalg.eigh(Hs)
-    evals = evals.clamp(min=1e-6 * evals[:, -1:].clamp(min=torch.finfo(H.dtype).tiny)) + lam[:, None]
-    step = -(evecs @ (((evecs.transpose(1, 2) @ (grad / d).unsqueeze(-1)).squeeze(-1)) / evals).unsqueeze(-1))
-    step = step.squeeze(-1) / d
-    return torch.where(torch.isfinite(step).all(1, keepdim=True), step, 0 * step)
+    evals = evals.clamp(min=1e-6 * evals[..., -1:].clamp(min=torch.finfo(H.dtype).tiny)) + lam[..., None]
+    step = -(evecs @ ((evecs.mT @ (grad / d)[..., None]) / evals[..., None]))[..., 0] / d
+    return torch.where(torch.isfinite(step).all(-1, keepdim=True), step, 0 * step)
 
 
 def _projector(E):
@@ -241,71 +240,74 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
     instead of stopping on its boundary). Stops on a relative loss change <= ``tol``, a step (radians of V,
     rad/frame of Omega) <= ``xtol``, or a zero loss. Returns V (B, 3) unit, Omega (B, 3), loss (B,),
     iterations (B,), converged (B,) bool.
+
+    The models' z is linear in V, so V . dz/dV = z: the sphere's curvature term g_V . V is sum_n w phi'(z) z.
+    The loop is bound by the number of tensor operations (B and the 5x5 systems are small), hence the batched
+    solves of both steps and the stacked selection of the better one.
     """
     B = V0.shape[0]
     dtype, dev = V0.dtype, V0.device
     V, Om = V0.clone(), Om0.clone()
-    lam = torch.full((B, 2), 1.0, dtype=dtype, device=dev)
     w = model.d.w
     z, cache = model.z(V[:, None], Om[:, None])
-    z, cache = z[:, 0], tuple(c[:, 0] for c in cache)
-    phi, dphi, curv = model.terms(z)
+    state = torch.stack([z, *cache], 1)[:, :, 0]  # (B, 1 + C, N): z and the model's C intermediates, current point
+    phi, dphi, curv = model.terms(state[:, 0])
     f = (w * phi).sum(1)
     active = torch.ones(B, dtype=torch.bool, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     f_floor = 1e-30 if dtype == torch.float64 else 1e-20
     use_log = model.positive  # log f needs f > 0
+    K = 2 if use_log else 1
+    lam = torch.full((B, K), 1.0, dtype=dtype, device=dev)
+    sphere = torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0], dtype=dtype, device=dev).diag()
+    rows = torch.arange(B, device=dev)
+    eps4 = 4 * torch.finfo(dtype).eps
     for _ in range(max_iter):
         E = tangent_basis(V)
         P = _projector(E)
-        Pt = P.transpose(1, 2)
+        Pt = P.mT
+        cache = state[:, 1:].unbind(1)
         J = model.jac(cache)  # (B, 6, N)
         wd = w * dphi
-        g6 = (J @ wd.unsqueeze(-1)).squeeze(-1)
-        H6 = (J * (w * curv).unsqueeze(1)) @ J.transpose(1, 2)
-        d = torch.diagonal(Pt @ H6 @ P, dim1=1, dim2=2).clamp(min=0).sqrt()  # of the Gauss-Newton part
-        H = Pt @ (H6 + model.second(cache, wd)) @ P
-        curve = (g6[:, :3] * V).sum(1)  # d^2 V / d theta^2 = -V
-        H[:, 0, 0] -= curve
-        H[:, 1, 1] -= curve
-        grad = (Pt @ g6.unsqueeze(-1)).squeeze(-1)
+        HGN = Pt @ ((J * (w * curv)[:, None]) @ J.mT) @ P
+        d = HGN.diagonal(dim1=1, dim2=2).clamp(min=0).sqrt()  # of the Gauss-Newton part
+        H = HGN + Pt @ model.second(cache, wd) @ P - (wd * state[:, 0]).sum(1)[:, None, None] * sphere
+        grad = (Pt @ (J @ wd[:, :, None]))[..., 0]
         dmax = d.amax(1, keepdim=True)
         d = torch.where(dmax > 0, torch.maximum(d, 1e-6 * dmax), torch.ones_like(d))
-        steps = [_damped_step(H, grad, lam[:, 0], d)]
         if use_log:
             fe = (f + f_floor)[:, None]
             gl = grad / fe
             Hl = H / fe[..., None] - gl[:, :, None] * gl[:, None, :]
-            steps.append(_damped_step(Hl, gl, lam[:, 1], d / fe.sqrt()))
-        steps = torch.stack(steps, 1)  # (B, K, 5)
-        K = steps.shape[1]
-        Vk = torch.nn.functional.normalize(V[:, None] + (E[:, None] @ steps[..., :2, None])[..., 0], dim=-1)
+            steps = _damped_step(torch.stack([H, Hl], 1), torch.stack([grad, gl], 1), lam,
+                                 torch.stack([d, d / fe.sqrt()], 1))  # (B, K, 5)
+        else:
+            steps = _damped_step(H[:, None], grad[:, None], lam, d[:, None])
+        Vk = torch.nn.functional.normalize(V[:, None] + steps[..., :2] @ E.mT, dim=-1)
         Omk = Om[:, None] + steps[..., 2:]
         zk, cachek = model.z(Vk, Omk)  # (B, K, N)
         fk = (w[:, None] * model.value(zk)).sum(-1)  # (B, K)
         # a step that leaves f unchanged to rounding is still taken: f resolves the minimiser only to
         # ~sqrt(eps), the steps (and the implicit gradient) need better
-        f_ok = f + 4 * torch.finfo(dtype).eps * f.abs()
-        okk = fk <= f_ok[:, None]
-        lam[:, :K] = torch.where(okk, (lam[:, :K] / 3).clamp(min=1e-9), (lam[:, :K] * 10.0).clamp(max=1e12))
-        rows, k = torch.arange(B, device=dev), fk.argmin(1)
-        pick = lambda t, rows=rows, k=k: t[rows, k]  # noqa: E731
-        f_new, step = pick(fk), pick(steps)
+        f_ok = f + eps4 * f.abs()
+        lam = torch.where(fk <= f_ok[:, None], (lam / 3).clamp(min=1e-9), (lam * 10.0).clamp(max=1e12))
+        k = fk.argmin(1)
+        f_new = fk[rows, k]
+        motion = torch.cat([Vk, Omk, steps], -1)[rows, k]  # (B, 11): V, Omega, step of the better step
         ok = active & (f_new <= f_ok)
-        V, Om = _where(ok, pick(Vk), V), _where(ok, pick(Omk), Om)
-        z = _where(ok, pick(zk), z)
-        cache = _where(ok, tuple(pick(c) for c in cachek), cache)
-        phi, dphi, curv = model.terms(z)
+        V = torch.where(ok[:, None], motion[:, :3], V)
+        Om = torch.where(ok[:, None], motion[:, 3:6], Om)
+        state = torch.where(ok[:, None, None], torch.stack([zk, *cachek], 2)[rows, k], state)
+        phi, dphi, curv = model.terms(state[:, 0])
+        step_norm = motion[:, 6:].norm(dim=1)
         small_gain = (f - f_new).abs() <= tol * f.abs() + f_floor
-        small_step = step.norm(dim=1) <= xtol
         f = torch.where(ok, f_new, f)
         iters += active.long()
-        stuck = lam[:, :K].min(1).values > 1e8
         # near a minimum the gain is quadratic in the error: a small gain alone stops too early, and a
         # damped step's small gain says nothing at all
-        newton = (lam[rows, k] <= 1e-2) & (step.norm(dim=1) <= 100 * xtol)
-        done = active & ((small_gain & newton) | small_step | (f <= f_floor) | stuck)
+        newton = (lam[rows, k] <= 1e-2) & (step_norm <= 100 * xtol)
+        done = active & ((small_gain & newton) | (step_norm <= xtol) | (f <= f_floor) | (lam.amin(1) > 1e8))
         converged |= done
         active &= ~done
         if not bool(active.any()):

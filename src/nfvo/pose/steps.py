@@ -294,9 +294,12 @@ class _Problem:
         """(pred, Q, Qz, behind) of every row: its point, at depth Z along the row's ray before pair t's step
         s_row V_row and rotation R_row, seen from camera t+1. s_row may carry a leading axis of candidates
         (C, R); anchor_z: (R,) the point's depth in its anchor's frame (e / d)."""
-        r = self.r
-        P = self.ray * Z[:, None] - np.asarray(s_row)[..., None] * V_row
-        Q = np.einsum("...ri,rij->...rj", P, R_row)  # R_t^T P, row by row
+        r, s_row = self.r, np.asarray(s_row)
+        if s_row.ndim == 1:
+            Q = np.einsum("ri,rij->rj", self.ray * Z[:, None] - s_row[:, None] * V_row, R_row)  # R_t^T P, row by row
+        else:  # Q is affine in the step: two products for all candidates instead of one per candidate
+            Q = np.einsum("ri,rij->rj", self.ray * Z[:, None], R_row) - s_row[..., None] * np.einsum(
+                "ri,rij->rj", V_row, R_row)
         # a point that would pass (nearly) behind the camera is a row the model cannot explain: a fixed bad
         # residual with no gradient, so that no step can improve the cost by pushing rows there
         behind = (Z < MIN_DEPTH_RATIO * anchor_z) | (Q[..., 2] < MIN_DEPTH_RATIO * np.abs(Z))
