@@ -22,6 +22,7 @@ from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import (
     Frontend,
     degenerate_policy,
+    groundtruth_normal_flow,
     only_turns,
     refine_pose,
     refine_sample,
@@ -370,3 +371,22 @@ def test_only_turns_tells_a_turn_on_the_spot_from_a_slow_step(turn_deg):
                         np.ones(P * M, np.float32), np.zeros((P * M, 2), int), np.full(P * M, noise, np.float32))
         verdicts.append(only_turns(s, patches, V, off))
     assert verdicts == [True, False]
+
+
+def test_groundtruth_flow_is_undefined_where_pixels_leave_the_view():
+    """Pixels whose point leaves the image have no optical flow (NaN), not a zero flow that a tracked patch would
+    read as standing still; the rest is the closed form of a sideways step at constant depth."""
+    from types import SimpleNamespace
+
+    cam = Camera(100.0, 100.0, 39.5, 29.5, 80, 60)
+    depth = np.full((60, 80), 5.0, np.float32)
+    T = np.eye(4)
+    T[0, 3] = 0.5  # camera 1 half a metre to the right: the scene moves 100 * 0.5 / 5 = 10 px to the left
+    f0 = SimpleNamespace(depth=depth, gt_pose=np.eye(4), path="f0")
+    f1 = SimpleNamespace(depth=depth, gt_pose=T, path="f1")
+    gray = np.tile(np.linspace(0, 255, 80, dtype=np.float32), (60, 1))
+    nf = groundtruth_normal_flow(f0, f1, gray, cam, cam)
+    gone = np.zeros((60, 80), bool)
+    gone[:, :10] = True  # their points land left of the image
+    assert np.isnan(nf.flow[gone]).all() and not nf.mask[gone].any()
+    np.testing.assert_allclose(nf.flow[~gone], np.broadcast_to([-10.0, 0.0], (int((~gone).sum()), 2)), atol=1e-4)

@@ -335,7 +335,11 @@ def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work
     flow, valid = flow_from_depth(d0, inverse(f0.gt_pose) @ f1.gt_pose, work, d1)
     g, mag = gradient_direction(image_gradient(gray0_work))
     mask = valid & (mag >= DEFAULT_MIN_GRADIENT)
-    return NormalFlow(project_on_gradient(flow, g, mask), g, mag, mask, None, None, "groundtruth", flow)
+    n = project_on_gradient(flow, g, mask)
+    # no optical flow where none is defined (occluded, leaving the view): flow_from_depth's zeros there would be
+    # read as a standing pixel by the window's patch tracking (a patch's mean flow) and drag its centre back
+    flow = np.where(valid[..., None], flow, np.float32(np.nan))
+    return NormalFlow(n, g, mag, mask, None, None, "groundtruth", flow)
 
 
 # ----------------------------------------------------------------------------------------------- the frontend

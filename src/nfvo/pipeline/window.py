@@ -328,8 +328,9 @@ class WindowBackend:
         cols = np.where(inside, pos[..., 0], 0).astype(np.intp)
         rows = np.where(inside, pos[..., 1], 0).astype(np.intp)
         flow = np.where(inside[..., None], nf.flow[rows, cols], np.nan)
-        with np.errstate(all="ignore"):
-            step = np.nanmean(flow, axis=1)
+        seen = np.isfinite(flow).all(-1)  # a patch none of whose pixels has a flow has no step: it is lost below
+        count = seen.sum(1)[:, None]
+        step = np.where(count > 0, np.where(seen[..., None], flow, 0.0).sum(1) / np.maximum(count, 1), np.nan)
         p["center"][live] += np.nan_to_num(step)
         c = p["center"][live]
         lost = ~np.isfinite(step).all(1) | (c[:, 0] < BORDER) | (c[:, 0] > W - 1 - BORDER) | (c[:, 1] < BORDER) | (
