@@ -8,7 +8,9 @@ stop-and-go drive.
 
 Methods: nfvo default (``TrackConfig()``, so the table follows the default), each start (``init`` posenet,
 essential, search, constant-velocity, the rest default), nfvo with ground-truth step lengths (``scale="gt"``: the
-bound the window's scale is measured against), and the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating
+bound the window's scale is measured against), the default with every solved pair's rotation and direction from
+the ground truth and its step from the window (``gt-motion``, a diagnostic: the window's own scale error), and
+the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating
 the previous motion, as benchmarks/vo_accuracy.run_opencv). ``--set FIELD=VALUE`` overrides TrackConfig fields in
 every nfvo row (for tuning) and ``--label`` names such a run.
 
@@ -63,10 +65,13 @@ METHODS = {
     "search": ("nfvo init=search", {"init": "search"}),
     "constant-velocity": ("nfvo init=constant-velocity", {"init": "constant-velocity"}),
     "gt-scale": ("nfvo scale=gt", {"scale": "gt"}),
+    "gt-motion": ("nfvo motion=gt (window steps)", {}),
     "klt": ("OpenCV KLT (unit steps)", None),
     "orb": ("OpenCV ORB (unit steps)", None),
 }
 DEFAULT_METHODS = ("nfvo", "gt-scale", "klt", "orb")
+# diagnostic rows: the default with what the frontend gives a moving pair replaced by the truth (not a candidate)
+ORACLES = ("gt-scale", "gt-motion")
 PEERS = ("klt", "orb")
 DEFAULT_JSON = OUT / "vo_suite.json"
 
@@ -75,12 +80,31 @@ def suite(frames: int, size: tuple[int, int]):
     return real_sequences() + rendered_sequences(frames, size)
 
 
-def run_nfvo(seq, out: Path, config):
+def truth_motion_frontend(camera, config):
+    """A Frontend whose solved pairs take the ground truth's rotation and translation direction, their step
+    lengths left to the backend: the window's own scale error, apart from the per-pair motion's."""
+    from nfvo.geometry.lie import inverse
+    from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
+    from nfvo.pipeline.frontend import Frontend
+
+    class TruthMotion(Frontend):
+        def __call__(self, f0, f1, ms=None, evidence=None):
+            pair = super().__call__(f0, f1, ms, evidence)
+            if pair.policy != "solved" or f0.gt_pose is None or f1.gt_pose is None:
+                return pair
+            t, w = velocity_from_discrete((inverse(f0.gt_pose) @ f1.gt_pose)[None])
+            V = t[0] / max(float(np.linalg.norm(t[0])), 1e-12)  # a standing pair: V = 0, no step
+            return dataclasses.replace(pair, V=V, Omega=w[0], T_rel=discrete_from_velocity(pair.scale * V, w[0])[0])
+
+    return TruthMotion(camera, config)
+
+
+def run_nfvo(seq, out: Path, config, frontend=None):
     from nfvo.io.trajectory import read_trajectory
     from nfvo.pipeline.track import track
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    summary = track(seq, out, config)  # wall time from the first read to the written file, networks loaded
+    summary = track(seq, out, config, frontend=frontend)  # wall time from the first read to the file, networks loaded
     extra = {"stage_ms": summary.stage_ms, "policies": summary.policies, "inits": summary.inits,
              "failed": summary.failed, "refined": summary.refined, "config": dataclasses.asdict(config)}
     return read_trajectory(out, "tum").poses, summary.wall_s, extra
@@ -115,10 +139,12 @@ def run_row(key: str, sq, seq, sets: dict, label: str, done: dict) -> dict:
         return score_row(poses, seq, wall, extra, sq.static)
     config = TrackConfig(**{**sets, **fields})
     for other, row in done.items():  # a start that is the default's own: the same output, not run twice
-        if row.get("config") and TrackConfig(**row["config"]).fingerprint() == config.fingerprint():
+        if key not in ORACLES and row.get("config") and TrackConfig(**row["config"]).fingerprint() == \
+                config.fingerprint():
             return {**row, "same_as": other}
     out = SUITE / "traj" / (label or "default") / f"{sq.name}_{key}.txt"
-    poses, wall, extra = run_nfvo(seq, out, config)
+    frontend = truth_motion_frontend(seq.camera, config) if key == "gt-motion" else None
+    poses, wall, extra = run_nfvo(seq, out, config, frontend)
     return score_row(poses, seq, wall, extra, sq.static)
 
 
@@ -264,14 +290,16 @@ def print_tables(results: dict, pool: dict) -> None:
         print(f"\n(peers of {', '.join(borrowed)} from {DEFAULT_JSON.relative_to(OUT.parent.parent)}: this run did "
               "not run them)")
     print("\n| sequence | dir nfvo / better peer | rot nfvo / better peer | ATE nfvo / better peer "
-          "| ATE nfvo default / nfvo scale=gt (window scale consistency) |")
-    print("|---|---|---|---|---|")
+          "| ATE nfvo default / nfvo scale=gt (window scale consistency) | ATE nfvo motion=gt / scale=gt |")
+    print("|---|---|---|---|---|---|")
     for name, v in per_seq.items():
         e = seqs[name]["methods"]
         has_t = "ate" in seqs[name]["scored"]
-        gt = e["nfvo"]["ate"] / e["gt-scale"]["ate"] if has_t and "gt-scale" in e else float("nan")
+        gt, motion = (e[k]["ate"] / e["gt-scale"]["ate"] if has_t and k in e and "gt-scale" in e else float("nan")
+                      for k in ("nfvo", "gt-motion"))
         print(f"| {name} | {fmt(v.get('dir', float('nan')))} | {fmt(v.get('rot', float('nan')))} | "
-              f"{fmt(v.get('ate', float('nan')))} | {fmt(gt) if has_t else '- (no translation)'} |")
+              f"{fmt(v.get('ate', float('nan')))} | {fmt(gt) if has_t else '- (no translation)'} | "
+              f"{fmt(motion) if has_t else '-'} |")
     for name, e in seqs.items():
         d = e["methods"].get("nfvo")
         if d and "stage_ms" in d:
@@ -290,7 +318,7 @@ def loso(files: list[str], figure: str) -> None:
     for run in runs:
         for name, e in run["sequences"].items():
             for key, row in e["methods"].items():
-                if METHODS[key][1] is None or key == "gt-scale" or "same_as" in row:
+                if METHODS[key][1] is None or key in ORACLES or "same_as" in row:
                     continue
                 r = ratios(row, pool.get(name, {}), e["scored"])
                 figs = [r[f] for f in (e["scored"] if figure == "all" else [figure]) if f in r and not np.isnan(r[f])]
