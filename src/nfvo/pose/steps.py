@@ -356,8 +356,7 @@ class _Problem:
         HV = (H * t["V"][r.pair]).sum(1)
         rows, cols, vals = [], [], []
         for k in self.free_s:
-            own = np.flatnonzero(r.pair == k)  # d P / d log s_t = -s_t V_t
-            earlier = np.flatnonzero((self.j <= k) & (r.pair > k))  # d Z / d log s_k = -s_k W[k, t]
+            own, earlier = self._rows_through(k)  # d P / d log s_t = -s_t V_t; d Z / d log s_k = -s_k W[k, t]
             v = np.concatenate([-s[k] * HV[own], -s[k] * W[k, r.pair[earlier]] * Hray[earlier]])
             idx = np.concatenate([own, earlier])
             rows.append(idx), cols.append(np.full(len(idx), self.col_s[k])), vals.append(-r.inv_sigma[idx] * v)
@@ -379,13 +378,18 @@ class _Problem:
         shape = (n_rows + n_prior + n_rot + n_dir, self.n_fixed + n_rot + n_dir)
         return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape).tocsr()
 
+    def _rows_through(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rows pair m's motion moves: its own (pair m's observations) and the later pairs' rows of points
+        anchored at or before m (their depth in the later camera goes through pair m's step)."""
+        r = self.r
+        return np.flatnonzero(r.pair == m), np.flatnonzero((self.j <= m) & (r.pair > m))
+
     def _direction_columns(self, t, H, Hray, rows, cols, vals) -> None:
         """d residual / d alpha_m: a pair's own rows through P = (x, 1) Z - s_m V_m, later rows through the depth
         of the points they see (d Z_u = -s_m [R_mu^T E_m alpha]_z)."""
         r, s, Rjt = self.r, t["s"], t["Rjt"]
         for m in self.free_v:
-            own = np.flatnonzero(r.pair == m)
-            later = np.flatnonzero((self.j <= m) & (r.pair > m))
+            own, later = self._rows_through(m)
             c = Rjt[m, r.pair[later]][:, :, 2]  # (rows, 3): camera u's optical axis in camera m
             dpred = np.concatenate([-s[m] * H[own] @ self.E[m], -s[m] * Hray[later, None] * (c @ self.E[m])])
             idx = np.concatenate([own, later])
@@ -399,9 +403,8 @@ class _Problem:
         r, s, d, Rjt = self.r, t["s"], t["d"], t["Rjt"]
         K = len(self.log_s)
         for m in self.free_r:
-            own = np.flatnonzero(r.pair == m)
+            own, later = self._rows_through(m)
             dpred = np.cross(t["G"][own], t["Q"][own])
-            later = np.flatnonzero((self.j <= m) & (r.pair > m))
             if len(later) and m + 1 < K:
                 j = self.j[later]
                 # X_{m+1} = R_{j,m+1}^T B / d - sum_{k=j..m} s_k R_{k,m+1}^T V_k
