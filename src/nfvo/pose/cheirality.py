@@ -272,7 +272,8 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
         wd = w * dphi
         HGN = Pt @ ((J * (w * curv)[:, None]) @ J.mT) @ P
         d = HGN.diagonal(dim1=1, dim2=2).clamp(min=0).sqrt()  # of the Gauss-Newton part
-        H = HGN + Pt @ model.second(cache, wd) @ P - (wd * state[:, 0]).sum(1)[:, None, None] * sphere
+        curve = (wd * state[:, 0]).sum(1)  # g_V . V (z is linear in V); d^2 V / d theta^2 = -V on the sphere
+        H = HGN + Pt @ model.second(cache, wd) @ P - curve[:, None, None] * sphere
         grad = (Pt @ (J @ wd[:, :, None]))[..., 0]
         dmax = d.amax(1, keepdim=True)
         d = torch.where(dmax > 0, torch.maximum(d, 1e-6 * dmax), torch.ones_like(d))
