@@ -10,9 +10,9 @@ Methods: nfvo default (``TrackConfig()``, so the table follows the default), eac
 essential, search, constant-velocity, the rest default), nfvo with ground-truth step lengths (``scale="gt"``: the
 bound the window's scale is measured against), the default with every solved pair's rotation and direction from
 the ground truth and its step from the window (``gt-motion``, a diagnostic: the window's own scale error), and
-the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating
-the previous motion, as benchmarks/vo_accuracy.run_opencv). ``--set FIELD=VALUE`` overrides TrackConfig fields in
-every nfvo row (for tuning) and ``--label`` names such a run.
+the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating the previous motion, as
+benchmarks/vo_accuracy.run_opencv). ``--set FIELD=VALUE`` overrides TrackConfig fields in every nfvo row (for
+tuning) and ``--label`` names such a run.
 
 Figures (docs/EVALUATION.md, benchmarks/vo_accuracy.pair_errors): median translation-direction error (deg, pairs
 moving > 1 cm), median rotation error (deg/frame), ATE RMSE after Sim(3) alignment (m), RPE over 1 frame, the

@@ -36,7 +36,8 @@ class NormalFlow:
         expected_error: (H, W) float32 predicted mean absolute error of n.g in pixels (the Laplace scale b
             of NFlowNet's error head), or None.
         method: the method that produced it.
-        flow: (H, W, 2) float32 the optical flow it was projected from (pixels), or None.
+        flow: (H, W, 2) float32 the optical flow it was projected from (pixels), or None; NaN where the method
+            defines none (the ground truth's occluded pixels and those leaving the view).
     """
 
     n: np.ndarray

@@ -328,7 +328,9 @@ class WindowBackend:
         cols = np.where(inside, pos[..., 0], 0).astype(np.intp)
         rows = np.where(inside, pos[..., 1], 0).astype(np.intp)
         flow = np.where(inside[..., None], nf.flow[rows, cols], np.nan)
-        seen = np.isfinite(flow).all(-1)  # a patch none of whose pixels has a flow has no step: it is lost below
+        # the mean over the pixels with a flow (NaN outside the image, or where the flow has none); a patch without
+        # any has no step and is lost below (written out: nanmean warns on such a patch)
+        seen = np.isfinite(flow).all(-1)
         count = seen.sum(1)[:, None]
         step = np.where(count > 0, np.where(seen[..., None], flow, 0.0).sum(1) / np.maximum(count, 1), np.nan)
         p["center"][live] += np.nan_to_num(step)
