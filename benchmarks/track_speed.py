@@ -8,6 +8,10 @@ wall time of the chain from the first read to the written trajectory (networks l
 3-frame warm-up run first); its per-stage ms/pair are ``TrackSummary.stage_ms``. KLT: opencv_vo.relative_pose
 chained as benchmarks/vo_accuracy.run_opencv, reading frames from the same Sequence. CPU ms/pair (process time,
 every thread) is given beside wall time because the machine is shared; the load average at start and end too.
+The flow estimator alone (the default's normal flow, DIS and NFlowNet at the working size, on frames read
+beforehand, one pair after another on one thread) is timed in the same alternation: no pipeline that computes
+this flow for every pair runs faster than the machine's cores / its CPU seconds per pair, so that rate over KLT's
+is the ceiling of nfvo / KLT with the shipped flow, whatever the pose stages cost.
 
 Absolute frames/s differ 2-5x between machines: the ratio nfvo / KLT is the figure.
 
@@ -28,6 +32,7 @@ import time
 
 from _suite import DATA, OUT, TUM, fmt, machine_state
 
+CORES = len(os.sched_getaffinity(0))  # the cores this process may run on
 SEQUENCES = (
     ("P000", DATA / "tartanair" / "P000", {}),
     ("kitti-s1", DATA / "kitti" / "s1", {"gt": str(DATA / "kitti" / "poses" / "s1.txt")}),
@@ -58,6 +63,25 @@ def time_klt(seq) -> dict:
     return {"fps": (len(poses) - 1) / wall, "wall_s": wall, "pairs": len(poses) - 1, "cpu_s": cpu, **extra}
 
 
+def time_flow(seq, threads: int) -> dict:
+    """The default's normal flow alone, pair after pair on one thread (frames read first)."""
+    import torch
+
+    from nfvo.pipeline.config import TrackConfig
+    from nfvo.pipeline.frontend import Frontend
+
+    frontend = Frontend(seq.camera, TrackConfig(threads=threads))
+    frames = list(seq.frames())
+    torch.set_num_threads(threads)
+    frontend.normal_flow(frames[0], frames[1])  # first-call costs
+    cpu, wall = time.process_time(), time.perf_counter()
+    for f0, f1 in zip(frames[:-1], frames[1:], strict=True):
+        frontend.normal_flow(f0, f1)
+    pairs = len(frames) - 1
+    return {"cpu_ms": 1e3 * (time.process_time() - cpu) / pairs,
+            "wall_ms": 1e3 * (time.perf_counter() - wall) / pairs}
+
+
 def median_stages(runs: list[dict]) -> dict:
     return {k: statistics.median(r["stage_ms"][k] for r in runs) for k in runs[0]["stage_ms"]}
 
@@ -79,7 +103,8 @@ def main() -> None:
     from nfvo.pipeline.track import track
 
     threads = [int(t) for t in a.threads.split(",")]
-    results = {"command": " ".join(sys.argv), "repeats": a.repeats, "start": machine_state(), "sequences": {}}
+    results = {"command": " ".join(sys.argv), "repeats": a.repeats, "cores": CORES, "start": machine_state(),
+               "sequences": {}}
     tmp = OUT / "track_speed"
     tmp.mkdir(parents=True, exist_ok=True)
     for name, path, kwargs in SEQUENCES:
@@ -92,17 +117,21 @@ def main() -> None:
             cv2.setNumThreads(n)
             # warm-up: first-call costs of torch and OpenCV stay out of the timed runs
             track(open_sequence(path, **kwargs, stop=3), tmp / "warmup.txt", TrackConfig(threads=n))
-            nfvo, klt = [], []
+            nfvo, klt, flow = [], [], []
             for i in range(a.repeats):
                 nfvo.append(time_nfvo(seq, n, tmp / f"{name}.txt"))
                 klt.append(time_klt(seq))
+                flow.append(time_flow(seq, n))
                 print(f"{name} threads {n} run {i + 1}/{a.repeats}: nfvo {nfvo[-1]['fps']:.2f} fps, "
                       f"KLT {klt[-1]['fps']:.1f} fps, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
             med = {side: {k: statistics.median(r[k] for r in runs) for k in ("fps", "wall_s", "cpu_s")}
                    for side, runs in (("nfvo", nfvo), ("klt", klt))}
             med["nfvo"]["stage_ms"] = median_stages(nfvo)
+            med["flow"] = {k: statistics.median(r[k] for r in flow) for k in ("cpu_ms", "wall_ms")}
+            ceiling = CORES * 1e3 / med["flow"]["cpu_ms"]  # frames/s of the flow alone on every core
             entry["threads"][n] = {"median": med, "ratio": med["nfvo"]["fps"] / med["klt"]["fps"],
-                                   "nfvo_runs": nfvo, "klt_runs": klt}
+                                   "ceiling": ceiling / med["klt"]["fps"], "nfvo_runs": nfvo, "klt_runs": klt,
+                                   "flow_runs": flow}
             (OUT / "track_speed.json").write_text(json.dumps(results, indent=1, default=float))
     results["end"] = machine_state()
     (OUT / "track_speed.json").write_text(json.dumps(results, indent=1, default=float))
@@ -121,8 +150,8 @@ def print_tables(results: dict) -> None:
     print(f"**This machine's OpenCV KLT rate: {klt_rates}.** Absolute rates differ 2-5x between machines; the ratio "
           "is the figure.\n")
     print("| sequence | frames | size | threads | nfvo frames/s | KLT frames/s | **nfvo / KLT** | paired ratios "
-          "median (min-max) | nfvo CPU ms/pair | KLT CPU ms/pair |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "median (min-max) | nfvo CPU ms/pair | KLT CPU ms/pair | flow alone CPU ms/pair | ceiling / KLT |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, v in seqs.items():
         for n, t in v["threads"].items():
             m = t["median"]
@@ -132,7 +161,11 @@ def print_tables(results: dict) -> None:
             print(f"| {name} | {v['frames']} | {v['size']} | {n} | {m['nfvo']['fps']:.2f} | {m['klt']['fps']:.1f} | "
                   f"**{t['ratio']:.3f}** | {statistics.median(paired):.3f} ({min(paired):.3f}-{max(paired):.3f}) | "
                   f"{1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
-                  f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} |")
+                  f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} | {fmt(m.get('flow', {}).get('cpu_ms'), 0)} | "
+                  f"{fmt(t.get('ceiling'), 3)} |")
+    print(f"\nceiling / KLT: the flow estimator alone on all {results.get('cores', '?')} cores "
+          "(cores x 1000 / its CPU ms per pair) over KLT's frames/s: what nfvo / KLT could reach with the shipped "
+          "flow if every pose stage cost nothing.")
     stages = list(next(iter(next(iter(seqs.values()))["threads"].values()))["median"]["nfvo"]["stage_ms"])
     print("\nnfvo ms/pair by stage (median over the runs). The flows of the next two pairs run in prefetch threads "
           "beside the solve of this one, so the stages add up to more than the wall time; flow_wait: the solve "
