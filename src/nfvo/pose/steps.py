@@ -24,10 +24,10 @@ Fixed steps, or patches whose points are known, fix the gauge; every other step 
 through the depths it shares with them.
 
 :func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error by
-Levenberg-Marquardt on Cauchy-reweighted rows (an exact sparse Jacobian, scipy's sparse direct solver), plus
-linear priors on the log steps (:class:`StepPrior`: a weak smoothness prior decides only where the flow does
-not; a gauge holds the mean of a group of steps) and quadratic priors holding each freed rotation and direction
-near given ones.
+Levenberg-Marquardt on Cauchy-reweighted rows (scale :data:`CAUCHY_SCALE` expected errors; an exact sparse
+Jacobian, scipy's sparse direct solver), plus linear priors on the log steps (:class:`StepPrior`: a weak
+smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps) and quadratic
+priors holding each freed rotation and direction near given ones.
 """
 
 from __future__ import annotations
@@ -45,6 +45,10 @@ BEHIND_RESIDUAL = 10.0  # expected errors: the residual of such a row (as bad as
 # at most this many unknowns (a new pair's step alone, a short window): dense normal equations; the sparse
 # matrices' set-up cost several times the whole solve of a single step
 DENSE_UNKNOWNS = 16
+# expected errors: the scale of the Cauchy loss on the rows and the step priors. 1.5-4 gave the 100-frame suite's
+# KITTI, drives and TUM 5-30 % less ATE, but the 300-frame drone 4-16 % more (past the peer's) and exact flow on the
+# drive 1.5-3x more: rows the flow calls ordinary carry the patch model's own errors (docs/BENCHMARKS.md)
+CAUCHY_SCALE = 1.0
 
 
 @dataclass
@@ -436,7 +440,7 @@ def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, l
     t = prob._terms(np.array([log_s[k]]))
     pred, *_ = prob.project(np.exp(np.asarray(candidates, np.float64))[:, None], t["Z"],
                             t["e"] / t["d"], t["R"][rows.pair], t["V"][rows.pair])
-    costs = np.log1p((rows.inv_sigma * (rows.n - pred)) ** 2).sum(1)
+    costs = np.log1p((rows.inv_sigma * (rows.n - pred) / CAUCHY_SCALE) ** 2).sum(1)
     return float(candidates[int(np.argmin(costs))])
 
 
@@ -481,7 +485,8 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
     robust = len(rows) + len(priors)  # the rows and the step priors are Cauchy; the pose priors quadratic
 
     def robust_cost(f):
-        return float(np.sum(np.log1p(f[:robust] ** 2)) + np.sum(f[robust:] ** 2))
+        c2 = CAUCHY_SCALE ** 2  # c^2 log(1 + f^2 / c^2): f^2 near zero, like the quadratic priors
+        return float(c2 * np.sum(np.log1p(f[:robust] ** 2 / c2)) + np.sum(f[robust:] ** 2))
 
     f = prob.residuals(x)
     cost = start = robust_cost(f)
@@ -490,7 +495,7 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
     for _ in range(max_iterations):
         J = prob.jacobian(x)
         w = np.ones(len(f))
-        w[:robust] = 1.0 / (1.0 + f[:robust] ** 2)  # Cauchy: the weight of a residual in units of its expected error
+        w[:robust] = 1.0 / (1.0 + (f[:robust] / CAUCHY_SCALE) ** 2)  # Cauchy weights (residuals in expected errors)
         if dense:
             J = J.toarray()
             H = J.T @ (w[:, None] * J)
