@@ -62,6 +62,27 @@ def pair_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return ang, rot
 
 
+def scale_drift(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    """(drift % per 100 frames, noise %) of the step lengths' scale: r = log(|t_est| / |t_gt|) per pair moving
+    >= 1 cm with a nonzero estimated step, its Theil-Sen line against the pair index (drift = exp(100 slope) - 1)
+    and the robust spread of r about that line (1.4826 MAD, as a percentage). A trajectory with exact steps up to one factor scores
+    0 / 0; NaN with fewer than 10 such pairs."""
+    from scipy.stats import theilslopes
+
+    from nfvo.geometry.lie import relative_poses
+
+    ne = np.linalg.norm(relative_poses(est)[:, :3, 3], axis=1)
+    ng = np.linalg.norm(relative_poses(gt)[:, :3, 3], axis=1)
+    k = np.flatnonzero((ng >= 0.01) & (ne > 0))
+    if len(k) < 10:
+        return float("nan"), float("nan")
+    r = np.log(ne[k] / ng[k])
+    slope, intercept, _, _ = theilslopes(r, k)
+    rest = r - (intercept + slope * k)
+    noise = 1.4826 * np.median(np.abs(rest - np.median(rest)))
+    return 100.0 * float(np.expm1(100.0 * slope)), 100.0 * float(noise)
+
+
 def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dict:
     from nfvo.errors import TrajectoryError
     from nfvo.io.trajectory import from_poses
@@ -77,7 +98,8 @@ def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dic
             continue
     ang, rot = pair_errors(poses, gt.poses) if len(gt) == len(poses) else (np.array([np.nan]), np.array([np.nan]))
     moving = np.isfinite(ang)
-    return {"ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
+    drift, noise = scale_drift(poses, gt.poses) if len(gt) == len(poses) else (float("nan"), float("nan"))
+    return {"scale_drift": drift, "scale_noise": noise, "ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
             "dir_med": float(np.median(ang[moving])) if moving.any() else float("nan"),
             "rot_med": float(np.median(rot)), "fps": (len(poses) - 1) / wall, "scale": res.alignment.scale,
             "aligned": res.est_aligned.positions.tolist(), "gt": res.gt_matched.positions.tolist(), **(extra or {})}

@@ -18,8 +18,9 @@ Figures (docs/EVALUATION.md, benchmarks/vo_accuracy.pair_errors): median transla
 moving > 1 cm), median rotation error (deg/frame), ATE RMSE after Sim(3) alignment (m), RPE over 1 frame, the
 estimated path length after the alignment's scale, frames/s (pairs / wall time of the chain, networks loaded).
 The last row of the table is the worst over sequences of nfvo default / min(KLT, ORB) for direction, rotation
-and ATE separately, with the sequence that gave it; below it, per sequence, those ratios and the window's scale
-consistency nfvo default ATE / nfvo scale=gt ATE. ``--loso`` checks a tuned choice by leaving one sequence out.
+and ATE separately, with the sequence that gave it; below it, per sequence, those ratios, the window's scale
+consistency nfvo default ATE / nfvo scale=gt ATE and the default's step-scale drift and noise
+(vo_accuracy.scale_drift). ``--loso`` checks a tuned choice by leaving one sequence out.
 
     .venv/bin/python benchmarks/vo_suite.py                      # nfvo, scale=gt, KLT, ORB (~5 min, 2 cores)
     .venv/bin/python benchmarks/vo_suite.py --methods all        # every start as well (~10 min)
@@ -290,8 +291,9 @@ def print_tables(results: dict, pool: dict) -> None:
         print(f"\n(peers of {', '.join(borrowed)} from {DEFAULT_JSON.relative_to(OUT.parent.parent)}: this run did "
               "not run them)")
     print("\n| sequence | dir nfvo / better peer | rot nfvo / better peer | ATE nfvo / better peer "
-          "| ATE nfvo default / nfvo scale=gt (window scale consistency) | ATE nfvo motion=gt / scale=gt |")
-    print("|---|---|---|---|---|---|")
+          "| ATE nfvo default / nfvo scale=gt (window scale consistency) | ATE nfvo motion=gt / scale=gt "
+          "| nfvo step scale: drift %/100 frames, noise % |")
+    print("|---|---|---|---|---|---|---|")
     for name, v in per_seq.items():
         e = seqs[name]["methods"]
         has_t = "ate" in seqs[name]["scored"]
@@ -299,11 +301,18 @@ def print_tables(results: dict, pool: dict) -> None:
                       for k in ("nfvo", "gt-motion"))
         print(f"| {name} | {fmt(v.get('dir', float('nan')))} | {fmt(v.get('rot', float('nan')))} | "
               f"{fmt(v.get('ate', float('nan')))} | {fmt(gt) if has_t else '- (no translation)'} | "
-              f"{fmt(motion) if has_t else '-'} |")
+              f"{fmt(motion) if has_t else '-'} | {drift_cell(e['nfvo']) if has_t else '-'} |")
     for name, e in seqs.items():
         d = e["methods"].get("nfvo")
         if d and "stage_ms" in d:
             print(stage_line(name, d))
+
+
+def drift_cell(row: dict) -> str:
+    """The step lengths' scale drift and noise of a row (vo_accuracy.scale_drift), '-' for runs before them."""
+    if "scale_drift" not in row:
+        return "-"
+    return f"{row['scale_drift']:+.1f}, {row['scale_noise']:.1f}"
 
 
 def loso(files: list[str], figure: str) -> None:
