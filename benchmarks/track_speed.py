@@ -32,7 +32,6 @@ import time
 
 from _suite import DATA, OUT, TUM, fmt, machine_state
 
-CORES = len(os.sched_getaffinity(0))  # the cores this process may run on
 SEQUENCES = (
     ("P000", DATA / "tartanair" / "P000", {}),
     ("kitti-s1", DATA / "kitti" / "s1", {"gt": str(DATA / "kitti" / "poses" / "s1.txt")}),
@@ -103,8 +102,7 @@ def main() -> None:
     from nfvo.pipeline.track import track
 
     threads = [int(t) for t in a.threads.split(",")]
-    results = {"command": " ".join(sys.argv), "repeats": a.repeats, "cores": CORES, "start": machine_state(),
-               "sequences": {}}
+    results = {"command": " ".join(sys.argv), "repeats": a.repeats, "start": machine_state(), "sequences": {}}
     tmp = OUT / "track_speed"
     tmp.mkdir(parents=True, exist_ok=True)
     for name, path, kwargs in SEQUENCES:
@@ -128,7 +126,7 @@ def main() -> None:
                    for side, runs in (("nfvo", nfvo), ("klt", klt))}
             med["nfvo"]["stage_ms"] = median_stages(nfvo)
             med["flow"] = {k: statistics.median(r[k] for r in flow) for k in ("cpu_ms", "wall_ms")}
-            ceiling = CORES * 1e3 / med["flow"]["cpu_ms"]  # frames/s of the flow alone on every core
+            ceiling = results["start"]["cpus"] * 1e3 / med["flow"]["cpu_ms"]  # frames/s of the flow alone, all cores
             entry["threads"][n] = {"median": med, "ratio": med["nfvo"]["fps"] / med["klt"]["fps"],
                                    "ceiling": ceiling / med["klt"]["fps"], "nfvo_runs": nfvo, "klt_runs": klt,
                                    "flow_runs": flow}
@@ -163,7 +161,7 @@ def print_tables(results: dict) -> None:
                   f"{1e3 * m['nfvo']['cpu_s'] / pairs:.0f} | "
                   f"{1e3 * m['klt']['cpu_s'] / pairs:.0f} | {fmt(m.get('flow', {}).get('cpu_ms'), 0)} | "
                   f"{fmt(t.get('ceiling'), 3)} |")
-    print(f"\nceiling / KLT: the flow estimator alone on all {results.get('cores', '?')} cores "
+    print(f"\nceiling / KLT: the flow estimator alone on all {s['cpus']} cores "
           "(cores x 1000 / its CPU ms per pair) over KLT's frames/s: what nfvo / KLT could reach with the shipped "
           "flow if every pose stage cost nothing.")
     stages = list(next(iter(next(iter(seqs.values()))["threads"].values()))["median"]["nfvo"]["stage_ms"])

@@ -63,10 +63,10 @@ def pair_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def scale_drift(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
-    """(drift % per 100 frames, noise %) of the step lengths' scale: r = log(|t_est| / |t_gt|) per pair moving
-    >= 1 cm with a nonzero estimated step, its Theil-Sen line against the pair index (drift = exp(100 slope) - 1)
-    and the robust spread of r about that line (1.4826 MAD, as a percentage). A trajectory with exact steps up to one factor scores
-    0 / 0; NaN with fewer than 10 such pairs."""
+    """(drift % per 100 frames, noise %) of the step lengths' scale, est and gt (N, 4, 4) camera-to-world poses
+    of the same frames: r = log(|t_est| / |t_gt|) per pair moving >= 1 cm with a nonzero estimated step, its
+    Theil-Sen line against the pair index (drift = exp(100 slope) - 1) and the robust spread of r about that line
+    (1.4826 MAD, as a percentage). Steps exact up to one factor score 0 / 0; NaN with fewer than 10 such pairs."""
     from scipy.stats import theilslopes
 
     from nfvo.geometry.lie import relative_poses
@@ -96,10 +96,13 @@ def score(poses: np.ndarray, seq, wall: float, extra: dict | None = None) -> dic
             break
         except TrajectoryError:  # a static sequence: nothing to fit a Sim(3) to; compare from the first pose
             continue
-    ang, rot = pair_errors(poses, gt.poses) if len(gt) == len(poses) else (np.array([np.nan]), np.array([np.nan]))
+    ang, rot, drift, noise = np.array([np.nan]), np.array([np.nan]), float("nan"), float("nan")
+    if len(gt) == len(poses):  # per-pair figures need one ground-truth pose per frame
+        ang, rot = pair_errors(poses, gt.poses)
+        drift, noise = scale_drift(poses, gt.poses)
     moving = np.isfinite(ang)
-    drift, noise = scale_drift(poses, gt.poses) if len(gt) == len(poses) else (float("nan"), float("nan"))
-    return {"scale_drift": drift, "scale_noise": noise, "ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
+    return {"ate": res.ate.rmse, "rpe_t": res.rpe.trans.rmse, "rpe_r": res.rpe.rot.rmse,
+            "scale_drift": drift, "scale_noise": noise,
             "dir_med": float(np.median(ang[moving])) if moving.any() else float("nan"),
             "rot_med": float(np.median(rot)), "fps": (len(poses) - 1) / wall, "scale": res.alignment.scale,
             "aligned": res.est_aligned.positions.tolist(), "gt": res.gt_matched.positions.tolist(), **(extra or {})}

@@ -317,9 +317,7 @@ def solve_lm(model, V0, Om0, max_iter: int, tol: float, xtol: float):
 
 
 def _where(sel, new, old):
-    """Per-pair select over a tensor or a tuple of tensors with batch first."""
-    if isinstance(new, (tuple, list)):
-        return tuple(_where(sel, a, b) for a, b in zip(new, old, strict=True))
+    """Per-pair select (sel (B,) bool) between two tensors with batch first."""
     return torch.where(sel.view(-1, *[1] * (new.ndim - 1)), new, old)
 
 
