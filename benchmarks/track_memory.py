@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 P000 = DATA / "tartanair" / "P000"
 OUT = ROOT / "benchmarks" / "out" / "memory"
 SCALE_BLOCK = 250  # poses per row of the scale-along-the-run table
-TARTANAIR = ["--fx", "320", "--fy", "320", "--cx", "320", "--cy", "240"]  # TartanAir's published intrinsics
+TARTANAIR = ["--intrinsics", "320,320,320,240"]  # TartanAir's published intrinsics
 
 
 def make_video(frames: int) -> Path:

@@ -93,9 +93,9 @@ def test_info_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     _assert_one_line_error(_run(tmp_path / "empty"), "empty", "no images")
     folder = _folder(tmp_path)
-    _assert_one_line_error(_run(folder), "imgs", "--fx", "--fov")
+    _assert_one_line_error(_run(folder), "imgs", "--intrinsics", "--fov")
     cv2.imwrite(str(folder / "002.png"), np.zeros((20, 32), np.uint8))
-    _assert_one_line_error(_run(folder, "--fx", "30"), "002.png", "32x20", "same size")
+    _assert_one_line_error(_run(folder, "--intrinsics", "30"), "002.png", "32x20", "same size")
 
 
 def test_info_corrupt_frame_and_skip_bad(tmp_path):
@@ -112,7 +112,7 @@ def test_info_gt_not_covering_frames_warns(tmp_path):
     folder = _folder(tmp_path, n=6)
     gt = tmp_path / "gt.txt"
     gt.write_text("".join(f"{0.1 * i:.1f} {i} 0 0 0 0 0 1\n" for i in range(3)))
-    result = _run(folder, "--fx", "30", "--gt", gt, "--json")
+    result = _run(folder, "--intrinsics", "30", "--gt", gt, "--json")
     assert result.exit_code == 0, result.output
     assert "covers 3 of 6 frames" in result.stderr
     out = json.loads(result.stdout)

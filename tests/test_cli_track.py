@@ -16,8 +16,8 @@ from conftest import EXAMPLE, EXAMPLE_CALIB, example_images, write_frames
 from nfvo.cli import cli
 from nfvo.io.trajectory import read_trajectory
 
-CALIB = [x for k, v in EXAMPLE_CALIB.items() for x in (f"--{k}", str(v))]
-FAST = ["--flow", "dis-fast", "--scale", "gt", "--max-pixels", "600"]
+CALIB = ["--intrinsics", ",".join(str(v) for v in EXAMPLE_CALIB.values())]
+FAST = ["--set", "flow=dis-fast", "--scale", "gt", "--set", "max_pixels=600"]
 
 
 def _run(args):
@@ -80,8 +80,8 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path):
     _bad(["track", str(unreadable), *CALIB, "--out", str(out)], out)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00junk")
-    _bad(["track", str(EXAMPLE), *CALIB, "--weights", str(junk), "--out", str(out)], out)
-    _bad(["track", str(EXAMPLE), *CALIB, "--init", "posenet", "--posenet-weights", str(junk), "--out", str(out)],
+    _bad(["track", str(EXAMPLE), *CALIB, "--set", f"flow_weights={junk}", "--out", str(out)], out)
+    _bad(["track", str(EXAMPLE), *CALIB, "--config", "paper", "--set", f"posenet_weights={junk}", "--out", str(out)],
          out)
     mixed = tmp_path / "mixed"
     shutil.copytree(EXAMPLE / "image_left", mixed)
@@ -103,8 +103,8 @@ def test_choices_module_imports_no_numpy():
 
 def test_track_with_essential_start_on_the_example(tmp_path):
     out = tmp_path / "traj.txt"
-    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), "--out", str(out), *CALIB, "--init", "essential",
-                                 "--flow", "dis-fast", "--scale", "none", "--json"])
+    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), "--out", str(out), *CALIB, "--set", "init=essential",
+                                 "--set", "flow=dis-fast", "--scale", "none", "--json"])
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output)
     assert summary["inits"].get("essential", 0) > 0
@@ -136,7 +136,7 @@ def test_total_failure_is_an_error_not_identity_poses(tmp_path):
     black = np.zeros((240, 320, 3), np.uint8)
     folder = write_frames(tmp_path / "frames", [black] * 6)
     out = tmp_path / "traj.txt"
-    r = CliRunner().invoke(cli, ["track", str(folder), "--fov", "90", "--flow", "dis-fast", "--out", str(out)])
+    r = CliRunner().invoke(cli, ["track", str(folder), "--fov", "90", "--set", "flow=dis-fast", "--out", str(out)])
     assert r.exit_code == 2 and "no pair of the sequence could be measured" in r.stderr, r.output
     assert not out.exists() and not list(tmp_path.glob("traj.txt*"))
 
@@ -146,13 +146,13 @@ def test_pose_counts_are_what_was_written(tmp_path):
     folder = write_frames(tmp_path / "frames", images)
     (folder / "000004.png").write_bytes(b"not a png")  # one unreadable frame, skipped
     out = tmp_path / "traj.txt"
-    r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, "--flow", "dis-fast", "--skip-bad", "--out", str(out),
+    r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, "--set", "flow=dis-fast", "--skip-bad", "--out", str(out),
                                  "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["poses"] == len(read_trajectory(out, "tum")) == 9 and d["frames"] == 10
     assert "wrote 9 poses for 10 selected frames" in r.stderr
-    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--start", "17",
+    r = CliRunner().invoke(cli, ["track", str(EXAMPLE), *CALIB, "--set", "flow=dis-fast", "--start", "17",
                                  "--out", str(out), "--json"])
     assert json.loads(r.stdout)["poses"] == len(read_trajectory(out, "tum")) == 3
 
@@ -185,7 +185,7 @@ def test_outside_a_terminal_progress_is_plain_lines_before_the_end(tmp_path):
     import sys
 
     deep = tmp_path / ("a-rather-long-folder-name-" * 4) / "traj.txt"
-    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--flow", "dis-fast", "--out", str(deep)]
+    cmd = [sys.executable, "-m", "nfvo", "track", str(EXAMPLE), *CALIB, "--set", "flow=dis-fast", "--out", str(deep)]
     p = subprocess.run(cmd, capture_output=True, text=True, env={**__import__("os").environ, "COLUMNS": "80"})
     assert p.returncode == 0, p.stderr
     progress = [ln for ln in p.stderr.splitlines() if ln.startswith("track: ")]
@@ -211,7 +211,7 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     # Ctrl-C's KeyboardInterrupt, which Python installs only where SIGINT was not ignored before it started (a
     # script's background job, such as a CI runner's, ignores it)
     main = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from nfvo.cli import main; main()"
-    cmd = [sys.executable, "-c", main, "track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out)]
+    cmd = [sys.executable, "-c", main, "track", str(frames), *CALIB, "--set", "flow=dis-fast", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "traj.txt.partial"
     deadline = time.monotonic() + 120  # a loaded machine takes long to start torch and fill the window
@@ -225,7 +225,7 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     assert proc.returncode == 130, err
     assert "--resume" in err and "Aborted" not in err and "Traceback" not in err
     assert 3 < len(partial.read_text().splitlines()) < 60
-    r = _run(["track", str(frames), *CALIB, "--flow", "dis-fast", "--out", str(out), "--resume"])
+    r = _run(["track", str(frames), *CALIB, "--set", "flow=dis-fast", "--out", str(out), "--resume"])
     assert r.exit_code == 0 and len(read_trajectory(out, "tum")) == 60
 
 

@@ -52,15 +52,14 @@ def test_window_measures_steps_through_a_stop_with_exact_flow(stop_and_go, tmp_p
     assert est[stood].max() < 0.02 * np.median(est[gt > 0.2])
 
 
-@pytest.mark.parametrize("refine", [{}, {"window_rotation": True}, {"window_direction": True}])
-def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch, refine):
+def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch):
     from nfvo.pipeline import track as track_module
 
     monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)  # a checkpoint at every consistent point
     from conftest import interrupted_then_resumed
 
     seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
-    config = TrackConfig(**FAST, window=4, **refine)
+    config = TrackConfig(**FAST, window=4)
     _, summary, full, resumed = interrupted_then_resumed(seq, config, tmp_path, 11)
     assert 0 < summary.resumed_from <= 11  # the window's checkpoint is the last consistent point before the kill
     assert resumed == full
@@ -159,35 +158,3 @@ def test_only_the_approach_ends_a_patch():
     assert backend.patches["alive"][0]  # 0.8 of the limit
     backend._track(nf, step)
     assert not backend.patches["alive"][0]  # 1.2 of the limit
-
-
-def test_window_rotation_stays_near_the_frontends(tmp_path):
-    """With window_rotation the window's rotations are its own, held near the frontend's by its prior."""
-    from nfvo.pipeline.window import WINDOW_ROTATION_SIGMA
-
-    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
-    plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
-    turned = _steps(seq, TrackConfig(**FAST, window=4, window_rotation=True), tmp_path)
-    change = np.array([np.linalg.norm(a.pair.Omega - b.pair.Omega) for a, b in zip(plain[1:], turned[1:],
-                                                                                   strict=True)])
-    # measured (dis-fast flow on the example frames): 0-9.6 sigma, median 3.2 (sigma = 0.0125 deg/frame)
-    assert np.median(change) > WINDOW_ROTATION_SIGMA  # refined
-    assert change.max() < 20 * WINDOW_ROTATION_SIGMA  # and held near the frontend's
-
-
-def test_window_direction_stays_near_the_frontends(tmp_path):
-    """With window_direction the window's directions are its own, unit, held near the frontend's by its prior."""
-    from nfvo.pipeline.window import WINDOW_DIRECTION_SIGMA
-
-    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
-    plain = _steps(seq, TrackConfig(**FAST, window=4), tmp_path)
-    headed = _steps(seq, TrackConfig(**FAST, window=4, window_direction=True), tmp_path)
-    moving = [(a.pair.V, b.pair.V) for a, b in zip(plain[1:], headed[1:], strict=True) if np.linalg.norm(b.pair.V)]
-    assert len(moving) > 10
-    V0, V1 = (np.array(v) for v in zip(*moving, strict=True))
-    np.testing.assert_allclose(np.linalg.norm(V1, axis=1), 1.0, atol=1e-9)
-    change = np.arccos(np.clip((V0 * V1).sum(1), -1, 1))
-    # measured (dis-fast flow on the example frames): 0-10 deg, median 2.8 deg (sigma = 2 deg)
-    assert np.median(change) > 0.25 * WINDOW_DIRECTION_SIGMA  # refined
-    assert change.max() < 10 * WINDOW_DIRECTION_SIGMA  # and held near the frontend's
-    np.testing.assert_allclose(headed[-1].T_wc[:3, :3] @ headed[-1].T_wc[:3, :3].T, np.eye(3), atol=1e-9)

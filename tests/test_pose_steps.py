@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from nfvo.geometry.lie import inverse, so3_exp
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pose.steps import (
+    StepOptions,
     StepPrior,
     StepRows,
     _Problem,
@@ -65,7 +66,7 @@ def test_exact_rows_give_the_steps_and_depths():
     assert parallax.min() > 10  # 1 m steps at 5-20 m: tens of expected errors
     assert np.abs(d0 / d - 1).max() < 0.1  # the first-order start is within 10 %
     start = np.log(np.full(len(steps), steps[0]))  # every step starts at the first: up to 13x off
-    sol = solve_steps(rows, R, V, start, np.log(d0), free_s, np.ones(len(d), bool), max_iterations=40, tol=1e-12)
+    sol = solve_steps(rows, R, V, start, np.log(d0), free_s, np.ones(len(d), bool), options=StepOptions(max_iterations=40, tol=1e-12))
     np.testing.assert_allclose(np.exp(sol.log_s), steps, rtol=1e-6)
     np.testing.assert_allclose(np.exp(sol.log_d), d, rtol=1e-6)
     assert sol.success and sol.cost < 0.1 * sol.start_cost  # what is left: points the last steps pass
@@ -75,15 +76,10 @@ def test_jacobian_matches_central_differences():
     rows, R, V, Om, steps, d = scene(P=12, noise=1e-3)
     free_s = np.array([False, True, True, False, True, True])
     free_d = np.arange(len(d)) % 3 != 0
-    free_r = np.array([True, False, True, True, False, True])  # the rotations turn later pairs' points too
-    free_v = np.array([False, True, True, False, True, True])  # so do the directions, through W
     prior = [StepPrior((1, 2), (-1.0, 1.0), 0.0, 0.5), StepPrior((3, 4, 5), (1 / 3, 1 / 3, 1 / 3), 0.1, 0.01)]
-    toward = V + 0.01 * np.random.default_rng(1).normal(size=V.shape)
-    prob = _Problem(rows, R, V, np.log(steps) + 0.05, np.log(d) - 0.1, free_s, free_d, prior, free_r,
-                    np.full((6, 3), 1e-3), 1e-3, free_v, toward / np.linalg.norm(toward, axis=1, keepdims=True), 1e-2)
-    # pose corrections at 0, where solve_steps linearises them (it folds them in after a step)
+    prob = _Problem(rows, R, V, np.log(steps) + 0.05, np.log(d) - 0.1, free_s, free_d, prior)
     x = prob.x0()
-    assert len(x) == 4 + free_d.sum() + 3 * 4 + 2 * 4
+    assert len(x) == 4 + free_d.sum()
     J = prob.jacobian(x).toarray()
     num = np.zeros_like(J)
     for i in range(len(x)):
@@ -113,49 +109,6 @@ def test_dense_and_sparse_normal_equations_agree(monkeypatch, free_depths):
     np.testing.assert_allclose(dense.log_s, sparse.log_s, rtol=0, atol=1e-9)
     np.testing.assert_allclose(dense.log_d, sparse.log_d, rtol=0, atol=1e-9)
     np.testing.assert_allclose(dense.cost, sparse.cost, rtol=1e-9)
-
-
-def test_rotations_off_by_a_tenth_of_a_degree_are_corrected():
-    """The frontend's rotations off by 0.1 deg: with them free the window returns the true rotations and steps;
-    held, the steps absorb the error."""
-    rows, R, V, Om, steps, d = scene(noise=1e-4)
-    rng = np.random.default_rng(3)
-    off = rng.normal(size=(6, 3))
-    off *= np.radians(0.1) / np.linalg.norm(off, axis=1, keepdims=True)
-    off[0] = 0.0  # the gauge pair keeps its (true) rotation
-    R_off = R @ so3_exp(off)
-    free_s, free_r = np.r_[False, np.ones(5, bool)], np.r_[False, np.ones(5, bool)]
-    start = np.log(steps) + np.r_[0.0, np.full(5, 0.05)]  # the gauge (pair 0) holds its true step
-    held = solve_steps(rows, R_off, V, start, np.log(d), free_s, np.ones(len(d), bool), max_iterations=30,
-                       tol=1e-12)
-    sol = solve_steps(rows, R_off, V, start, np.log(d), free_s, np.ones(len(d), bool), free_r=free_r,
-                      rotation_sigma=np.radians(1.0), max_iterations=30, tol=1e-12)
-    np.testing.assert_allclose(R_off @ so3_exp(sol.delta), R, atol=np.radians(0.002))
-    np.testing.assert_allclose(np.exp(sol.log_s), steps, rtol=2e-3)
-    assert np.abs(np.exp(held.log_s) / steps - 1).max() > 5 * np.abs(np.exp(sol.log_s) / steps - 1).max()
-
-
-def test_directions_off_by_a_degree_are_corrected():
-    """The frontend's directions off by 1 deg: with them free the window returns the true directions and steps;
-    held, the steps absorb the error."""
-    from nfvo.geometry.motion import tangent_basis
-
-    rows, R, V, Om, steps, d = scene(noise=1e-4)
-    rng = np.random.default_rng(4)
-    off = np.einsum("kij,kj->ki", tangent_basis(V), rng.normal(size=(6, 2)))
-    off *= np.radians(1.0) / np.linalg.norm(off, axis=1, keepdims=True)
-    off[0] = 0.0  # the gauge pair keeps its (true) direction
-    V_off = (V + off) / np.linalg.norm(V + off, axis=1, keepdims=True)
-    free_s = np.r_[False, np.ones(5, bool)]
-    start = np.log(steps) + np.r_[0.0, np.full(5, 0.05)]
-    held = solve_steps(rows, R, V_off, start, np.log(d), free_s, np.ones(len(d), bool), max_iterations=30, tol=1e-12)
-    sol = solve_steps(rows, R, V_off, start, np.log(d), free_s, np.ones(len(d), bool), free_v=free_s,
-                      direction_sigma=np.radians(10.0), max_iterations=30, tol=1e-12)
-    angle = np.degrees(np.arccos(np.clip((sol.V * V).sum(1), -1, 1)))
-    assert angle.max() < 0.05 and np.allclose(np.linalg.norm(sol.V, axis=1), 1)  # the last, shortest step: 0.02
-    np.testing.assert_allclose(np.exp(sol.log_s), steps, rtol=2e-3)
-    assert np.abs(np.exp(held.log_s) / steps - 1).max() > 5 * np.abs(np.exp(sol.log_s) / steps - 1).max()
-    np.testing.assert_array_equal(held.V, V_off)  # held directions come back as given
 
 
 @settings(max_examples=6, deadline=None)
@@ -191,7 +144,7 @@ def test_wrong_rows_are_outvoted():
     rows.n[bad] += rng.normal(size=bad.sum()) * 0.05  # ~15 px of error at f = 300
     free_s = np.r_[False, np.ones(5, bool)]
     start = np.log(steps) + np.r_[0.0, np.full(5, 0.2)]  # the gauge (pair 0) holds its true step
-    sol = solve_steps(rows, R, V, start, np.log(d), free_s, np.ones(len(d), bool), max_iterations=20)
+    sol = solve_steps(rows, R, V, start, np.log(d), free_s, np.ones(len(d), bool), options=StepOptions(max_iterations=20))
     np.testing.assert_allclose(np.exp(sol.log_s), steps, rtol=0.01)
 
 

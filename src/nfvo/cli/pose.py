@@ -7,8 +7,8 @@ from collections import Counter
 import click
 
 from nfvo.cli._common import console, print_json, progress
-from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
-from nfvo.cli.track import config_from, open_checked, pipeline_options
+from nfvo.cli._sequence_options import sequence_kwargs, tracking_sequence_options
+from nfvo.cli.track import config_from, open_checked, pipeline_options, require
 
 _COLUMNS_HELP = """Columns: index0 index1 t0 t1 (frames, seconds); vx vy vz (unit translation direction, camera frame of
 the first frame: x right, y down, z forward); scale (metres/frame applied to V); wx wy wz (rotation, rad/frame);
@@ -23,10 +23,10 @@ was re-anchored)."""
 
 \b
 {_COLUMNS_HELP}""")
-@click.argument("seq", metavar="SEQ")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="CSV file (with a header row).")
+@click.argument("seq", metavar="SEQ", required=False)
+@click.option("--out", type=click.Path(dir_okay=False), help="CSV file (with a header row).")
 @pipeline_options
-@sequence_options
+@tracking_sequence_options
 @click.option("--json", "as_json", is_flag=True, help="Also print one JSON object: summary and every pair.")
 def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
     import csv
@@ -37,6 +37,9 @@ def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
 
     seq_kwargs = sequence_kwargs(options)
     config = config_from(options)
+    if config is None:
+        return
+    require(seq=seq, out=out)
     sequence = open_checked(seq, seq_kwargs, config)
     frontend = Frontend(sequence.camera, config)  # a bad weights file fails before any output
     rows, pairs, policies = [], 0, Counter()  # rows are kept only for --json

@@ -7,72 +7,36 @@ from pathlib import Path
 
 import click
 
-from nfvo.choices import DEVICES, INITS, OUTPUT_FORMATS, REFINES, SCALES, SCORES, TRACK_FLOWS, WEIGHTINGS
+from click.core import ParameterSource
+
+from nfvo.choices import DEVICES, OUTPUT_FORMATS, SCALES
 from nfvo.cli._common import console, print_json, progress, warn
-from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
-from nfvo.pipeline.config import TrackConfig
+from nfvo.cli._sequence_options import sequence_kwargs, tracking_sequence_options
+from nfvo.pipeline.config import TrackConfig, presets
 
 _D = TrackConfig()  # every option's default is the library's (one place decides them)
+# the settings a command-line option sets directly; every other one is a config key (docs/CONFIG.md)
+_DIRECT = ("scale", "posenet", "device")
 _PIPELINE = [
-    click.option("--flow", type=click.Choice(TRACK_FLOWS), default=_D.flow, show_default=True,
-                 help="Normal flow: auto = NFlowNet when its checkpoint is shipped, else dis-medium; "
-                      "groundtruth = from depth + ground-truth poses (evaluation upper bound)."),
-    click.option("--weights", type=click.Path(dir_okay=False), default=None,
-                 help="NFlowNet checkpoint (implies --flow nflownet) [default: shipped]."),
-    click.option("--posenet-weights", type=click.Path(dir_okay=False), default=None,
-                 help="PoseNet checkpoint [default: shipped]."),
-    click.option("--init", type=click.Choice(INITS), default=_D.init, show_default=True,
-                 help="Start of the cheirality layer: auto = every start there is (the five-point essential "
-                      "matrix of the flow's own optical flow, the previous pair's motion, PoseNet's with "
-                      "--posenet), the trust region centred on the data's, the refinement's cost choosing; "
-                      "posenet = PoseNet's pose (+ the previous pair's); search = a coarse search over "
-                      "translation directions; constant-velocity = the previous pair's; essential = the "
-                      "five-point start (+ the previous pair's)."),
-    click.option("--posenet/--no-posenet", default=_D.posenet, show_default=True,
-                 help="Load PoseNet for --init auto (one more start) and --scale window (its first step sets "
-                      "the trajectory's unit, roughly metres where PoseNet is right; without it the unit is "
-                      "the first step)."),
-    click.option("--scale", type=click.Choice(SCALES), default=_D.scale, show_default=True,
+    click.option("--config", "config_files", multiple=True, metavar="FILE|PRESET",
+                 help=f"Settings from a YAML file of `key: value` lines, or a shipped preset "
+                      f"({', '.join(presets())}; paper = the seed paper's pipeline). Repeatable; every key, its "
+                      "unit and default: docs/CONFIG.md."),
+    click.option("--set", "config_sets", multiple=True, metavar="KEY=VALUE",
+                 help="One setting, after --config and the options below (e.g. --set flow=dis-medium, "
+                      "--set work_height=480). Repeatable."),
+    click.option("--dump-config", is_flag=True,
+                 help="Print the effective settings as a config file (for --config) and exit."),
+    click.option("--scale", type=click.Choice(tuple(s for s in SCALES if s != "posenet")), default=_D.scale,
+                 show_default=True,
                  help="Step lengths: window = measured against each other through patch depths shared by the "
-                      "last --window frames (the unit is the first step: PoseNet's with --posenet, else 1); "
-                      "posenet = PoseNet's |V| pair by pair; gt = the ground truth's "
-                      "(evaluation protocol: needs ground truth); none = unit steps."),
-    click.option("--window", type=click.IntRange(min=2), default=_D.window, show_default=True,
-                 help="Frames whose step lengths are solved together with --scale window; a pose is written "
-                      "once it leaves the window."),
-    click.option("--window-rotation/--no-window-rotation", default=_D.window_rotation, show_default=True,
-                 help="Refine each pair's rotation in the window too (held near the frontend's); helps fast "
-                      "turns on rendered footage, costs KITTI's ATE; doubles the window's cost."),
-    click.option("--window-direction/--no-window-direction", default=_D.window_direction, show_default=True,
-                 help="Refine each pair's translation direction in the window too (held near the frontend's); with "
-                      "--window-rotation the window solves each pair's SE(3). Worse per-pair directions on KITTI."),
-    click.option("--work-width", type=click.IntRange(min=32), default=_D.work_width, show_default=True,
-                 help="Flow and pose run on the frames shrunk to fit in --work-width x --work-height "
-                      "(aspect kept, intrinsics scaled; 640x480 -> 320x240, KITTI -> 640x194)."),
-    click.option("--work-height", type=click.IntRange(min=32), default=_D.work_height, show_default=True,
-                 help="See --work-width."),
-    click.option("--max-pixels", type=click.IntRange(min=30), default=_D.max_pixels, show_default=True,
-                 help="Pixels the cheirality layer sees per pair."),
-    click.option("--keep", type=click.FloatRange(0, 1, min_open=True), default=_D.keep, show_default=True,
-                 help="Fraction of valid pixels kept by --score before sampling --max-pixels."),
-    click.option("--score", type=click.Choice(SCORES), default=_D.score, show_default=True,
-                 help="Pixel ranking: image-gradient magnitude, or the flow's confidence (NFlowNet's error head; "
-                      "for an external flow such as dis-medium the learned scorer nfvo.flow.confidence, which "
-                      "costs one backward flow and a small network per pair)."),
-    click.option("--weighting", type=click.Choice(WEIGHTINGS), default=_D.weighting,
-                 show_default=True, help="Per-pixel weights in the cheirality loss."),
-    click.option("--refine", type=click.Choice(REFINES), default=_D.refine, show_default=True,
-                 help="Refine the layer's pose with one positive inverse depth per image patch "
-                      "(nfvo.pose.patchdepth), on the best --refine-keep pixels by --score."),
-    click.option("--refine-keep", type=click.FloatRange(0, 1, min_open=True), default=_D.refine_keep, show_default=True,
-                 help="Fraction of valid pixels the refinement keeps by --score."),
-    click.option("--refine-pixels", type=click.IntRange(min=30), default=_D.refine_pixels, show_default=True,
-                 help="Pixels the refinement sees per pair."),
+                      "last frames (the unit is the first step: PoseNet's with --posenet, else 1); gt = the "
+                      "ground truth's (evaluation protocol: needs ground truth); none = unit steps."),
+    click.option("--posenet/--no-posenet", default=_D.posenet, show_default=True,
+                 help="Load PoseNet: one more start of the layer, and its first step sets the trajectory's unit "
+                      "(roughly metres where PoseNet is right; without it the unit is the first step)."),
     click.option("--device", type=click.Choice(DEVICES), default=_D.device, show_default=True,
                  help="Where the networks run."),
-    click.option("--prefetch/--no-prefetch", default=_D.prefetch, show_default=True,
-                 help="Compute the next two pairs' normal flows in threads of their own while this pair is solved "
-                      "(same output; faster with a free core, slower on a saturated CPU)."),
 ]
 
 
@@ -84,15 +48,20 @@ def pipeline_options(func):
 
 
 def config_from(o: dict):
-    """TrackConfig from the command's options (pops them)."""
-    from nfvo.pipeline.config import TrackConfig
+    """TrackConfig from the command's options (pops them): the defaults, then ``--config`` files in order, then
+    the options given on the command line, then ``--set``; None after printing it for ``--dump-config``."""
+    from nfvo.pipeline.config import apply_settings, load_config
 
-    flow = o.pop("flow")
-    weights = o.pop("weights")
-    if weights is not None and flow == "auto":
-        flow = "nflownet"
-    names = [f.name for f in dataclasses.fields(TrackConfig) if f.name in o]  # the pipeline options given
-    return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
+    ctx = click.get_current_context()
+    given = {k: o.pop(k) for k in _DIRECT}
+    given = {k: v for k, v in given.items() if ctx.get_parameter_source(k) != ParameterSource.DEFAULT}
+    files, sets, dump = o.pop("config_files"), o.pop("config_sets"), o.pop("dump_config")
+    config = apply_settings(load_config(files), given, "the command line")
+    config = load_config(sets=sets, base=config)
+    if dump:
+        click.echo(config.to_yaml(), nl=False)
+        return None
+    return config
 
 
 def open_checked(path: str, seq_kwargs: dict, config):
@@ -107,6 +76,15 @@ def open_checked(path: str, seq_kwargs: dict, config):
     if config.flow == "groundtruth" and not seq.has_depth:
         raise NfvoError(f"{path}: --flow groundtruth needs depth maps (TartanAir or TUM layout)")
     return seq
+
+
+def require(**values) -> None:
+    """A usage error for the first argument or option in ``values`` (name -> value) that was not given (they
+    are optional only for ``--dump-config``)."""
+    for name, value in values.items():
+        if value is None:
+            shown = name.upper() if name == "seq" else f"--{name}"
+            raise click.UsageError(f"missing {'argument' if name == 'seq' else 'option'} {shown}")
 
 
 def interrupted(out: str) -> None:
@@ -126,13 +104,13 @@ def warn_counts(summary) -> None:
 
 
 @click.command("track")
-@click.argument("seq", metavar="SEQ")
-@click.option("--out", required=True, type=click.Path(dir_okay=False),
+@click.argument("seq", metavar="SEQ", required=False)
+@click.option("--out", type=click.Path(dir_okay=False),
               help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity).")
 @click.option("--format", "fmt", type=click.Choice(OUTPUT_FORMATS), default="tum", show_default=True,
               help="TUM (timestamp tx ty tz qx qy qz qw) or KITTI (12 numbers of the 3x4 pose, no time).")
 @pipeline_options
-@sequence_options
+@tracking_sequence_options
 @click.option("--resume", is_flag=True, help="Continue a killed run from OUT.partial.")
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
               help="PNG of the trajectory against the ground truth (needs ground truth).")
@@ -151,6 +129,9 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
     seq_kwargs = sequence_kwargs(options)
     gt_given = seq_kwargs.get("gt") is not None
     config = config_from(options)
+    if config is None:
+        return
+    require(seq=seq, out=out)
     sequence = open_checked(seq, seq_kwargs, config)
     if plot and sequence.ground_truth is None:
         raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
@@ -169,7 +150,7 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
              "pose, so the rows cannot be matched to the ground truth; rerun with --format tum")
     elif gt_given or plot:
         result = _evaluate(out, fmt, sequence, plot, seq)
-    d = summary.to_dict()
+    d = {**summary.to_dict(), "config": dataclasses.asdict(config)}
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
                      "rpe_rot": result.rpe.rot.as_dict(), "matched": result.matched,

@@ -342,7 +342,7 @@ def _check_options(*, fps, fx, fy, resize, max_width, stride, fov, start, stop) 
     if resize is not None and max_width is not None:
         raise SequenceError("pass either `resize` or `max_width`, not both")
     if fov is not None and fx is not None:
-        raise SequenceError("pass either `fov` or `fx`, not both")
+        raise SequenceError("pass either `fov` or `intrinsics`, not both")
 
 
 def _layout_and_root(path, layout: str | None, camera: int | None) -> tuple[str, Path]:

@@ -186,7 +186,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
 def _total_failure(seq, counts: _Counts) -> str:
     why = ", ".join(f"{k} {v}" for k, v in counts.flags.most_common(3)) or "no usable pixels"
     return (f"{seq.path}: no pair of the sequence could be measured ({why}); check that the frames are exposed "
-            "and textured, the intrinsics (`fx` or `fov`) and the weights")
+            "and textured, the intrinsics (`intrinsics` or `fov`) and the weights")
 
 
 WINDOW_COLUMNS = ("window_solved", "window_cost", "scale_reset")

@@ -28,7 +28,7 @@ import dataclasses
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_between, so3_exp, so3_log
+from nfvo.geometry.lie import so3_exp
 from nfvo.geometry.motion import discrete_from_velocity, gradient_rows
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.pair import PairResult
@@ -54,11 +54,6 @@ MAX_PATCH_AGE = 60  # frames a patch is tracked at most (chained flow drifts)
 # scale grow x24 over 750 frames (x3 with this). Chosen on the suite among 0.05-1.
 APPROACH_LIMIT = 0.15
 ROTATION_NOISE = np.radians(0.05)  # rad/frame: how far a solved rotation is taken to be off (see _host)
-# rad/frame: the prior holding a rotation the window refines (window_rotation) near the frontend's; chosen among
-# 1/4, 1/2 and 1 x ROTATION_NOISE on the suite: at 1 a stop-and-go drive's scale collapsed after its stop (a
-# rotation explained the restart's parallax)
-WINDOW_ROTATION_SIGMA = ROTATION_NOISE / 4
-WINDOW_DIRECTION_SIGMA = np.radians(2.0)  # rad: the prior holding a direction the window refines near the frontend's
 MIN_PARALLAX = 3.0  # expected errors of translational normal flow a patch needs at its host to be hosted
 MAX_ALIVE = 240  # patches tracked at once (the oldest end first): the solve's cost grows with them
 BORDER = 4  # px: observed pixels stay this far inside the image
@@ -87,7 +82,7 @@ def _empty_patches() -> dict:
 
 @dataclasses.dataclass
 class _Pair:
-    """A pair in the window: the frontend's result, its rotation, direction, log step and status."""
+    """A pair in the window: the frontend's result, its log step and status."""
 
     serial: int
     pair: PairResult
@@ -99,30 +94,16 @@ class _Pair:
     solved: bool = False
     cost: float = float("nan")
     obs: dict = dataclasses.field(default_factory=dict)  # uid, xy, g, n, inv_sigma (one row per pixel)
-    refined_omega: list | None = None  # the window's rotation vector (rad/frame) where it refined the frontend's
-    refined_v: list | None = None  # the window's unit direction where it refined the frontend's
-
-    @property
-    def Omega(self) -> np.ndarray:
-        """(3,) rad/frame, camera frame t: the window's rotation where it refined it, else the frontend's."""
-        return self.pair.Omega if self.refined_omega is None else np.asarray(self.refined_omega, np.float64)
 
     @property
     def R(self) -> np.ndarray:
-        """(3, 3) the pair's rotation exp(Omega)."""
-        return so3_exp(self.Omega[None])[0]
-
-    @property
-    def front_V(self) -> np.ndarray:
-        """(3,) the frontend's unit direction, camera frame t (zero for a still pair)."""
-        return np.zeros(3) if self.kind == "still" else self.pair.V
+        """(3, 3) the pair's rotation exp(Omega) (the frontend's Omega, rad/frame, camera frame t)."""
+        return so3_exp(self.pair.Omega[None])[0]
 
     @property
     def V(self) -> np.ndarray:
-        """(3,) unit direction, camera frame t (zero for a still pair): the window's where it refined it."""
-        if self.kind == "still" or self.refined_v is None:
-            return self.front_V
-        return np.asarray(self.refined_v, np.float64)
+        """(3,) the frontend's unit direction, camera frame t (zero for a still pair)."""
+        return np.zeros(3) if self.kind == "still" else self.pair.V
 
     @property
     def approach(self) -> float:
@@ -394,24 +375,10 @@ class WindowBackend:
         smooth = [StepPrior((a, b), (-1.0, 1.0), 0.0, SMOOTH_SIGMA)
                   for a, b in zip(moving, moving[1:], strict=False) if b == a + 1]
         R, V = self._motions()
-        turn, heading = {}, {}
-        if self.config.window_rotation:  # each rotation held near the frontend's: the prior's centre returns to it
-            front = so3_exp(np.stack([p.pair.Omega for p in self.pairs]))
-            turn = dict(free_r=free_s, rotation_prior=so3_between(R, front),
-                        rotation_sigma=WINDOW_ROTATION_SIGMA)
-        if self.config.window_direction:
-            heading = dict(free_v=free_s, direction_prior=np.stack([p.front_V for p in self.pairs]),
-                           direction_sigma=WINDOW_DIRECTION_SIGMA)
-        sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth, **turn,
-                          **heading)
-        refined = so3_log(R @ so3_exp(sol.delta)) if turn else None
+        sol = solve_steps(rows, R, V, log_s, self.patches["log_d"][idx], free_s, free_d, priors=smooth)
         for k, p in enumerate(self.pairs):
             if free_s[k]:
                 p.log_s, p.solved, p.cost = float(sol.log_s[k]), sol.success, sol.cost
-                if turn:
-                    p.refined_omega = refined[k].tolist()
-                if heading:
-                    p.refined_v = sol.V[k].tolist()
         self.patches["log_d"][idx[free_d]] = sol.log_d[free_d]
         self.patches["depth"][idx[free_d]] = np.exp(-sol.log_d[free_d])
         self.patches["solved"][idx[free_d]] = True
@@ -468,13 +435,12 @@ class WindowBackend:
         """The oldest pair leaves the window: its pose is final; its patches' points are frozen."""
         rec = self.pairs.pop(0)
         s = float(np.exp(rec.log_s)) if rec.kind != "still" else 0.0  # exp(-inf) = 0: no translation
-        T_rel = discrete_from_velocity(s * rec.V, rec.Omega)[0]
+        T_rel = discrete_from_velocity(s * rec.V, rec.pair.Omega)[0]
         self.T = self.T @ T_rel
         if rec.kind == "moving" and not rec.reset:
             self.recent = [*self.recent, rec.log_s][-REFERENCE_STEPS:]
         self._freeze(rec, s)
-        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel, Omega=rec.Omega.copy(),
-                                   V=rec.pair.V if rec.refined_v is None else rec.V.copy())
+        pair = dataclasses.replace(rec.pair, scale=s, T_rel=T_rel)
         info = {"solved": bool(rec.solved or rec.fixed), "cost": rec.cost, "scale_reset": rec.reset,
                 "still": rec.kind == "still",
                 "rows": 0 if not rec.obs else int(len(rec.obs["uid"]))}

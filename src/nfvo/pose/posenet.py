@@ -155,8 +155,8 @@ def load_posenet(path=None, device: str = "cpu") -> PoseNetPredictor:
         ModelError: the file is missing, unreadable, not a PoseNet checkpoint or does not fit the network.
     """
     path = Path(path) if path is not None else SHIPPED
-    hint = ("train one with `nfvo train pose`, or pass `init` search and `scale` none or gt" if path == SHIPPED
-            else "check `posenet_weights`")
+    hint = ("train one with `nfvo train pose`, or track without PoseNet (the default settings)" if path == SHIPPED
+            else "check the posenet_weights setting")
     ckpt = checkpoint.load(path, CHECKPOINT_FORMAT, what="PoseNet", hint=hint)
 
     def make():

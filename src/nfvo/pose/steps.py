@@ -14,20 +14,15 @@ normal flow is predicted exactly, without the first-order motion model:
 
     n = g . (proj(R_t^T ((x, 1) Z - s_t V_t)) - x).
 
-The directions and the rotations come from the pair frontend and stay fixed unless some are freed; the
-unknowns are log s_t of the free pairs and log d of the free patches (both positive by construction: depth
-positivity stays a constraint), for freed rotations a correction R_t -> R_t exp([delta_t]x), which moves
-the rows of pair t and, through R_jt and W, the depths of the points that later pairs see, and for freed
-directions a step alpha_t (2,) in the tangent plane of the unit sphere at V_t, V_t -> normalise(V_t + E_t
-alpha_t), which moves pair t's rows and, through W, the same depths.
+The directions and the rotations come from the pair frontend and stay fixed; the unknowns are log s_t of the
+free pairs and log d of the free patches (both positive by construction: depth positivity stays a constraint).
 Fixed steps, or patches whose points are known, fix the gauge; every other step is measured against them
 through the depths it shares with them.
 
 :func:`solve_steps` minimises the robust sum of residuals in units of each pixel's expected error by
 Levenberg-Marquardt on Cauchy-reweighted rows (scale :data:`CAUCHY_SCALE` expected errors; an exact sparse
 Jacobian, scipy's sparse direct solver), plus linear priors on the log steps (:class:`StepPrior`: a weak
-smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps) and quadratic
-priors holding each freed rotation and direction near given ones.
+smoothness prior decides only where the flow does not; a gauge holds the mean of a group of steps).
 """
 
 from __future__ import annotations
@@ -36,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nfvo.geometry.lie import so3_between, so3_exp
-from nfvo.geometry.motion import gradient_rows, rotational_normal_flow, tangent_basis
+from nfvo.geometry.lie import so3_exp
+from nfvo.geometry.motion import gradient_rows, rotational_normal_flow
 
 LOG_D_LIMIT = 30.0  # |log d| beyond this is a patch without depth information, not a depth
 MIN_DEPTH_RATIO = 0.05  # a depth below this fraction of the anchor's e / d: the point would pass the camera
@@ -92,13 +87,20 @@ class StepPrior:
     sigma: float
 
 
+@dataclass(frozen=True)
+class StepOptions:
+    """How :func:`solve_steps` iterates: at most ``max_iterations`` Levenberg-Marquardt steps, stopping once the
+    robust cost falls by less than the fraction ``tol`` in one."""
+
+    max_iterations: int = 6
+    tol: float = 1e-3
+
+
 @dataclass
 class StepSolution:
     """Result of :func:`solve_steps`: log_s (K,), log_d (P,) (fixed entries as given), the mean robust cost per
     row at the start and at the solution, the residual evaluations used, whether it stopped on its tolerance,
-    the rows' residuals (R,) at the solution, in expected errors, the rotation corrections delta (K, 3) rad
-    (R_t -> R_t exp([delta_t]x); zero where the rotation was held) and the directions V (K, 3) unit, camera
-    t's frame (as given where held)."""
+    and the rows' residuals (R,) at the solution, in expected errors."""
 
     log_s: np.ndarray
     log_d: np.ndarray
@@ -107,8 +109,6 @@ class StepSolution:
     evaluations: int
     success: bool
     residuals: np.ndarray
-    delta: np.ndarray
-    V: np.ndarray
 
 
 def transfer_weights(R: np.ndarray, V: np.ndarray, R_kt: np.ndarray | None = None) -> np.ndarray:
@@ -192,107 +192,37 @@ def translation_evidence(n: np.ndarray, g: np.ndarray, xy: np.ndarray, inv_sigma
     return float((costs[0] - costs[1]) / max(np.count_nonzero(np.bincount(patch, minlength=count)), 1))
 
 
-def _tangents(V: np.ndarray) -> np.ndarray:
-    """(K, 3, 2) tangent bases at the directions V (K, 3) (a zero V, a pair without translation, gets one at +z:
-    it is never freed)."""
-    moving = np.linalg.norm(V, axis=1, keepdims=True) > 0
-    return tangent_basis(np.where(moving, V, [0.0, 0.0, 1.0]))
-
-
 class _Problem:
-    """Residuals and exact sparse Jacobian of the rows in x = (log s of free pairs, log d of free patches,
-    rotation corrections delta (3 each) of the pairs whose rotation is free: R_t -> R_t exp([delta_t]x), tangent
-    steps alpha (2 each) of the pairs whose direction is free: V_t -> normalise(V_t + E_t alpha_t))."""
+    """Residuals and exact sparse Jacobian of the rows in x = (log s of free pairs, log d of free patches)."""
 
-    def __init__(self, rows: StepRows, R, V, log_s, log_d, free_s, free_d, priors, free_r=None,
-                 rotation_prior=None, rotation_sigma=1.0, free_v=None, direction_prior=None,
-                 direction_sigma=1.0):
+    def __init__(self, rows: StepRows, R, V, log_s, log_d, free_s, free_d, priors):
         self.r, self.R, self.V = rows, np.asarray(R, np.float64), np.asarray(V, np.float64)
         self.log_s, self.log_d = log_s.astype(np.float64).copy(), log_d.astype(np.float64).copy()
         K = len(log_s)
         self.free_s, self.free_d = np.flatnonzero(free_s), np.flatnonzero(free_d)
-        self.free_r = np.flatnonzero(np.zeros(K, bool) if free_r is None else free_r)
         self.col_s = np.full(K, -1)
         self.col_s[self.free_s] = np.arange(len(self.free_s))
         self.col_d = np.full(len(log_d), -1)
         self.col_d[self.free_d] = len(self.free_s) + np.arange(len(self.free_d))
-        self.col_r = np.full(K, -1)
-        self.col_r[self.free_r] = self.n_fixed + 3 * np.arange(len(self.free_r))
-        self.free_v = np.flatnonzero(np.zeros(K, bool) if free_v is None else free_v)
-        self.col_v = np.full(K, -1)
-        self.col_v[self.free_v] = self.n_fixed + 3 * len(self.free_r) + 2 * np.arange(len(self.free_v))
-        self.direction_prior = self.V.copy() if direction_prior is None else np.asarray(direction_prior, np.float64)
-        self.direction_sigma = float(direction_sigma)
-        self.E = _tangents(self.V)
-        self.rotation_prior = np.zeros((K, 3)) if rotation_prior is None else np.asarray(rotation_prior, np.float64)
-        self.rotation_sigma = float(rotation_sigma)
         self.priors = list(priors)
         self.j = rows.anchor[rows.patch]
         self.ray = np.concatenate([rows.xy, np.ones((len(rows), 1))], 1)
         self.B_row = np.asarray(rows.B, np.float64)[rows.patch]
-        # the chain (and with it each row's anchor depth factor e) never changes where every rotation and direction
-        # is held: formed once, not at every evaluation
-        self.held_chain = None if len(self.free_r) or len(self.free_v) else self.chain(self.R, self.V)
-        self.held_e = None if self.held_chain is None else self.anchor_factor(self.held_chain[0])
+        # rotations and directions are held: the chain (and each row's anchor depth factor e) is formed once
+        self.Rjt = pair_rotations(self.R)
+        self.W = transfer_weights(self.R, self.V, self.Rjt)
+        self.e = np.einsum("ri,ri->r", self.B_row, self.Rjt[self.j, rows.pair][:, :, 2])  # e = [R_jt^T B]_z
         self._last = None  # (x, terms) of the last evaluation: the Jacobian is taken where the residuals were
 
-    @property
-    def n_fixed(self) -> int:
-        """Columns before the rotation corrections: the steps' and the depths'."""
-        return len(self.free_s) + len(self.free_d)
-
     def x0(self) -> np.ndarray:
-        return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d], np.zeros(3 * len(self.free_r)),
-                               np.zeros(2 * len(self.free_v))])
+        return np.concatenate([self.log_s[self.free_s], self.log_d[self.free_d]])
 
     def unpack(self, x):
-        """(log_s (K,), log_d (P,), delta (K, 3), alpha (K, 2): zero where the rotation / direction is held)."""
+        """(log_s (K,), log_d (P,)) with the free entries taken from x."""
         log_s, log_d = self.log_s.copy(), self.log_d.copy()
-        n_s, n_d, n_r = len(self.free_s), len(self.free_d), 3 * len(self.free_r)
-        log_s[self.free_s] = x[:n_s]
-        log_d[self.free_d] = x[n_s:n_s + n_d]
-        delta = np.zeros((len(log_s), 3))
-        delta[self.free_r] = x[n_s + n_d:n_s + n_d + n_r].reshape(-1, 3)
-        alpha = np.zeros((len(log_s), 2))
-        alpha[self.free_v] = x[n_s + n_d + n_r:].reshape(-1, 2)
-        return log_s, log_d, delta, alpha
-
-    def fold(self, x) -> np.ndarray:
-        """x with its rotation corrections moved into the pairs' rotations (and the prior's centres), so that
-        the Jacobian, exact at delta = alpha = 0, stays exact at the next step; the direction prior's centre is
-        a direction, so it needs no such move."""
-        if len(self.free_r) or len(self.free_v):  # the pairs' motions move: what was evaluated at x no longer holds
-            _, _, delta, alpha = self.unpack(x)
-            self.R = self.rotations(delta)
-            self.rotation_prior = self.rotation_prior - delta
-            self.V = self.directions(alpha)
-            self.E = _tangents(self.V)
-            self._last = None
-        x = x.copy()
-        x[self.n_fixed:] = 0.0
-        return x
-
-    def chain(self, R, V):
-        """(R_jt (K, K, 3, 3), W (K, K)) of the pairs' rotations R (K, 3, 3) and directions V (K, 3)."""
-        R_jt = pair_rotations(R)
-        return R_jt, transfer_weights(R, V, R_jt)
-
-    def anchor_factor(self, Rjt: np.ndarray) -> np.ndarray:
-        """(R,) e = [R_jt^T B]_z of every row: its point's depth factor in camera t (Rjt: :meth:`chain`'s)."""
-        return np.einsum("ri,ri->r", self.B_row, Rjt[self.j, self.r.pair][:, :, 2])
-
-    def rotations(self, delta: np.ndarray) -> np.ndarray:
-        """(K, 3, 3) the pairs' rotations after the corrections delta (K, 3)."""
-        return self.R @ so3_exp(delta) if len(self.free_r) else self.R
-
-    def directions(self, alpha: np.ndarray) -> np.ndarray:
-        """(K, 3) the pairs' unit directions after the tangent steps alpha (K, 2)."""
-        if not len(self.free_v):
-            return self.V
-        V, f = self.V.copy(), self.free_v
-        V[f] += np.einsum("kij,kj->ki", self.E[f], alpha[f])
-        V[f] /= np.linalg.norm(V[f], axis=1, keepdims=True)
-        return V
+        log_s[self.free_s] = x[: len(self.free_s)]
+        log_d[self.free_d] = x[len(self.free_s):]
+        return log_s, log_d
 
     def project(self, s_row, Z, anchor_z, R_row, V_row):
         """(pred, Q, Qz, behind) of every row: its point, at depth Z along the row's ray before pair t's step
@@ -321,43 +251,34 @@ class _Problem:
         return t
 
     def _evaluate(self, x):
-        log_s, log_d, delta, alpha = self.unpack(x)
+        log_s, log_d = self.unpack(x)
         s, r = np.exp(log_s), self.r
-        R, V = self.rotations(delta), self.directions(alpha)
-        Rjt, W = self.held_chain or self.chain(R, V)
-        M = s[:, None] * W  # M[k, t] = s_k W[k, t]
+        M = s[:, None] * self.W  # M[k, t] = s_k W[k, t]
         S = np.flip(np.cumsum(np.flip(M, 0), 0), 0)  # S[j, t] = sum_{k >= j} M[k, t] (W is 0 unless k < t)
         d = np.exp(np.clip(log_d, -LOG_D_LIMIT, LOG_D_LIMIT))[r.patch]
-        e = self.anchor_factor(Rjt) if self.held_e is None else self.held_e
-        Z = e / d - S[self.j, r.pair]
-        R_row = R[r.pair]
-        pred, Q, Qz, behind = self.project(s[r.pair], Z, e / d, R_row, V[r.pair])
+        Z = self.e / d - S[self.j, r.pair]
+        R_row = self.R[r.pair]
+        pred, Q, Qz, behind = self.project(s[r.pair], Z, self.e / d, R_row, self.V[r.pair])
         # d pred / d P = R_t (d pred / d Q), d pred / d Q = (g_x / Qz, g_y / Qz, -(g . Q_xy) / Qz^2)
         G = np.concatenate([r.g / Qz[:, None], -((r.g * Q[:, :2]).sum(1) / Qz ** 2)[:, None]], 1)
         G = np.where(behind[:, None], 0.0, G)
         H = np.einsum("rij,rj->ri", R_row, G)
-        return dict(log_s=log_s, s=s, d=d, e=e, Z=Z, pred=pred, H=H, G=G, Q=Q, R=R, Rjt=Rjt, W=W, delta=delta,
-                    alpha=alpha, V=V)
+        return dict(log_s=log_s, s=s, d=d, Z=Z, pred=pred, H=H)
 
     def residuals(self, x) -> np.ndarray:
         t = self._terms(x)
         data = self.r.inv_sigma * (self.r.n - t["pred"])
         prior = [(np.dot(q.weights, t["log_s"][list(q.pairs)]) - q.target) / q.sigma for q in self.priors]
-        rot = ((t["delta"] - self.rotation_prior)[self.free_r] / self.rotation_sigma).ravel()
-        f = self.free_v
-        # the prior's direction in the tangent coordinates at the current one (first order: E^T V_prior)
-        toward = np.einsum("kia,ki->ka", self.E[f], self.direction_prior[f])
-        direction = ((t["alpha"][f] - toward) / self.direction_sigma).ravel()
-        return np.concatenate([data, prior, rot, direction])
+        return np.concatenate([data, prior])
 
     def jacobian(self, x):
         from scipy.sparse import coo_matrix
 
         t = self._terms(x)
-        s, d, H, W = t["s"], t["d"], t["H"], t["W"]
+        s, d, H, W = t["s"], t["d"], t["H"], self.W
         r, n_rows = self.r, len(self.r)
         Hray = (H * self.ray).sum(1)  # d pred / d Z
-        HV = (H * t["V"][r.pair]).sum(1)
+        HV = (H * self.V[r.pair]).sum(1)
         rows, cols, vals = [], [], []
         for k in self.free_s:
             own, earlier = self._rows_through(k)  # d P / d log s_t = -s_t V_t; d Z / d log s_k = -s_k W[k, t]
@@ -366,20 +287,13 @@ class _Problem:
             rows.append(idx), cols.append(np.full(len(idx), self.col_s[k])), vals.append(-r.inv_sigma[idx] * v)
         free = np.flatnonzero(self.col_d[r.patch] >= 0)  # d Z / d log d = -e / d
         rows.append(free), cols.append(self.col_d[r.patch[free]])
-        vals.append(r.inv_sigma[free] * (t["e"][free] / d[free]) * Hray[free])
-        self._rotation_columns(t, Hray, rows, cols, vals)
-        self._direction_columns(t, H, Hray, rows, cols, vals)
-        n_prior = len(self.priors)
+        vals.append(r.inv_sigma[free] * (self.e[free] / d[free]) * Hray[free])
         for i, q in enumerate(self.priors):
             free = [(self.col_s[k], w) for k, w in zip(q.pairs, q.weights, strict=True) if self.col_s[k] >= 0]
             if free:
                 rows.append(np.full(len(free), n_rows + i)), cols.append(np.array([c for c, _ in free]))
                 vals.append(np.array([w / q.sigma for _, w in free]))
-        n_rot, n_dir = 3 * len(self.free_r), 2 * len(self.free_v)
-        rows.append(n_rows + n_prior + np.arange(n_rot + n_dir))
-        cols.append(np.arange(self.n_fixed, self.n_fixed + n_rot + n_dir))  # the priors' rows are diagonal
-        vals.append(np.r_[np.full(n_rot, 1.0 / self.rotation_sigma), np.full(n_dir, 1.0 / self.direction_sigma)])
-        shape = (n_rows + n_prior + n_rot + n_dir, self.n_fixed + n_rot + n_dir)
+        shape = (n_rows + len(self.priors), len(self.free_s) + len(self.free_d))
         return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=shape).tocsr()
 
     def _rows_through(self, m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -387,43 +301,6 @@ class _Problem:
         anchored at or before m (their depth in the later camera goes through pair m's step)."""
         r = self.r
         return np.flatnonzero(r.pair == m), np.flatnonzero((self.j <= m) & (r.pair > m))
-
-    def _direction_columns(self, t, H, Hray, rows, cols, vals) -> None:
-        """d residual / d alpha_m: a pair's own rows through P = (x, 1) Z - s_m V_m, later rows through the depth
-        of the points they see (d Z_u = -s_m [R_mu^T E_m alpha]_z)."""
-        r, s, Rjt = self.r, t["s"], t["Rjt"]
-        for m in self.free_v:
-            own, later = self._rows_through(m)
-            c = Rjt[m, r.pair[later]][:, :, 2]  # (rows, 3): camera u's optical axis in camera m
-            dpred = np.concatenate([-s[m] * H[own] @ self.E[m], -s[m] * Hray[later, None] * (c @ self.E[m])])
-            idx = np.concatenate([own, later])
-            for a in range(2):
-                rows.append(idx), cols.append(np.full(len(idx), self.col_v[m] + a))
-                vals.append(-r.inv_sigma[idx] * dpred[:, a])
-
-    def _rotation_columns(self, t, Hray, rows, cols, vals) -> None:
-        """d residual / d delta_m: a pair's own rows through Q = (R_m exp(delta))^T P (d Q = Q x delta), later
-        rows through the point's depth, which R_m turns in frame m+1 (d Z_u = (R_{m+1,u} e_z x X_{m+1}) . delta)."""
-        r, s, d, Rjt = self.r, t["s"], t["d"], t["Rjt"]
-        K = len(self.log_s)
-        for m in self.free_r:
-            own, later = self._rows_through(m)
-            dpred = np.cross(t["G"][own], t["Q"][own])
-            if len(later) and m + 1 < K:
-                j = self.j[later]
-                # X_{m+1} = R_{j,m+1}^T B / d - sum_{k=j..m} s_k R_{k,m+1}^T V_k
-                moved = np.stack([Rjt[k, m + 1].T @ t["V"][k] * s[k] for k in range(m + 1)])  # (m+1, 3)
-                tail = np.flip(np.cumsum(np.flip(moved, 0), 0), 0)  # tail[j] = sum_{k=j..m}
-                X = np.einsum("rji,rj->ri", Rjt[j, m + 1], self.B_row[later]) / d[later, None] - tail[j]
-                c = Rjt[m + 1, r.pair[later]][:, :, 2]
-                dZ = np.cross(c, X)
-                dpred = np.concatenate([dpred, Hray[later, None] * dZ])
-                idx = np.concatenate([own, later])
-            else:
-                idx = own
-            for a in range(3):
-                rows.append(idx), cols.append(np.full(len(idx), self.col_r[m] + a))
-                vals.append(-r.inv_sigma[idx] * dpred[:, a])
 
 
 def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray, k: int,
@@ -439,16 +316,14 @@ def scan_step(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, l
     prob = _Problem(rows, R, V, log_s, log_d, free_s, np.zeros(len(log_d), bool), ())
     t = prob._terms(np.array([log_s[k]]))
     pred, *_ = prob.project(np.exp(np.asarray(candidates, np.float64))[:, None], t["Z"],
-                            t["e"] / t["d"], t["R"][rows.pair], t["V"][rows.pair])
+                            prob.e / t["d"], prob.R[rows.pair], prob.V[rows.pair])
     costs = np.log1p((rows.inv_sigma * (rows.n - pred) / CAUCHY_SCALE) ** 2).sum(1)
     return float(candidates[int(np.argmin(costs))])
 
 
 def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray, log_d: np.ndarray,
-                free_s: np.ndarray, free_d: np.ndarray, *, priors=(), free_r: np.ndarray | None = None,
-                rotation_prior: np.ndarray | None = None, rotation_sigma: float = 1.0,
-                free_v: np.ndarray | None = None, direction_prior: np.ndarray | None = None,
-                direction_sigma: float = 1.0, max_iterations: int = 6, tol: float = 1e-3) -> StepSolution:
+                free_s: np.ndarray, free_d: np.ndarray, *, priors=(),
+                options: StepOptions = StepOptions()) -> StepSolution:
     """Step lengths and patch depths of a window that explain its rows best (see the module docstring).
 
     Levenberg-Marquardt on the normal equations of the window (a few hundred unknowns: the patches' depths
@@ -463,39 +338,29 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             others. log_d: (P,) log inverse depths of the patches (1 / trajectory units), likewise.
         free_s: (K,) bool, pairs whose step is solved. free_d: (P,) bool, patches whose depth is solved.
         priors: :class:`StepPrior` residuals on the log steps.
-        free_r: (K,) bool, pairs whose rotation gets a correction delta (R_t -> R_t exp([delta]x), rad), held
-            near ``rotation_prior`` (K, 3) rad (default 0) by a residual (delta - prior) / ``rotation_sigma``
-            per component (None: every rotation fixed).
-        free_v: (K,) bool, pairs whose direction is solved (on the unit sphere), held near ``direction_prior``
-            (K, 3) unit (default: V) by a residual of the tangent-plane offset / ``direction_sigma`` (rad) per
-            component (None: every direction fixed).
-        max_iterations: LM iterations; tol: relative decrease of the robust cost at which it stops.
+        options: :class:`StepOptions` (iterations, tolerance).
     Returns:
         :class:`StepSolution`; the start unchanged when nothing is free or there are no rows.
     """
     from scipy.sparse import diags
     from scipy.sparse.linalg import spsolve
 
-    prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors, free_r, rotation_prior, rotation_sigma,
-                    free_v, direction_prior, direction_sigma)
+    prob = _Problem(rows, R, V, log_s, log_d, free_s, free_d, priors)
     x = prob.x0()
     if len(x) == 0 or len(rows) == 0:
-        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False, np.zeros(len(rows)),
-                            np.zeros((len(log_s), 3)), prob.V.copy())
-    robust = len(rows) + len(priors)  # the rows and the step priors are Cauchy; the pose priors quadratic
+        return StepSolution(prob.log_s, prob.log_d, float("nan"), float("nan"), 0, False, np.zeros(len(rows)))
 
-    def robust_cost(f):
-        c2 = CAUCHY_SCALE ** 2  # c^2 log(1 + f^2 / c^2): f^2 near zero, like the quadratic priors
-        return float(c2 * np.sum(np.log1p(f[:robust] ** 2 / c2)) + np.sum(f[robust:] ** 2))
+    def robust_cost(f):  # every residual, the rows' and the step priors', is Cauchy
+        c2 = CAUCHY_SCALE ** 2  # c^2 log(1 + f^2 / c^2): f^2 near zero
+        return float(c2 * np.sum(np.log1p(f ** 2 / c2)))
 
     f = prob.residuals(x)
     cost = start = robust_cost(f)
     lam, evaluations, converged = 1e-4, 1, False
     dense = len(x) <= DENSE_UNKNOWNS
-    for _ in range(max_iterations):
+    for _ in range(options.max_iterations):
         J = prob.jacobian(x)
-        w = np.ones(len(f))
-        w[:robust] = 1.0 / (1.0 + (f[:robust] / CAUCHY_SCALE) ** 2)  # Cauchy weights (residuals in expected errors)
+        w = 1.0 / (1.0 + (f / CAUCHY_SCALE) ** 2)  # Cauchy weights (residuals in expected errors)
         if dense:
             J = J.toarray()
             H = J.T @ (w[:, None] * J)
@@ -519,12 +384,10 @@ def solve_steps(rows: StepRows, R: np.ndarray, V: np.ndarray, log_s: np.ndarray,
             converged = True  # no step lowers the cost: a minimum
             break
         decrease = (cost - cost_new) / max(cost, 1e-300)
-        x, f, cost, lam = prob.fold(x + step), f_new, cost_new, max(lam / 3.0, 1e-7)
-        if decrease < tol:
+        x, f, cost, lam = x + step, f_new, cost_new, max(lam / 3.0, 1e-7)
+        if decrease < options.tol:
             converged = True
             break
-    log_s_new, log_d_new, _, _ = prob.unpack(x)
-    delta = so3_between(R, prob.R) if len(prob.free_r) else np.zeros((len(log_s), 3))  # folded in along the way
+    log_s_new, log_d_new = prob.unpack(x)
     n = len(f)
-    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)], delta,
-                        prob.V.copy())
+    return StepSolution(log_s_new, log_d_new, start / n, cost / n, evaluations, converged, f[: len(rows)])

@@ -17,7 +17,7 @@ VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpe
 DEFAULT_FPS = 10.0
 GT_MAX_DIFF = 0.02  # seconds, nearest-timestamp association (TUM's associate.py default)
 SYNTH_METADATA = "nfvo_synth.json"  # written by `nfvo synth` beside the layout it writes
-CALIBRATION_HINT = "pass `fx`/`fy`/`cx`/`cy` (pixels) or `fov` (degrees)"
+CALIBRATION_HINT = "pass `intrinsics` FX,FY,CX,CY (pixels) or `fov` (degrees)"
 
 
 @dataclass(frozen=True)
