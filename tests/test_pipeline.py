@@ -340,7 +340,7 @@ def test_refinement_outside_the_trust_region_keeps_the_layer_pose():
 def test_unknown_refine_is_refused():
     from nfvo.errors import NfvoError
 
-    with pytest.raises(NfvoError, match="`refine`"):
+    with pytest.raises(NfvoError, match="setting refine=bundle: choose one of patch, none"):
         Frontend(Camera(300.0, 300.0, 159.5, 119.5, 320, 240), TrackConfig(refine="bundle", flow="dis-fast"))
 
 
@@ -385,7 +385,7 @@ def test_groundtruth_flow_is_undefined_where_pixels_leave_the_view():
     f0 = SimpleNamespace(depth=depth, gt_pose=np.eye(4), path="f0")
     f1 = SimpleNamespace(depth=depth, gt_pose=T, path="f1")
     gray = np.tile(np.linspace(0, 255, 80, dtype=np.float32), (60, 1))
-    nf = groundtruth_normal_flow(f0, f1, gray, cam, cam)
+    nf = groundtruth_normal_flow(f0, f1, gray, cam)
     gone = np.zeros((60, 80), bool)
     gone[:, :10] = True  # their points land left of the image
     assert np.isnan(nf.flow[gone]).all() and not nf.mask[gone].any()

@@ -17,6 +17,7 @@ import click
 
 from nfvo.choices import LAYOUTS
 
+
 def _intrinsics(ctx, param, value):
     """``"FX[,FY,CX,CY]"`` -> (fx, fy, cx, cy) with None for what is not given; None when the option is not."""
     if value is None:

@@ -6,7 +6,6 @@ import dataclasses
 from pathlib import Path
 
 import click
-
 from click.core import ParameterSource
 
 from nfvo.choices import DEVICES, OUTPUT_FORMATS, SCALES

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.errors import SequenceError
+from nfvo.flow.infer import DEFAULT_MIN_GRADIENT, NormalFlow
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.warp import flow_from_depth, warp_image
@@ -42,6 +43,22 @@ class PairGroundTruth:
     grad_mask: np.ndarray
     eval_mask: np.ndarray
     T_rel: np.ndarray
+
+
+def normal_flow_from_depth(gray0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, T_rel: np.ndarray,
+                           camera: Camera, min_gradient: float = DEFAULT_MIN_GRADIENT):
+    """The pair's exact normal flow as the estimators give theirs (:class:`~nfvo.flow.infer.NormalFlow`, mask
+    ``min_gradient``, by default the estimators' threshold): an upper bound for the pipeline.
+
+    Arguments as in :func:`pair_ground_truth`. The optical ``flow`` is NaN where none is defined (occluded,
+    leaving the view): a zero there would read as a standing pixel to whatever tracks points by it."""
+    from nfvo.geometry.warp import gradient_direction, project_on_gradient
+
+    gt = pair_ground_truth(gray0, depth0, depth1, T_rel, camera, min_gradient=min_gradient)
+    g, mag = gradient_direction(gt.grad)
+    n = project_on_gradient(gt.flow, g, gt.grad_mask)
+    flow = np.where(gt.valid[..., None], gt.flow, np.float32(np.nan))
+    return NormalFlow(n, g, mag, gt.grad_mask, None, None, "groundtruth", flow)
 
 
 def pair_ground_truth(gray0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, T_rel: np.ndarray,

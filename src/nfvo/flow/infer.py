@@ -93,20 +93,6 @@ class NormalFlowEstimator:
         return NormalFlow(n, g, mag, mask, confidence, expected, self.method, flow if self.optical else None)
 
 
-def nflownet_flow(model, gray1: np.ndarray, gray2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """NFlowNet's refined optical flow (H, W, 2) px and expected |error of n.g| (H, W) px for one pair."""
-    import torch
-
-    init = None
-    if model.config.init == "dis":
-        from nfvo.flow.peers import dis_flow
-
-        init = torch.from_numpy(dis_flow(gray1, gray2, model.config.dis_preset)).permute(2, 0, 1)[None]
-    with torch.inference_mode():
-        flow, log_b = model(torch.from_numpy(gray1)[None, None], torch.from_numpy(gray2)[None, None], init)
-    return flow[0].permute(1, 2, 0).numpy(), torch.exp(log_b[0, 0]).numpy()
-
-
 def estimate_normal_flow(gray1, gray2, method: str = "nflownet", *, weights=None,
                          min_gradient: float = DEFAULT_MIN_GRADIENT) -> NormalFlow:
     """One-shot :class:`NormalFlowEstimator` call (loads the model each time; reuse an estimator in loops)."""

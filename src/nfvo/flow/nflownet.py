@@ -228,3 +228,16 @@ def load_nflownet(path=None) -> tuple[NFlowNet, dict]:
 def default_weights_path() -> Path:
     """The NFlowNet checkpoint shipped inside the package."""
     return checkpoint.shipped("nflownet.pt")
+
+
+def nflownet_flow(model: NFlowNet, gray1, gray2):
+    """NFlowNet's refined optical flow (H, W, 2) float32 px of frame 1 -> 2 and its expected |error of n.g| (H, W)
+    float32 px, for one pair of (H, W) float32 grey images 0-255 (numpy arrays in and out)."""
+    init = None
+    if model.config.init == "dis":
+        from nfvo.flow.peers import dis_flow
+
+        init = torch.from_numpy(dis_flow(gray1, gray2, model.config.dis_preset)).permute(2, 0, 1)[None]
+    with torch.inference_mode():
+        flow, log_b = model(torch.from_numpy(gray1)[None, None], torch.from_numpy(gray2)[None, None], init)
+    return flow[0].permute(1, 2, 0).numpy(), torch.exp(log_b[0, 0]).numpy()

@@ -48,8 +48,7 @@ class FlowMethod:
 
 
 def _nflownet(weights):
-    from nfvo.flow.infer import nflownet_flow
-    from nfvo.flow.nflownet import load_nflownet
+    from nfvo.flow.nflownet import load_nflownet, nflownet_flow
 
     model, _ = load_nflownet(weights)
     return lambda gray1, gray2: nflownet_flow(model, gray1, gray2)

@@ -175,7 +175,7 @@ def nflownet_loss(flow_pred, log_b, flow_gt, g, mask, nll_weight: float):
 
 def evaluate(model, pairs: list[Pair]) -> float:
     """Pixel-weighted PEE (docs/EVALUATION.md, top-30 % gradient mask) of the model on pairs (H, W, 2 flows)."""
-    from nfvo.flow.infer import nflownet_flow
+    from nfvo.flow.nflownet import nflownet_flow
     from nfvo.flow.pee import PEE
 
     acc = PEE()

@@ -1,39 +1,22 @@
-"""Poses from the frontend's pairs: how each pair's step length is decided and when a pose is final.
+"""Poses from the frontend's pairs: the scale policy, how each pair's step length is decided and when a pose is
+final.
 
 :class:`ChainBackend` chains every pair with its own step length (``scale`` = ``posenet``, ``gt`` or ``none``)
 and hands each pose out at once. :class:`WindowBackend` (``scale=window``) measures the step lengths of the
 last ``window`` frames against each other through shared patch depths (:mod:`nfvo.pose.steps`) and hands a
 pose out once its pair leaves the window. Where to change the window: :class:`WindowBackend` and its
-constants; which backend a setting gets: :func:`make_backend`.
+constants; which backend a setting gets: :func:`make_backend`; the step a pair starts with (PoseNet's, the
+ground truth's or 1): :func:`step_length`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
+from nfvo.geometry.lie import inverse
 from nfvo.pipeline.config import TrackConfig
-
-
-@dataclass(frozen=True)
-class FramePose:
-    """A final pose of one frame.
-
-    Attributes:
-        index: the frame's position in the sequence; timestamp: seconds.
-        T_wc: (4, 4) camera-to-world pose, trajectory units (metres where the scale is metric), camera axes x
-            right, y down, z forward; the first frame is the identity.
-        pair: the frontend's PairResult of the pair that ends at this frame, with the step length and T_rel
-            the trajectory used (None for the first frame).
-        window: the backend's diagnostics of the pair (empty for per-pair step lengths).
-    """
-
-    index: int
-    timestamp: float
-    T_wc: np.ndarray
-    pair: object | None = None
-    window: dict = field(default_factory=dict)
+from nfvo.pipeline.pair import FramePose
+from nfvo.pipeline.window import WindowBackend
 
 
 def chain(T_rels, T0: np.ndarray | None = None) -> np.ndarray:
@@ -42,6 +25,21 @@ def chain(T_rels, T0: np.ndarray | None = None) -> np.ndarray:
     for T in T_rels:
         poses.append(poses[-1] @ T)
     return np.stack(poses)
+
+
+def step_length(scale: str, f0, f1, prior, prev) -> float:
+    """Metres per frame of a pair: PoseNet's |V| (``posenet``; for ``window`` the prior the window starts from),
+    the ground truth's (``gt``; the previous step, else 1, where a frame has none), or 1 (``none``, and
+    ``window`` without PoseNet). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
+    None; prev: the previous pair's (t, Omega) or None."""
+    if scale == "gt":
+        if f0.gt_pose is None or f1.gt_pose is None:
+            step = 0.0 if prev is None else float(np.linalg.norm(prev[0]))
+            return step if step > 0 else 1.0
+        return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
+    if scale in ("posenet", "window") and prior is not None:
+        return float(np.linalg.norm(prior[0]))
+    return 1.0
 
 
 class ChainBackend:
@@ -77,7 +75,5 @@ class ChainBackend:
 def make_backend(config: TrackConfig, work_camera):
     """The backend for ``config.scale``: the window for ``window``, else per-pair chaining."""
     if config.scale == "window":
-        from nfvo.pipeline.window import WindowBackend
-
         return WindowBackend(config, work_camera)
     return ChainBackend()

@@ -32,6 +32,7 @@ from nfvo.errors import InputError, NfvoError
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
+from nfvo.pipeline.backend import step_length
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.pair import FAILED_POLICY, LayerPose, PairResult, Reference
 
@@ -281,21 +282,6 @@ def refine_pose(cfg: TrackConfig, sample, patches: np.ndarray, V: np.ndarray, Om
     return r.V, r.Omega, True
 
 
-def step_length(scale: str, f0, f1, prior, prev) -> float:
-    """Metres per frame of a pair: PoseNet's |V| (``posenet``; for ``window`` the prior the window starts from),
-    the ground truth's (``gt``; the previous step, else 1, where a frame has none), or 1 (``none``, and
-    ``window`` without PoseNet). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
-    None; prev: the previous pair's (t, Omega) or None."""
-    if scale == "gt":
-        if f0.gt_pose is None or f1.gt_pose is None:
-            step = 0.0 if prev is None else float(np.linalg.norm(prev[0]))
-            return step if step > 0 else 1.0
-        return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
-    if scale in ("posenet", "window") and prior is not None:
-        return float(np.linalg.norm(prior[0]))
-    return 1.0
-
-
 def degenerate_policy(V, scale: float, Om, flags, reliable: bool, prev, prev_reliable: bool):
     """The policy of the module docstring: (V (3,) unit or zero, scale, Omega (3,), policy name).
 
@@ -320,26 +306,19 @@ def degenerate_policy(V, scale: float, Om, flags, reliable: bool, prev, prev_rel
     return V / np.linalg.norm(V), scale, Om, "solved"
 
 
-def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, camera: Camera, work: Camera):
-    """NormalFlow from frame i's depth and the ground-truth relative pose, at the working resolution."""
+def groundtruth_normal_flow(f0, f1, gray0_work: np.ndarray, work: Camera):
+    """NormalFlow of the pair (two frames with depth and ground-truth poses) at the working resolution, with the
+    estimators' gradient threshold (:func:`nfvo.flow.groundtruth.normal_flow_from_depth`)."""
     import cv2
 
-    from nfvo.flow.infer import DEFAULT_MIN_GRADIENT, NormalFlow
-    from nfvo.geometry.warp import flow_from_depth, gradient_direction, image_gradient, project_on_gradient
+    from nfvo.flow.groundtruth import normal_flow_from_depth
 
     if f0.depth is None or f1.depth is None or f0.gt_pose is None or f1.gt_pose is None:
         raise InputError(f"{f0.path}: ground-truth normal flow needs depth and ground-truth poses for every frame")
     size = (work.width, work.height)
     d0, d1 = (d if d.shape[::-1] == size else cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
               for d in (f0.depth, f1.depth))
-    flow, valid = flow_from_depth(d0, inverse(f0.gt_pose) @ f1.gt_pose, work, d1)
-    g, mag = gradient_direction(image_gradient(gray0_work))
-    mask = valid & (mag >= DEFAULT_MIN_GRADIENT)
-    n = project_on_gradient(flow, g, mask)
-    # no optical flow where none is defined (occluded, leaving the view): flow_from_depth's zeros there would be
-    # read as a standing pixel by the window's patch tracking (a patch's mean flow) and drag its centre back
-    flow = np.where(valid[..., None], flow, np.float32(np.nan))
-    return NormalFlow(n, g, mag, mask, None, None, "groundtruth", flow)
+    return normal_flow_from_depth(gray0_work, d0, d1, inverse(f0.gt_pose) @ f1.gt_pose, work)
 
 
 # ----------------------------------------------------------------------------------------------- the frontend
@@ -409,7 +388,7 @@ class Frontend:
         """NormalFlow of the pair (two :class:`~nfvo.io.sequences.Frame`) at the working resolution."""
         g0, g1 = (self._work_gray(f) for f in (f0, f1))
         if self.flow_method == "groundtruth":
-            return groundtruth_normal_flow(f0, f1, g0, self.camera, self.work)
+            return groundtruth_normal_flow(f0, f1, g0, self.work)
         nf = self.flow(g0, g1)
         if self.scorer is not None:
             from nfvo.pose.sampling import with_scorer_confidence

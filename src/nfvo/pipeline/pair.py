@@ -1,5 +1,6 @@
 """What the frontend says about one frame pair: the layer's solution (:class:`LayerPose`), the trust region's
-reference start (:class:`Reference`) and the pair's final result (:class:`PairResult`, the rows of ``nfvo pose``)."""
+reference start (:class:`Reference`), the pair's final result (:class:`PairResult`, the rows of ``nfvo pose``) and
+a frame's final pose (:class:`FramePose`, what the backend hands out)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ import numpy as np
 
 FAILED_POLICY = "repeat-previous"  # the policy of a pair whose motion could not be measured
 FAILURE_FLAGS = ("too_few_pixels", "bad_start", "solver_error")
-_LAYER_FIELDS = ("loss", "violation_rate", "iterations", "converged", "reliable", "flags", "init")
 
 
 @dataclass(frozen=True)
@@ -85,10 +85,35 @@ class PairResult:
     refined: bool = False
     ms: dict = field(default_factory=dict)
 
-    def __getattr__(self, name):
-        if name in _LAYER_FIELDS:
-            return getattr(self.layer, name)
-        raise AttributeError(name)
+    # the layer's diagnostics, read as the pair's own
+    @property
+    def loss(self) -> float:
+        return self.layer.loss
+
+    @property
+    def violation_rate(self) -> float:
+        return self.layer.violation_rate
+
+    @property
+    def iterations(self) -> int:
+        return self.layer.iterations
+
+    @property
+    def converged(self) -> bool:
+        return self.layer.converged
+
+    @property
+    def reliable(self) -> bool:
+        return self.layer.reliable
+
+    @property
+    def flags(self) -> tuple[str, ...]:
+        return self.layer.flags
+
+    @property
+    def init(self) -> str:
+        """The start the layer's solution came from."""
+        return self.layer.init
 
     @property
     def failed(self) -> bool:
@@ -123,3 +148,23 @@ _COLUMNS = {
     "refined": lambda p: p.refined,
 }
 CSV_COLUMNS = tuple(_COLUMNS)
+
+
+@dataclass(frozen=True)
+class FramePose:
+    """A final pose of one frame.
+
+    Attributes:
+        index: the frame's position in the sequence; timestamp: seconds.
+        T_wc: (4, 4) camera-to-world pose, trajectory units (metres where the scale is metric), camera axes x
+            right, y down, z forward; the first frame is the identity.
+        pair: the frontend's PairResult of the pair that ends at this frame, with the step length and T_rel
+            the trajectory used (None for the first frame).
+        window: the backend's diagnostics of the pair (empty for per-pair step lengths).
+    """
+
+    index: int
+    timestamp: float
+    T_wc: np.ndarray
+    pair: object | None = None
+    window: dict = field(default_factory=dict)

@@ -1,5 +1,5 @@
 """The pipeline over a sequence: frames -> (prefetched) normal flow and what it alone gives -> frontend ->
-backend -> final poses, in order, one per frame (:class:`PoseStream`, :func:`iter_poses`).
+backend -> final poses, in order, one per frame (:class:`PoseStream`).
 
 A pose is handed out once the backend will not change it again (a fixed lag: at once for per-pair step
 lengths, after the window has moved past it for ``scale=window``). :meth:`PoseStream.state` is a JSON-ready
@@ -15,9 +15,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from nfvo.errors import InputError
-from nfvo.pipeline.backend import FramePose, make_backend
+from nfvo.pipeline.backend import make_backend
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
+from nfvo.pipeline.pair import FramePose
 
 # pairs whose flow is computed ahead, each in a thread of its own: with one, a frame whose flow costs more than
 # its solve (KITTI's wide frames) left the solving thread waiting; two keep both cores of a 2-core machine busy
@@ -155,9 +156,3 @@ class PoseStream:
         self._out.extend(poses)
         while self._out:
             yield self._out.popleft()
-
-
-def iter_poses(seq, config: TrackConfig | None = None, **kwargs) -> PoseStream:
-    """A :class:`PoseStream` over ``seq`` (keyword arguments as its constructor's)."""
-    return PoseStream(seq, config or TrackConfig(), **kwargs)
-

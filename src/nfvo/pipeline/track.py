@@ -1,4 +1,4 @@
-"""``track``: a sequence's trajectory, streamed to a file and resumable; ``pair_results``: its pairs alone.
+"""``track``: a sequence's trajectory, streamed to a file and resumable; ``pair_rows``: its pairs alone.
 
 Streaming: one line per final pose is appended (and flushed) to ``OUT.partial``; every few poses a checkpoint
 (the stream's state and the counts so far) goes to ``OUT.partial.state.json``; at the end ``OUT.partial`` is
@@ -18,11 +18,10 @@ from dataclasses import asdict, dataclass, field
 
 from nfvo.choices import OUTPUT_FORMATS
 from nfvo.errors import InputError, NfvoError
-from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
 from nfvo.pipeline.output import RunFiles, pose_line
-from nfvo.pipeline.pair import CSV_COLUMNS
+from nfvo.pipeline.pair import CSV_COLUMNS, FramePose
 from nfvo.pipeline.stream import PoseStream, StreamState
 
 CHECKPOINT_SECONDS = 2.0  # a lagging backend's state is larger: checkpoint it at most this often

@@ -30,8 +30,7 @@ import numpy as np
 
 from nfvo.geometry.lie import so3_exp
 from nfvo.geometry.motion import discrete_from_velocity, gradient_rows
-from nfvo.pipeline.backend import FramePose
-from nfvo.pipeline.pair import PairResult
+from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.steps import (
     LOG_D_LIMIT,
     TURN_EVIDENCE,
