@@ -63,6 +63,8 @@ def main() -> int:
     from rich.table import Table
 
     from nfvo.pose import cheirality_pose
+    from nfvo.pose.cheirality import LayerOptions
+    from nfvo.pose.penalties import Gelu
 
     torch.set_num_threads(args.threads)
     console = Console(width=140)
@@ -90,8 +92,8 @@ def main() -> int:
                  *err(resB, slice(None))))
     k = max(1, min(args.peer_pairs, B))
     sl = slice(0, k)
-    wallP, cpuP, resP = timed(lambda: cheirality_pose(n[sl], g[sl], xy[sl], V0[sl], Om0[sl], penalty="gelu",
-                                                       method="paper"), 1)
+    paper = LayerOptions(Gelu(), method="paper")
+    wallP, cpuP, resP = timed(lambda: cheirality_pose(n[sl], g[sl], xy[sl], V0[sl], Om0[sl], options=paper), 1)
     rows.append(("paper (GELU, L-BFGS)", k, wallP * 1000 / k, cpuP * 1000 / k,
                  float(resP.iterations.float().mean()), *err(resP, sl)))
 

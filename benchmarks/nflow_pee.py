@@ -57,7 +57,7 @@ def _estimators(extra: list[str]) -> list[tuple[str, object]]:
 def _score(seq, frames: tuple[int, int], rows) -> dict:
     """PEE accumulators per row, NFlowNet's per-pixel (error, expected error, forward-backward error) on the
     evaluation mask, the photometric check and the flow statistics, one pair at a time."""
-    from nfvo.flow.confidence_features import forward_backward_error
+    from nfvo.flow.confidence.features import forward_backward_error
     from nfvo.flow.groundtruth import photometric_check
     from nfvo.flow.pee import PEE, projection_error
     from nfvo.geometry.warp import evaluation_mask

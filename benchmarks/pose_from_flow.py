@@ -103,7 +103,7 @@ class Sources:
 
 def pair_data(name, seq, i, sources: Sources, cache: Path):
     """Per-pixel arrays of the pair's candidate pixels for every source (cached on disk)."""
-    from nfvo.flow.confidence_features import forward_backward_error
+    from nfvo.flow.confidence.features import forward_backward_error
     from nfvo.geometry.warp import gradient_direction
 
     stem = f"{name.replace(' ', '_')}_{i:06d}"
@@ -232,7 +232,8 @@ def _solve_patch(inputs):
 def _solve_layer(inputs, penalty):
     import torch
 
-    from nfvo.pose.cheirality import cheirality_pose
+    from nfvo.pose.cheirality import LayerOptions, cheirality_pose
+    from nfvo.pose.penalties import get_penalty
 
     N = max(len(x[3]) for x in inputs)
     B = len(inputs)
@@ -248,7 +249,7 @@ def _solve_layer(inputs, penalty):
         mask[b, :len(n)] = True
     V0 = torch.from_numpy(np.array([x[8] for x in inputs]))
     O0 = torch.from_numpy(np.array([x[9] for x in inputs]))
-    res = cheirality_pose(nt, gt_, xyt, V0, O0, mask=mask, weights=wt, penalty=penalty)
+    res = cheirality_pose(nt, gt_, xyt, V0, O0, mask=mask, weights=wt, options=LayerOptions(get_penalty(penalty)))
     return res.V.numpy(), res.Omega.numpy()
 
 

@@ -131,6 +131,8 @@ def main() -> int:
     from rich.table import Table
 
     from nfvo.pose import cheirality_pose, epipolar_pose
+    from nfvo.pose.cheirality import LayerOptions
+    from nfvo.pose.penalties import Gelu
 
     torch.set_num_threads(args.threads)
     console = Console(width=150)
@@ -158,7 +160,7 @@ def main() -> int:
             "cheirality-OF": lambda: cheirality_pose(n_of, g, xy, V0, Om0, mask=mask),  # noqa: B023
             "epipolar-OF": lambda: epipolar_pose(u_of.float(), xy, V0, Om0, mask=mask),  # noqa: B023
             "paper-NF": lambda: cheirality_pose(n_nf[sub], g[sub], xy[sub], V0[sub], Om0[sub], mask=mask[sub],  # noqa: B023
-                                                penalty="gelu", method="paper"),
+                                                options=LayerOptions(Gelu(), method="paper")),
         }
         for name, run in runs.items():
             t = time.perf_counter()

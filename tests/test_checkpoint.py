@@ -31,8 +31,8 @@ def _posenet():
 
 def _confidence():
     from nfvo.flow.confidence import load_confidence, save_confidence
-    from nfvo.flow.confidence_calibration import Calibration
-    from nfvo.flow.confidence_net import make_net
+    from nfvo.flow.confidence.calibration import Calibration
+    from nfvo.flow.confidence.net import make_net
 
     torch.manual_seed(0)
     net = make_net(8).eval()

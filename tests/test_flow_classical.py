@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from conftest import sinusoid_texture
 from nfvo.flow.classical import classical_flow, classical_normal_flow, derivative_normal_flow
+from nfvo.flow.opencv import optical_flow
 from nfvo.flow.pee import PEE, projection_error
-from nfvo.flow.peers import optical_flow
 from nfvo.geometry.warp import evaluation_mask, gradient_direction, image_gradient, normal_flow_from_flow
 
 H, W = 120, 160

@@ -14,9 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nfvo.flow import confidence as C
-from nfvo.flow import confidence_train as T
-from nfvo.flow.confidence_calibration import Calibration, isotonic_calibration
-from nfvo.flow.confidence_features import FEATURES, flow_features, forward_backward_error
+from nfvo.flow.confidence import train as T
+from nfvo.flow.confidence.calibration import Calibration, isotonic_calibration
+from nfvo.flow.confidence.features import FEATURES, flow_features, forward_backward_error
 from nfvo.metrics.ranking import ause, roc_auc, sparsification
 
 torch = pytest.importorskip("torch")
@@ -28,7 +28,7 @@ def _scorer(shipped: bool):
             pytest.skip("no shipped confidence weights")
         return C.load_confidence()
     torch.manual_seed(0)
-    from nfvo.flow.confidence_net import make_net
+    from nfvo.flow.confidence.net import make_net
 
     return C.ConfidenceScorer(make_net().eval(), Calibration(), {})
 

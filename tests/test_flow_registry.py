@@ -36,7 +36,7 @@ def test_flags_match_what_the_estimator_returns(method):
 
 def test_compute_flow_is_the_methods_own_flow():
     from nfvo.flow.classical import classical_flow
-    from nfvo.flow.peers import dis_flow, farneback_flow
+    from nfvo.flow.opencv import dis_flow, farneback_flow
 
     a, b = _pair()
     np.testing.assert_array_equal(registry.compute_flow("dis-medium", a, b), dis_flow(a, b, "medium"))

@@ -94,8 +94,8 @@ def _synthetic_pixels(V, Om, N=3000, seed=0):
 
 @pytest.mark.parametrize("V", [[0.0, 0.0, 1.0], [0.9, 0.1, 0.3], [-0.2, 0.6, -0.7]])
 def test_search_starts_and_layer_recover_the_motion(V):
-    from nfvo.pose.init import Start, rotation_given_translation, search_starts, solve_multistart
     from nfvo.pose.sampling import PixelSample
+    from nfvo.pose.starts import Start, rotation_given_translation, search_starts, solve_multistart
 
     V = np.array(V) / np.linalg.norm(V)
     Om = np.array([0.01, -0.02, 0.005])
@@ -181,8 +181,8 @@ def test_rotation_trust_region_rejects_far_solutions():
 
 def test_a_start_the_rank_prefers_to_every_solution_is_kept():
     from nfvo.pipeline.pair import Reference
-    from nfvo.pose.init import Start
     from nfvo.pose.sampling import PixelSample
+    from nfvo.pose.starts import Start
 
     V, Om = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.01, 0.0])
     n, g, xy = _synthetic_pixels(V, Om)
@@ -256,7 +256,7 @@ def test_essential_start_recovers_real_tartanair_motion(shared_data):
     """Exact flow from P000's depth and poses: the five-point start gives the ground-truth T_rel, in nfvo's
     convention (camera t+1 in camera t's frame), not OpenCV's inverse."""
     from nfvo.flow.groundtruth import TartanAirSequence
-    from nfvo.pose.init import essential_start
+    from nfvo.pose.starts import essential_start
 
     seq = TartanAirSequence(shared_data("tartanair", "P000"))
     for i in (20, 85):
@@ -269,7 +269,7 @@ def test_essential_start_recovers_real_tartanair_motion(shared_data):
 
 
 def test_essential_start_fails_cleanly_without_parallax():
-    from nfvo.pose.init import essential_start
+    from nfvo.pose.starts import essential_start
 
     K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
     assert essential_start(np.zeros((240, 320, 2), np.float32), np.ones((240, 320)), K) is None
@@ -278,7 +278,7 @@ def test_essential_start_fails_cleanly_without_parallax():
 
 def test_essential_start_is_deterministic_for_a_seed():
     """Noisy flow of a known motion: the RANSAC start is repeatable per seed and close to the motion."""
-    from nfvo.pose.init import essential_start
+    from nfvo.pose.starts import essential_start
 
     cam = Camera(300.0, 300.0, 159.5, 119.5, 320, 240)
     rng = np.random.default_rng(3)

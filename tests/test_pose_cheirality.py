@@ -9,9 +9,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from nfvo.choices import PENALTIES
 from nfvo.geometry.motion import A_matrix, B_matrix, gradient_rows
 from nfvo.pose import cheirality_pose
-from nfvo.pose.cheirality import PENALTIES
+from nfvo.pose import penalties as P
+from nfvo.pose.cheirality import LayerOptions
+from nfvo.pose.penalties import Gelu, SmoothHinge2, get_penalty
 from nfvo.synth.points import random_motion_problem
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -66,7 +69,7 @@ def test_noisy_normal_flow_accuracy():
 def test_refines_a_poor_start_and_beats_the_literal_paper_layer():
     (n, g, xy, V0, Om0), V, Om = scene(2, 3000, start_deg=5.0, seed=2)
     ours, _ = errors(cheirality_pose(n, g, xy, V0, Om0), V, Om)
-    paper, _ = errors(cheirality_pose(n, g, xy, V0, Om0, penalty="gelu", method="paper"), V, Om)
+    paper, _ = errors(cheirality_pose(n, g, xy, V0, Om0, options=LayerOptions(Gelu(), method="paper")), V, Om)
     assert ours.max() < 1.5
     assert paper.median() > 2 * ours.median()  # the negative-GELU dip rewards small positive rho: biased
 
@@ -107,7 +110,7 @@ def test_gradcheck_implicit_backward():
     smooth penalty, noisy data so that the minimiser is isolated)."""
     (n, g, xy, V0, Om0), _, _ = scene(1, 300, start_deg=3.0, noise=0.1, seed=7, dtype=torch.float64)
     w = 0.5 + torch.rand(1, 300, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
-    kw = dict(penalty="smooth_hinge2", tau=0.05, damping=0.0, tol=1e-14, max_iter=200)
+    kw = dict(options=LayerOptions(SmoothHinge2(tau=0.05), damping=0.0, tol=1e-14, max_iter=200))
 
     def layer(n_, w_):
         res = cheirality_pose(n_, g, xy, V0, Om0, weights=w_, **kw)
@@ -126,7 +129,7 @@ def test_gradcheck_implicit_backward():
 
 def test_gradient_matches_finite_differences_per_pixel():
     (n, g, xy, V0, Om0), _, _ = scene(1, 400, start_deg=3.0, noise=0.1, seed=9, dtype=torch.float64)
-    kw = dict(penalty="smooth_hinge2", tau=0.05, damping=0.0, tol=1e-14, max_iter=200)
+    kw = dict(options=LayerOptions(SmoothHinge2(tau=0.05), damping=0.0, tol=1e-14, max_iter=200))
     nn = n.clone().requires_grad_(True)
     res = cheirality_pose(nn, g, xy, V0, Om0, **kw)
     loss = res.V[0, 0] + 2 * res.Omega[0, 1]
@@ -152,7 +155,7 @@ def test_start_gets_no_gradient_and_hinge2_backward_is_finite():
 @pytest.mark.parametrize("penalty", PENALTIES)
 def test_every_penalty_runs_and_reports(penalty):
     (n, g, xy, V0, Om0), V, Om = scene(2, 2000, start_deg=2.0, noise=0.05, seed=11)
-    res = cheirality_pose(n, g, xy, V0, Om0, penalty=penalty)
+    res = cheirality_pose(n, g, xy, V0, Om0, options=LayerOptions(get_penalty(penalty)))
     assert torch.isfinite(res.V).all() and torch.isfinite(res.Omega).all()
     assert res.loss.shape == (2,) and res.iterations.min() >= 1
     if penalty != "gelu":
@@ -193,8 +196,8 @@ def test_bad_shapes_raise():
     (n, g, xy, V0, Om0), _, _ = scene(1, 100)
     with pytest.raises(ValueError):
         cheirality_pose(n, g[..., :1], xy, V0, Om0)
-    with pytest.raises(ValueError):
-        cheirality_pose(n, g, xy, V0, Om0, penalty="relu")
+    with pytest.raises(ValueError, match="the cheirality layer takes a penalty of"):
+        cheirality_pose(n, g, xy, V0, Om0, options=LayerOptions(get_penalty("l2", registry=P.EPIPOLAR)))
 
 
 @settings(max_examples=8, deadline=None)
@@ -204,7 +207,8 @@ def test_scaling_the_flow_scales_omega_only(c, seed):
     scale s both scale by c, so the objective is invariant. The smooth hinge has one minimiser; the plain hinge
     is flat (loss ~1e-24) over a region where the solver may stop anywhere (seed 20, c = 4: 4e-5 rad apart)."""
     (n, g, xy, V0, Om0), _, _ = scene(1, 1500, start_deg=3.0, noise=0.05, seed=seed, dtype=torch.float64)
-    ref = cheirality_pose(n, g, xy, V0, Om0, tol=1e-13, max_iter=100, penalty="smooth_hinge2")
-    res = cheirality_pose(c * n, g, xy, V0, c * Om0, tol=1e-13, max_iter=100, penalty="smooth_hinge2")
+    options = LayerOptions(SmoothHinge2(), tol=1e-13, max_iter=100)
+    ref = cheirality_pose(n, g, xy, V0, Om0, options=options)
+    res = cheirality_pose(c * n, g, xy, V0, c * Om0, options=options)
     torch.testing.assert_close(res.V, ref.V, atol=1e-6, rtol=0)
     torch.testing.assert_close(res.Omega, c * ref.Omega, atol=1e-6 * c, rtol=0)

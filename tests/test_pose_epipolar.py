@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 
 from nfvo.pose import epipolar_pose
+from nfvo.pose.cheirality import LayerOptions
+from nfvo.pose.penalties import L2, Cauchy
 from nfvo.synth.points import random_motion_problem
 
 
@@ -38,8 +40,8 @@ def test_noisy_flow_and_the_sign_from_cheirality():
 
 def test_robust_penalty_and_paper_solver_run():
     (u, xy, V0, Om0), V, Om = flow_scene(2, 2000, noise=0.05, seed=2)
-    for kw in (dict(penalty="cauchy"), dict(method="paper")):
-        te, _ = errors(epipolar_pose(u, xy, V0, Om0, **kw), V, Om)
+    for options in (LayerOptions(Cauchy()), LayerOptions(L2(), method="paper")):
+        te, _ = errors(epipolar_pose(u, xy, V0, Om0, options=options), V, Om)
         assert te.max() < 3.0
 
 
@@ -48,7 +50,8 @@ def test_gradcheck_flow_and_weights():
     w = 0.5 + torch.rand(1, 200, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
 
     def layer(u_, w_):
-        res = epipolar_pose(u_, xy, V0, Om0, weights=w_, damping=0.0, tol=1e-14, max_iter=100)
+        res = epipolar_pose(u_, xy, V0, Om0, weights=w_,
+                            options=LayerOptions(L2(), damping=0.0, tol=1e-14, max_iter=100))
         return res.V, res.Omega
 
     inputs = (u.clone().requires_grad_(True), w.clone().requires_grad_(True))

@@ -1,5 +1,5 @@
 """nfvo.pose.penalties: each penalty's derivative and curvature against finite differences of its value, the
-registries against nfvo.choices, and the old string entry points of the layers."""
+registries against nfvo.choices, and the penalties as objects (their softness a field)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import torch
 
 from nfvo.choices import PENALTIES
 from nfvo.pose import penalties as P
-from nfvo.pose.cheirality import penalty_terms, penalty_value
 
 ALL = {**P.CHEIRALITY, **P.EPIPOLAR}
 TAUS = (0.05, 0.5)
@@ -34,16 +33,16 @@ def test_registries_name_the_choices():
     with pytest.raises(ValueError, match="unknown penalty 'relu'; choose one of \\('smooth_hinge2'"):
         P.get_penalty("relu")
     with pytest.raises(ValueError, match="choose one of \\('l2', 'cauchy'\\)"):
-        P.get_penalty("hinge2", P.EPIPOLAR)
+        P.get_penalty("hinge2", registry=P.EPIPOLAR)
 
 
 @pytest.mark.parametrize("tau", TAUS)
 @pytest.mark.parametrize("name", ALL)
 def test_value_and_derivative_against_finite_differences(name, tau):
-    pen, Z = ALL[name], _grid(tau)
-    phi, dphi, curv = pen.terms(Z, tau)
-    np.testing.assert_allclose(phi, pen.value(Z, tau), rtol=1e-12, atol=1e-15)
-    d1, _ = _fd(lambda z: pen.value(z, tau), Z)
+    pen, Z = ALL[name](tau=tau), _grid(tau)
+    phi, dphi, curv = pen.terms(Z)
+    np.testing.assert_allclose(phi, pen.value(Z), rtol=1e-12, atol=1e-15)
+    d1, _ = _fd(pen.value, Z)
     np.testing.assert_allclose(dphi, d1, rtol=1e-6, atol=1e-8)
     assert torch.isfinite(curv).all() and (curv >= 0).all()
     assert pen.nonnegative == bool((phi >= 0).all())
@@ -54,23 +53,27 @@ def test_curvatures_against_finite_differences(tau):
     """Exact phi'' for hinge2, smooth_hinge2 and l2; |phi''| + 1e-6 for gelu; the IRLS weight phi'/z for
     cauchy; the stated forms of the soft-hinge penalties from finite differences of the soft hinge h itself."""
     Z = _grid(tau)
-    first = {name: _fd(lambda z, p=pen: p.value(z, tau), Z)[0] for name, pen in ALL.items()}
-    second = {name: _fd(lambda z, p=pen: p.value(z, tau), Z)[1] for name, pen in ALL.items()}
-    curv = {name: pen.terms(Z, tau)[2] for name, pen in ALL.items()}
+    pens = {name: cls(tau=tau) for name, cls in ALL.items()}
+    first = {name: _fd(pen.value, Z)[0] for name, pen in pens.items()}
+    second = {name: _fd(pen.value, Z)[1] for name, pen in pens.items()}
+    curv = {name: pen.terms(Z)[2] for name, pen in pens.items()}
     for name in ("hinge2", "smooth_hinge2", "l2"):
         np.testing.assert_allclose(curv[name], second[name], rtol=1e-4, atol=1e-4, err_msg=name)
     np.testing.assert_allclose(curv["gelu"], second["gelu"].abs() + 1e-6, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(curv["cauchy"], first["cauchy"] / Z, rtol=1e-5, atol=1e-8)
-    dh, d2h = _fd(lambda z: P.L1Hinge().value(z, tau), Z)
-    h = P.L1Hinge().value(Z, tau)
+    dh, d2h = _fd(P.L1Hinge(tau=tau).value, Z)
+    h = P.L1Hinge(tau=tau).value(Z)
     np.testing.assert_allclose(curv["l1_hinge"], torch.maximum(d2h, dh / Z.abs().clamp(min=tau)), rtol=1e-4,
                                atol=1e-4)
     np.testing.assert_allclose(curv["cauchy_hinge"], 2 * dh**2 / (1 + h * h), rtol=1e-6, atol=1e-8)
 
 
 @pytest.mark.parametrize("name", PENALTIES)
-def test_the_string_entry_points_are_the_objects(name):
+def test_a_penalty_by_name_is_its_object(name):
     z = torch.linspace(-2, 2, 41, dtype=torch.float64)
-    for a, b in zip(penalty_terms(z, name, 0.1), P.CHEIRALITY[name].terms(z, 0.1), strict=True):
+    by_name, obj = P.get_penalty(name, 0.1), P.CHEIRALITY[name](tau=0.1)
+    assert by_name == obj and by_name.tau == 0.1 and P.get_penalty(name).tau == 1e-3
+    for a, b in zip(by_name.terms(z), obj.terms(z), strict=True):
         assert torch.equal(a, b)
-    assert torch.equal(penalty_value(z, name, 0.1), P.CHEIRALITY[name].value(z, 0.1))
+    if name not in ("hinge2", "gelu"):  # neither has a softness
+        assert not torch.equal(by_name.value(z), P.get_penalty(name, 0.5).value(z))

@@ -39,7 +39,7 @@ def train_confidence_cmd(run_dir, real, train_frames, textures, calib_frames, sy
     from pathlib import Path
 
     from nfvo.errors import NfvoError
-    from nfvo.flow.confidence_train import ConfidenceTrainConfig, train_confidence
+    from nfvo.flow.confidence.train import ConfidenceTrainConfig, train_confidence
 
     if real and train_frames[0] < calib_frames[1] and calib_frames[0] < train_frames[1]:
         raise NfvoError(f"--train-frames {train_frames} overlap --calib-frames {calib_frames}")

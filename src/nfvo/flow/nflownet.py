@@ -235,7 +235,7 @@ def nflownet_flow(model: NFlowNet, gray1, gray2):
     float32 px, for one pair of (H, W) float32 grey images 0-255 (numpy arrays in and out)."""
     init = None
     if model.config.init == "dis":
-        from nfvo.flow.peers import dis_flow
+        from nfvo.flow.opencv import dis_flow
 
         init = torch.from_numpy(dis_flow(gray1, gray2, model.config.dis_preset)).permute(2, 0, 1)[None]
     with torch.inference_mode():

@@ -72,10 +72,10 @@ def _derivative(gray1, gray2):
 
 
 def _opencv(method: str):
-    """``optical_flow(gray1, gray2, method)`` of :mod:`nfvo.flow.peers` as a flow function (H, W, 2 px)."""
+    """``optical_flow(gray1, gray2, method)`` of :mod:`nfvo.flow.opencv` as a flow function (H, W, 2 px)."""
 
     def flow(gray1, gray2):
-        from nfvo.flow.peers import optical_flow as peer_flow
+        from nfvo.flow.opencv import optical_flow as peer_flow
 
         return peer_flow(gray1, gray2, method)
 

@@ -67,7 +67,7 @@ class Pair:
 
 
 def _make_pair(gray1, gray2, flow, valid, init_method: str) -> Pair:
-    from nfvo.flow.peers import dis_flow
+    from nfvo.flow.opencv import dis_flow
 
     init = dis_flow(gray1, gray2, "medium") if init_method == "dis" else None
     return Pair(gray1.astype(np.float32), gray2.astype(np.float32), flow.astype(np.float32), valid, init,

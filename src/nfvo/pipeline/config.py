@@ -22,7 +22,7 @@ class TrackConfig:
             shipped, else ``dis-medium``; ``groundtruth`` = from depth and ground-truth poses (an upper bound
             for evaluation only).
         flow_weights: NFlowNet checkpoint (None: shipped).
-        init: start of the cheirality layer (:data:`nfvo.choices.INITS`, :mod:`nfvo.pose.init`).
+        init: start of the cheirality layer (:data:`nfvo.choices.INITS`, :mod:`nfvo.pose.starts`).
         scale: step lengths (:data:`nfvo.choices.SCALES`): ``window`` (measured against each other through
             patch depths shared over the last ``window`` frames, :mod:`nfvo.pipeline.backend`; the first step is
             PoseNet's where PoseNet is loaded, else 1), ``posenet`` (|V| of PoseNet, pair by pair), ``gt`` (from

@@ -85,7 +85,7 @@ def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
         prev: the previous pair's (t (3,) metres/frame, Omega (3,) rad/frame), or None.
     """
     from nfvo.pose.cheirality import MIN_PIXELS
-    from nfvo.pose.init import Start, rotation_start, search_starts
+    from nfvo.pose.starts import Start, rotation_start, search_starts
 
     V, O, names = [], [], []
 
@@ -121,10 +121,10 @@ def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
 
 
 def essential_evidence(cfg: TrackConfig, nf, K: np.ndarray, seed: int):
-    """The essential start of the pair for ``init`` essential or auto (:func:`nfvo.pose.init.essential_start` on
+    """The essential start of the pair for ``init`` essential or auto (:func:`nfvo.pose.starts.essential_start` on
     the flow's own optical flow, pixels ranked by the flow's confidence, else its gradient; K (3, 3) pixels of
     the working frames), or None."""
-    from nfvo.pose.init import essential_start
+    from nfvo.pose.starts import essential_start
 
     if cfg.init not in ("essential", "auto") or nf.flow is None:
         return None
@@ -191,11 +191,13 @@ def solve_layer(cfg: TrackConfig, sample, start, ref: Reference | None, rank=Non
     """
     import torch
 
-    from nfvo.pose.init import solve_multistart
+    from nfvo.pose.cheirality import LayerOptions
+    from nfvo.pose.penalties import get_penalty
+    from nfvo.pose.starts import solve_multistart
 
     try:
         with torch.inference_mode():  # nothing here is differentiated: no autograd bookkeeping per operation
-            res, k = solve_multistart(sample, start, max_iter=cfg.max_iter, penalty=cfg.penalty)
+            res, k = solve_multistart(sample, start, LayerOptions(get_penalty(cfg.penalty), max_iter=cfg.max_iter))
     except RuntimeError:  # a numerical failure of the solver (e.g. torch.linalg): one lost pair, not the run
         return LayerPose.failed("solver_error")
     V, Omega = res.V.double().numpy(), res.Omega.double().numpy()

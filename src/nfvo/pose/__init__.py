@@ -1,12 +1,13 @@
-"""Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, inits.
+"""Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, the starts.
 
-``cheirality_pose``, ``epipolar_pose`` and ``PoseResult`` are loaded on first use, so that importing this
-package does not import torch.
+``cheirality_pose``, ``epipolar_pose``, ``LayerOptions`` and ``PoseResult`` are loaded on first use, so that
+importing this package does not import torch.
 """
 
 _LAZY = {
     "cheirality_pose": "nfvo.pose.cheirality",
-    "PoseResult": "nfvo.pose.cheirality",
+    "PoseResult": "nfvo.pose.layer",
+    "LayerOptions": "nfvo.pose.layer",
     "epipolar_pose": "nfvo.pose.epipolar",
 }
 __all__ = sorted(_LAZY)

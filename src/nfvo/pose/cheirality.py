@@ -21,73 +21,13 @@ reach n, the per-pixel weights, g and xy. The start (V0, Omega0) only picks the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
-from nfvo.choices import PENALTIES
 from nfvo.geometry.motion import gradient_rows, tangent_basis
-from nfvo.pose.penalties import get_penalty
-
-METHODS = ("lm", "paper")
-MIN_PIXELS = 30
-
-
-@dataclass
-class PoseResult:
-    """Output of :func:`cheirality_pose` / :func:`nfvo.pose.epipolar.epipolar_pose`, batched over B pairs.
-
-    Attributes:
-        V: (B, 3) unit translation direction, camera frame at t (x right, y down, z forward). For pairs
-            flagged ``pure_rotation``, ``no_motion`` or ``too_few_pixels`` it is the normalised start: the data
-            do not determine it.
-        Omega: (B, 3) rotation, rad/frame, camera frame at t.
-        loss: (B,) objective at the solution (weighted mean penalty).
-        loss_start: (B,) objective at the start (better of the two signs).
-        violation_rate: (B,) weighted fraction of valid pixels with rho < 0 at the solution.
-        iterations: (B,) solver iterations.
-        converged: (B,) bool, the stopping test was met before the iteration limit.
-        sign: (B,) +1 if V lies in the basin of V0, -1 if in that of -V0.
-        valid_pixels: (B,) number of pixels used (mask, finite, weight > 0).
-        too_few_pixels, no_motion, pure_rotation, bad_start: (B,) bool degeneracy flags.
-        reliable: (B,) bool: not degenerate, violation rate <= max_violation and the loss fell.
-    """
-
-    V: torch.Tensor
-    Omega: torch.Tensor
-    loss: torch.Tensor
-    loss_start: torch.Tensor
-    violation_rate: torch.Tensor
-    iterations: torch.Tensor
-    converged: torch.Tensor
-    sign: torch.Tensor
-    valid_pixels: torch.Tensor
-    too_few_pixels: torch.Tensor
-    no_motion: torch.Tensor
-    pure_rotation: torch.Tensor
-    bad_start: torch.Tensor
-    reliable: torch.Tensor
-
-    @property
-    def degenerate(self) -> torch.Tensor:
-        """(B,) bool: any degeneracy flag."""
-        return self.too_few_pixels | self.no_motion | self.pure_rotation | self.bad_start
-
-    def __getitem__(self, i) -> dict:
-        """Pair i as a dict of Python scalars/lists (for printing / JSON)."""
-        return {f.name: getattr(self, f.name)[i].tolist() for f in fields(self)}
-
-
-# ----------------------------------------------------------------------------------------------- penalties
-def penalty_terms(z: torch.Tensor, penalty: str, tau: float):
-    """Penalty phi(z), phi'(z) and a non-negative curvature c(z) ~ phi''(z) for the LM normal equations, of
-    z = -rho / s (positive = violated, any shape); the penalties are those of :mod:`nfvo.pose.penalties`."""
-    return get_penalty(penalty).terms(z, tau)
-
-
-def penalty_value(z: torch.Tensor, penalty: str, tau: float) -> torch.Tensor:
-    """phi(z) alone, built from differentiable torch ops (used for the implicit backward and L-BFGS)."""
-    return get_penalty(penalty).value(z, tau)
+from nfvo.pose.layer import METHODS, MIN_PIXELS, LayerOptions, PoseResult  # noqa: F401  (the layer's API)
+from nfvo.pose.penalties import CHEIRALITY, Penalty
 
 
 # ----------------------------------------------------------------------------------------------- geometry
@@ -143,27 +83,30 @@ def prepare(n, g, xy, weights, valid, scale_of) -> _Data:
 
 
 # ----------------------------------------------------------------------------------------------- models
-class CheiralityModel:
-    """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward.
+class PenaltyModel:
+    """What a layer's model shares: its data, its penalty and the residual scale s (B, 1), 1 where s is 0.
 
-    The solver's interface (shared with the epipolar model): ``z(V, Om)`` for K candidates at once,
-    ``jac(cache)`` the ambient Jacobian (B, 6, N) in (V, Omega), ``second(cache, coef)`` the ambient
-    second-derivative term sum_n coef_n d^2 z_n / d(V, Omega)^2 (B, 6, 6), ``terms(z)`` the penalty.
+    The solver's interface, which each model completes: ``z(V, Om)`` for K candidates at once, ``jac(cache)``
+    the ambient Jacobian (B, 6, N) in (V, Omega), ``second(cache, coef)`` the ambient second-derivative term
+    sum_n coef_n d^2 z_n / d(V, Omega)^2 (B, 6, 6), ``terms(z)`` the penalty.
     """
 
     sign_free = False
 
-    def __init__(self, d: _Data, penalty: str, tau: float):
-        self.d, self.penalty, self.tau = d, penalty, tau
-        self.phi = get_penalty(penalty)
+    def __init__(self, d: _Data, penalty: Penalty):
+        self.d, self.phi = d, penalty
         self.positive = self.phi.nonnegative  # log f exists
         self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))  # (B, 1)
 
     def terms(self, z):
-        return self.phi.terms(z, self.tau)
+        return self.phi.terms(z)
 
     def value(self, z):
-        return self.phi.value(z, self.tau)
+        return self.phi.value(z)
+
+
+class CheiralityModel(PenaltyModel):
+    """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward."""
 
     def z(self, V, Om):
         """z (B, K, N) at K candidates V, Om (B, K, 3), and intermediates (t = a.V, r = n - b.Omega)."""
@@ -350,7 +293,7 @@ def solve_paper(model, V0, Om0, max_iter: int = 300, inner_iter: int = 100, clip
     full = model.d
     for i in range(V0.shape[0]):
         sub = _Data(**{k: getattr(full, k)[i : i + 1] for k in ("a", "b", "n", "w", "s", "valid", "count")})
-        m = type(model)(sub, model.penalty, model.tau)
+        m = type(model)(sub, model.phi)
         V = V0[i : i + 1].clone().requires_grad_(True)
         Om = Om0[i : i + 1].clone().requires_grad_(True)
         total, conv = 0, False
@@ -409,9 +352,10 @@ class _ImplicitPose(torch.autograd.Function):
 
 
 # ----------------------------------------------------------------------------------------------- entry
-def _tolerances(dtype, tol, xtol):
+def _tolerances(dtype, o: LayerOptions):
     double = dtype == torch.float64
-    return (1e-10 if double else 1e-6) if tol is None else tol, (1e-12 if double else 1e-4) if xtol is None else xtol
+    return ((1e-10 if double else 1e-6) if o.tol is None else o.tol,
+            (1e-12 if double else 1e-4) if o.xtol is None else o.xtol)
 
 
 def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
@@ -425,13 +369,15 @@ def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
             raise ValueError(f"expected {name} (B, N) like n; got {tuple(t.shape)}")
 
 
-def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol, damping, min_pixels,
-               max_violation, pure_rotation_tol, no_motion_tol, sign_ratio=0.5) -> PoseResult:
+def solve_pose(build, inputs, valid, V0, Omega0, options: LayerOptions) -> PoseResult:
     """Shared forward of the cheirality and epipolar layers (see :func:`cheirality_pose`).
 
     ``build(*inputs, valid) -> model``; ``inputs`` are per-pixel tensors with batch first (None allowed),
     differentiable ones get implicit gradients.
     """
+    o = options
+    tol, xtol = _tolerances(inputs[0].dtype, o)
+    method, max_iter, damping, sign_ratio = o.method, o.max_iter, o.damping, o.sign_ratio
     ref = inputs[0]
     dtype, dev = ref.dtype, ref.device
     B = ref.shape[0]
@@ -445,8 +391,8 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol,
         fallback_V = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=dev).expand(B, 3)
         V0 = torch.where(bad_start[:, None], fallback_V, V0 / v0norm.clamp(min=torch.finfo(dtype).tiny))
         Om0 = torch.where(bad_start[:, None], torch.zeros_like(Om0), Om0)
-        too_few = count < min_pixels
-        no_motion = ~too_few & (scale <= no_motion_tol)
+        too_few = count < o.min_pixels
+        no_motion = ~too_few & (scale <= o.no_motion_tol)
         trust = ~(too_few | no_motion)
         if not bool(trust.all()):
             valid = valid & trust[:, None]  # degenerate pairs: no pixels, so the solver leaves them at once
@@ -474,13 +420,13 @@ def solve_pose(build, inputs, valid, V0, Omega0, *, method, max_iter, tol, xtol,
         V = model.orient(V, Om)
         sign = torch.where((V * V0).sum(1) < 0, -1, 1)
         viol = model.violations(V, Om)
-        pure_rot = trust & (model.translational_ratio(V, Om) < pure_rotation_tol)
+        pure_rot = trust & (model.translational_ratio(V, Om) < o.pure_rotation_tol)
         finite = torch.isfinite(V).all(1) & torch.isfinite(Om).all(1) & torch.isfinite(f)
         keep = trust & finite & ~pure_rot  # pairs whose V is a solution (and that get gradients)
         V = torch.where(keep[:, None], V, V0)
         Om = torch.where((trust & finite)[:, None], Om, torch.where(no_motion[:, None], 0 * Om0, Om0))
         f = torch.where(trust & finite, f, torch.where(torch.isfinite(f_start), f_start, 0 * f_start))
-        reliable = keep & ~bad_start & (viol <= max_violation) & (f <= f_start)
+        reliable = keep & ~bad_start & (viol <= o.max_violation) & (f <= f_start)
     present = [x is not None for x in inputs]
     tensors = [x for x in inputs if x is not None]
     if torch.is_grad_enabled() and any(x.requires_grad for x in tensors):
@@ -501,27 +447,12 @@ def _abs_n(n, g, a, b):
     return n.abs()
 
 
-def cheirality_pose(
-    n: torch.Tensor,
-    g: torch.Tensor,
-    xy: torch.Tensor,
-    V0: torch.Tensor,
-    Omega0: torch.Tensor,
-    mask: torch.Tensor | None = None,
-    weights: torch.Tensor | None = None,
-    *,
-    penalty: str = "hinge2",
-    tau: float = 1e-3,
-    method: str = "lm",
-    max_iter: int = 40,
-    tol: float | None = None,
-    xtol: float | None = None,
-    damping: float = 1e-7,
-    min_pixels: int = MIN_PIXELS,
-    max_violation: float = 0.1,
-    pure_rotation_tol: float = 0.02,
-    no_motion_tol: float = 1e-9,
-) -> PoseResult:
+CHEIRALITY_OPTIONS = LayerOptions()  # the layer's defaults: the hinge, Levenberg-Marquardt
+
+
+def cheirality_pose(n: torch.Tensor, g: torch.Tensor, xy: torch.Tensor, V0: torch.Tensor, Omega0: torch.Tensor,
+                    mask: torch.Tensor | None = None, weights: torch.Tensor | None = None,
+                    options: LayerOptions = CHEIRALITY_OPTIONS) -> PoseResult:
     """Relative pose (unit V, Omega) from normal flow by the cheirality constraint, batched and differentiable.
 
     Args:
@@ -532,21 +463,7 @@ def cheirality_pose(
         Omega0: (B, 3) start rotation, rad/frame, camera frame at t.
         mask: (B, N) bool, pixels to use (for variable N per pair); non-finite pixels are dropped anyway.
         weights: (B, N) >= 0 per-pixel weights of the penalty terms; weight 0 leaves the solution unchanged.
-        penalty: one of ``hinge2`` (default: max(0, -rho/s)^2, exactly flat where rho >= 0),
-            ``smooth_hinge2`` (C-infinity, for second derivatives everywhere), ``l1_hinge``, ``cauchy_hinge``,
-            ``gelu`` (the paper's literal choice; biased towards small positive rho).
-        tau: softness of the smooth penalties, in units of s = median |n|.
-        method: ``lm`` (default: batched Levenberg-Marquardt on the sphere x R^3) or ``paper`` (alternating
-            L-BFGS with strong Wolfe, 100 iterations a block, 300 in all, gradients clipped at 100).
-        max_iter: LM iteration limit. tol: relative loss change at which LM stops (default 1e-10 in
-            float64, 1e-6 in float32); xtol: step (rad of V, rad/frame of Omega) at which it stops (default
-            1e-12 in float64, 1e-4 in float32 - far below the accuracy the data allow).
-        damping: relative damping of the Hessian in the implicit backward (its condition number is ~1e7).
-        min_pixels: fewer valid pixels than this flags ``too_few_pixels`` and returns the start.
-        max_violation: ``reliable`` requires a violation rate at the solution at most this.
-        pure_rotation_tol: mean |derotated n| / mean |n| below this flags ``pure_rotation`` (V undetermined:
-            the normalised start is returned for V).
-        no_motion_tol: median |n| at or below this flags ``no_motion`` (V0 direction and Omega = 0 returned).
+        options: :class:`LayerOptions` (penalty, solver, tolerances, degeneracy thresholds).
 
     Returns:
         :class:`PoseResult`; ``V`` and ``Omega`` carry implicit gradients to n, weights, g and xy when those
@@ -566,17 +483,11 @@ def cheirality_pose(
         >>> bool(angle < 2.0), bool(res.reliable[0])
         (True, True)
     """
-    if penalty not in PENALTIES:
-        raise ValueError(f"unknown penalty {penalty!r}; choose one of {PENALTIES}")
+    if type(options.penalty) not in CHEIRALITY.values():
+        raise ValueError(f"the cheirality layer takes a penalty of {tuple(CHEIRALITY)}, got {options.penalty!r}")
     _check_shapes(n, g, xy, V0, Omega0, mask, weights, "g")
-    tol, xtol = _tolerances(n.dtype, tol, xtol)
 
     def build(n_, g_, xy_, w_, valid_):
-        return CheiralityModel(prepare(n_, g_, xy_, w_, valid_, _abs_n), penalty, tau)
+        return CheiralityModel(prepare(n_, g_, xy_, w_, valid_, _abs_n), options.penalty)
 
-    valid = valid_mask(n, g, xy, mask, weights)
-    return solve_pose(
-        build, (n, g, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol, xtol=xtol,
-        damping=damping, min_pixels=min_pixels, max_violation=max_violation,
-        pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
-    )
+    return solve_pose(build, (n, g, xy, weights), valid_mask(n, g, xy, mask, weights), V0, Omega0, options)

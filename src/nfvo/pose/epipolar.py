@@ -17,18 +17,18 @@ from __future__ import annotations
 import torch
 
 from nfvo.pose.cheirality import (
-    MIN_PIXELS,
+    LayerOptions,
+    PenaltyModel,
     PoseResult,
     _check_shapes,
     _Data,
     _dotk,
-    _tolerances,
     solve_pose,
     valid_mask,
 )
-from nfvo.pose.penalties import EPIPOLAR, get_penalty
+from nfvo.pose.penalties import EPIPOLAR, L2
 
-EPIPOLAR_PENALTIES = tuple(EPIPOLAR)
+EPIPOLAR_OPTIONS = LayerOptions(penalty=L2())  # the epipolar layer's default: least squares
 
 
 def _prepare_flow(flow, xy, weights, valid) -> _Data:
@@ -53,22 +53,10 @@ def _prepare_flow(flow, xy, weights, valid) -> _Data:
     return _Data(a=a, b=b, n=flow.transpose(1, 2), w=w, s=s, valid=valid, count=valid.sum(1))
 
 
-class EpipolarModel:
+class EpipolarModel(PenaltyModel):
     """z_i = e_i / s with e = (u - B Omega) x (A V); same interface as CheiralityModel."""
 
     sign_free = True
-
-    def __init__(self, d: _Data, penalty: str, tau: float):
-        self.d, self.penalty, self.tau = d, penalty, tau
-        self.phi = get_penalty(penalty, EPIPOLAR)
-        self.positive = self.phi.nonnegative  # log f exists
-        self.s = torch.where(d.s > 0, d.s, torch.ones_like(d.s))
-
-    def terms(self, z):
-        return self.phi.terms(z, self.tau)
-
-    def value(self, z):
-        return self.phi.value(z, self.tau)
 
     def _parts(self, V, Om):
         """m = A V and d = u - B Omega, components (B, K, N) each, for K candidates V, Om (B, K, 3)."""
@@ -122,26 +110,9 @@ class EpipolarModel:
         return num / den
 
 
-def epipolar_pose(
-    flow: torch.Tensor,
-    xy: torch.Tensor,
-    V0: torch.Tensor,
-    Omega0: torch.Tensor,
-    mask: torch.Tensor | None = None,
-    weights: torch.Tensor | None = None,
-    *,
-    penalty: str = "l2",
-    tau: float = 0.1,
-    method: str = "lm",
-    max_iter: int = 40,
-    tol: float | None = None,
-    xtol: float | None = None,
-    damping: float = 1e-7,
-    min_pixels: int = MIN_PIXELS,
-    max_violation: float = 0.1,
-    pure_rotation_tol: float = 0.02,
-    no_motion_tol: float = 1e-9,
-) -> PoseResult:
+def epipolar_pose(flow: torch.Tensor, xy: torch.Tensor, V0: torch.Tensor, Omega0: torch.Tensor,
+                  mask: torch.Tensor | None = None, weights: torch.Tensor | None = None,
+                  options: LayerOptions = EPIPOLAR_OPTIONS) -> PoseResult:
     """Relative pose (unit V, Omega) from optical flow by the differential epipolar constraint.
 
     Args:
@@ -149,23 +120,18 @@ def epipolar_pose(
         xy: (B, N, 2) calibrated coordinates of the pixels in frame t.
         V0, Omega0: (B, 3) start (V any scale; Omega rad/frame), camera frame at t.
         mask, weights: (B, N) as in :func:`nfvo.pose.cheirality_pose`.
-        penalty: ``l2`` (default) or ``cauchy`` (robust, scale ``tau`` in units of s = median |u|).
-        Others: as in :func:`nfvo.pose.cheirality_pose`.
+        options: :class:`nfvo.pose.cheirality.LayerOptions`; the penalty ``L2()`` (default) or ``Cauchy(tau)``
+            (robust, scale ``tau`` in units of s = median |u|).
 
     Returns:
         :class:`nfvo.pose.cheirality.PoseResult`; differentiable (implicit backward) in flow, weights, xy.
     """
-    if penalty not in EPIPOLAR_PENALTIES:
-        raise ValueError(f"unknown penalty {penalty!r}; choose one of {EPIPOLAR_PENALTIES}")
+    if type(options.penalty) not in EPIPOLAR.values():
+        raise ValueError(f"the epipolar layer takes a penalty of {tuple(EPIPOLAR)}, got {options.penalty!r}")
     _check_shapes(flow[..., 0], flow, xy, V0, Omega0, mask, weights, "flow")
-    tol, xtol = _tolerances(flow.dtype, tol, xtol)
 
     def build(flow_, xy_, w_, valid_):
-        return EpipolarModel(_prepare_flow(flow_, xy_, w_, valid_), penalty, tau)
+        return EpipolarModel(_prepare_flow(flow_, xy_, w_, valid_), options.penalty)
 
     valid = valid_mask(flow[..., 0] + flow[..., 1], flow, xy, mask, weights)
-    return solve_pose(
-        build, (flow, xy, weights), valid, V0, Omega0, method=method, max_iter=max_iter, tol=tol, xtol=xtol,
-        damping=damping, min_pixels=min_pixels, max_violation=max_violation,
-        pure_rotation_tol=pure_rotation_tol, no_motion_tol=no_motion_tol,
-    )
+    return solve_pose(build, (flow, xy, weights), valid, V0, Omega0, options)

@@ -315,10 +315,12 @@ def solve_layer(n, g, xy, w, V0, Om0, *, max_iter: int = 30, penalty: str = "hin
     with ok = reliable, not degenerate, finite and (limit_deg) within the rotation trust region around Omega0."""
     import torch
 
-    from nfvo.pose.cheirality import cheirality_pose
+    from nfvo.pose.cheirality import LayerOptions, cheirality_pose
+    from nfvo.pose.penalties import get_penalty
 
     with torch.no_grad():
-        res = cheirality_pose(n, g, xy, V0, Om0, weights=w, max_iter=max_iter, penalty=penalty)
+        res = cheirality_pose(n, g, xy, V0, Om0, weights=w,
+                              options=LayerOptions(get_penalty(penalty), max_iter=max_iter))
     ok = res.reliable & ~res.degenerate & torch.isfinite(res.V).all(1) & torch.isfinite(res.Omega).all(1)
     if limit_deg is not None:
         ok &= torch.linalg.norm(res.Omega - Om0, dim=1) <= np.radians(limit_deg)

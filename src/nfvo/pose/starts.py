@@ -172,17 +172,17 @@ class Start:
     names: list[str]
 
 
-def solve_multistart(sample, start: Start, **layer_options):
-    """Run the cheirality layer from every start in one batch; return (PoseResult row dict, winner index).
+def solve_multistart(sample, start: Start, options=None):
+    """Run the cheirality layer from every start in one batch; return (PoseResult, winner index).
 
     Args:
         sample: :class:`~nfvo.pose.sampling.PixelSample` (calibrated units).
         start: the starts.
-        layer_options: passed to :func:`nfvo.pose.cheirality.cheirality_pose`.
+        options: :class:`~nfvo.pose.cheirality.LayerOptions` (None: its defaults).
     """
     import torch
 
-    from nfvo.pose.cheirality import cheirality_pose
+    from nfvo.pose.cheirality import LayerOptions, cheirality_pose
 
     K = len(start.names)
     n = torch.from_numpy(sample.n).expand(K, -1)
@@ -190,7 +190,7 @@ def solve_multistart(sample, start: Start, **layer_options):
     xy = torch.from_numpy(sample.xy).expand(K, -1, -1)
     w = torch.from_numpy(sample.weights).expand(K, -1)
     res = cheirality_pose(n, g, xy, torch.from_numpy(start.V).float(), torch.from_numpy(start.Omega).float(),
-                          weights=w, **layer_options)
+                          weights=w, options=LayerOptions() if options is None else options)
     loss = torch.where(torch.isfinite(res.loss), res.loss, torch.full_like(res.loss, float("inf")))
     k = int(torch.argmin(loss))
     return res, k

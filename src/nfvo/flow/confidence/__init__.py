@@ -5,10 +5,10 @@ sees matters more than the mean error (DIS-medium's best 50 % by true error give
 ~20 deg). NFlowNet has its own error head; the scorer gives the same to an external flow (OpenCV DIS,
 classical, Farneback: :func:`nfvo.flow.registry.scorable_methods`).
 
-The parts, one module each: the per-pixel evidence it sees (:mod:`nfvo.flow.confidence_features`), the
-network (:mod:`nfvo.flow.confidence_net`, ~44k parameters, predicting log b, the Laplace scale of the error of
+The parts, one module each: the per-pixel evidence it sees (:mod:`nfvo.flow.confidence.features`), the
+network (:mod:`nfvo.flow.confidence.net`, ~44k parameters, predicting log b, the Laplace scale of the error of
 n.g in pixels), the calibration of b to the mean absolute normal-flow error in pixels
-(:mod:`nfvo.flow.confidence_calibration`), the training (:mod:`nfvo.flow.confidence_train`), and the ranking
+(:mod:`nfvo.flow.confidence.calibration`), the training (:mod:`nfvo.flow.confidence.train`), and the ranking
 metrics that judge it (:mod:`nfvo.metrics.ranking`). ``confidence = 1 / (1 + expected_error)`` as for NFlowNet
 (:class:`nfvo.flow.infer.NormalFlow`).
 
@@ -29,8 +29,8 @@ import numpy as np
 
 from nfvo import checkpoint
 from nfvo.errors import ModelError, NfvoError
-from nfvo.flow.confidence_calibration import Calibration
-from nfvo.flow.confidence_features import FEATURES, flow_features
+from nfvo.flow.confidence.calibration import Calibration
+from nfvo.flow.confidence.features import FEATURES, flow_features
 from nfvo.flow.registry import compute_flow
 
 CHECKPOINT_FORMAT = "nfvo-confidence"
@@ -86,7 +86,7 @@ def load_confidence(path=None) -> ConfidenceScorer:
                          "train it again with `nfvo train confidence`")
 
     def build():
-        from nfvo.flow.confidence_net import make_net
+        from nfvo.flow.confidence.net import make_net
 
         net = make_net(state["width"])
         net.load_state_dict({k: v.float() for k, v in state["state_dict"].items()})

@@ -12,14 +12,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from nfvo.flow.confidence_features import FEATURES
+from nfvo.flow.confidence.features import FEATURES
 
 LOG_B_MIN, LOG_B_MAX = math.log(0.01), math.log(100.0)
 
 
 class ConfidenceNet(nn.Module):
     """A three-scale U-Net (full, 1/2, 1/4 resolution): features (B, C, H, W) of
-    :func:`nfvo.flow.confidence_features.flow_features` -> log b (B, 1, H, W), b in pixels of n.g error."""
+    :func:`nfvo.flow.confidence.features.flow_features` -> log b (B, 1, H, W), b in pixels of n.g error."""
 
     def __init__(self, channels: int = len(FEATURES), width: int = 16):
         super().__init__()

@@ -1,10 +1,10 @@
 """Training of the confidence scorer: Laplace NLL of the normal-flow error of external flows, then calibration.
 
-The scorer (:class:`nfvo.flow.confidence_net.ConfidenceNet`) predicts log b, the Laplace scale of the error of
+The scorer (:class:`nfvo.flow.confidence.net.ConfidenceNet`) predicts log b, the Laplace scale of the error of
 n.g in pixels, trained by the negative log-likelihood log b + |e| / b with e = n_hat.g - n.g against exact
 ground truth (real pairs from depth + pose, rendered pairs), on the flows of every method in ``sources`` and on
 copies of them with injected outliers (:func:`corrupt_flow`). b is then calibrated on held-out pairs
-(:func:`nfvo.flow.confidence_calibration.isotonic_calibration`) and the rankings are scored by AUSE against
+(:func:`nfvo.flow.confidence.calibration.isotonic_calibration`) and the rankings are scored by AUSE against
 the forward-backward and gradient baselines (:mod:`nfvo.metrics.ranking`).
 """
 
@@ -20,8 +20,8 @@ import numpy as np
 
 from nfvo.errors import NfvoError
 from nfvo.flow.confidence import ConfidenceScorer, save_confidence
-from nfvo.flow.confidence_calibration import Calibration, isotonic_calibration
-from nfvo.flow.confidence_features import flow_features, forward_backward_error
+from nfvo.flow.confidence.calibration import Calibration, isotonic_calibration
+from nfvo.flow.confidence.features import flow_features, forward_backward_error
 from nfvo.flow.pee import projection_error
 from nfvo.flow.registry import compute_flow, scorable_methods
 from nfvo.geometry.warp import gradient_direction
@@ -176,7 +176,7 @@ def train_confidence(cfg: ConfidenceTrainConfig, out_path, log_path=None, on_pro
     import cv2
     import torch
 
-    from nfvo.flow.confidence_net import make_net
+    from nfvo.flow.confidence.net import make_net
 
     unknown = [s for s in cfg.sources if s not in scorable_methods()]
     if unknown:
