@@ -64,8 +64,8 @@ class PairResult:
         scale: metres per frame applied to V (1 for ``scale=none``).
         Omega: (3,) rad/frame, camera frame at i.
         T_rel: (4, 4) pose of camera j in camera i's frame as chained.
-        layer: the cheirality layer's solution; its ``loss``, ``violation_rate``, ``iterations``,
-            ``converged``, ``reliable``, ``flags`` and ``init`` (which start won) read as the pair's own.
+        layer: the cheirality layer's solution and diagnostics (``loss``, ``violation_rate``, ``iterations``,
+            ``converged``, ``reliable``, ``flags``, ``init``: which start won).
         policy: what the chain used (``solved``, ``static``, ``pure-rotation``, ``prior``, ``repeat-previous``).
         valid_pixels: pixels the layer used. refined: the patch-depth refinement's pose was taken.
         ms: per-stage milliseconds.
@@ -85,40 +85,10 @@ class PairResult:
     refined: bool = False
     ms: dict = field(default_factory=dict)
 
-    # the layer's diagnostics, read as the pair's own
-    @property
-    def loss(self) -> float:
-        return self.layer.loss
-
-    @property
-    def violation_rate(self) -> float:
-        return self.layer.violation_rate
-
-    @property
-    def iterations(self) -> int:
-        return self.layer.iterations
-
-    @property
-    def converged(self) -> bool:
-        return self.layer.converged
-
-    @property
-    def reliable(self) -> bool:
-        return self.layer.reliable
-
-    @property
-    def flags(self) -> tuple[str, ...]:
-        return self.layer.flags
-
-    @property
-    def init(self) -> str:
-        """The start the layer's solution came from."""
-        return self.layer.init
-
     @property
     def failed(self) -> bool:
         """The pair's motion could not be measured (its pose repeats the previous pair's)."""
-        return self.policy == FAILED_POLICY and any(f in FAILURE_FLAGS for f in self.flags)
+        return self.policy == FAILED_POLICY and any(f in FAILURE_FLAGS for f in self.layer.flags)
 
     def row(self) -> dict:
         """Flat dict for CSV / JSON (keys :data:`CSV_COLUMNS`)."""
@@ -142,9 +112,9 @@ _COLUMNS = {
     "vx": lambda p: float(p.V[0]), "vy": lambda p: float(p.V[1]), "vz": lambda p: float(p.V[2]),
     "scale": lambda p: p.scale,
     "wx": lambda p: float(p.Omega[0]), "wy": lambda p: float(p.Omega[1]), "wz": lambda p: float(p.Omega[2]),
-    "loss": lambda p: p.loss, "violation_rate": lambda p: p.violation_rate, "iterations": lambda p: p.iterations,
-    "converged": lambda p: p.converged, "reliable": lambda p: p.reliable, "flags": lambda p: "|".join(p.flags),
-    "init": lambda p: p.init, "policy": lambda p: p.policy, "valid_pixels": lambda p: p.valid_pixels,
+    "loss": lambda p: p.layer.loss, "violation_rate": lambda p: p.layer.violation_rate,
+    "iterations": lambda p: p.layer.iterations, "converged": lambda p: p.layer.converged,
+    "reliable": lambda p: p.layer.reliable, "flags": lambda p: "|".join(p.layer.flags), "init": lambda p: p.layer.init, "policy": lambda p: p.policy, "valid_pixels": lambda p: p.valid_pixels,
     "refined": lambda p: p.refined,
 }
 CSV_COLUMNS = tuple(_COLUMNS)

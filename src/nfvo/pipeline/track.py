@@ -76,9 +76,9 @@ class _Counts:
 
     def add(self, pose: FramePose) -> None:
         pair = pose.pair
-        self.flags.update(pair.flags)
+        self.flags.update(pair.layer.flags)
         self.policies.update([pair.policy])
-        self.inits.update([pair.init])
+        self.inits.update([pair.layer.init])
         self.refined += pair.refined
         self.failed += pair.failed
         if pose.window:

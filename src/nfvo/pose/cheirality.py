@@ -104,6 +104,20 @@ class PenaltyModel:
     def value(self, z):
         return self.phi.value(z)
 
+    def objective(self, V, Om):
+        """Weighted mean penalty (B,) at V, Om (B, 3); differentiable."""
+        z, _ = self.z(V[:, None], Om[:, None])
+        return (self.d.w * self.value(z[:, 0])).sum(1)
+
+    @staticmethod
+    def bilinear_second(cross):
+        """The (B, 6, 6) second-derivative term of a z bilinear in (V, Omega) from its V-Omega block (B, 3, 3)
+        (the V-V and Omega-Omega blocks vanish)."""
+        S = torch.zeros(cross.shape[0], 6, 6, dtype=cross.dtype, device=cross.device)
+        S[:, :3, 3:] = cross
+        S[:, 3:, :3] = cross.transpose(1, 2)
+        return S
+
 
 class CheiralityModel(PenaltyModel):
     """z_i = -rho_i / s with rho = (a.V)(n - b.Omega); used by the LM solver and the implicit backward."""
@@ -120,17 +134,8 @@ class CheiralityModel(PenaltyModel):
         return torch.cat([self.d.a * (-r / self.s)[:, None], self.d.b * (t / self.s)[:, None]], 1)
 
     def second(self, cache, coef):
-        """z is bilinear: d^2 z / dV dOmega = a b^T / s (the V-V and Omega-Omega blocks vanish)."""
-        cross = (self.d.a * (coef / self.s)[:, None]) @ self.d.b.transpose(1, 2)
-        S = torch.zeros(coef.shape[0], 6, 6, dtype=coef.dtype, device=coef.device)
-        S[:, :3, 3:] = cross
-        S[:, 3:, :3] = cross.transpose(1, 2)
-        return S
-
-    def objective(self, V, Om):
-        """Weighted mean penalty (B,) at V, Om (B, 3); differentiable."""
-        z, _ = self.z(V[:, None], Om[:, None])
-        return (self.d.w * self.value(z[:, 0])).sum(1)
+        """z is bilinear: d^2 z / dV dOmega = a b^T / s."""
+        return self.bilinear_second((self.d.a * (coef / self.s)[:, None]) @ self.d.b.transpose(1, 2))
 
     def orient(self, V, Om):
         """The sign of V is fixed by the objective itself."""
@@ -369,6 +374,17 @@ def _check_shapes(n, field, xy, V0, Omega0, mask, weights, field_name):
             raise ValueError(f"expected {name} (B, N) like n; got {tuple(t.shape)}")
 
 
+def _clean_starts(V0, Omega0, dtype):
+    """(V0 unit, Omega0, bad_start (B,) bool) in ``dtype``, detached: a start with a non-finite entry or a zero
+    V0 becomes (+z, 0) and is flagged."""
+    V0, Om0 = V0.detach().to(dtype), Omega0.detach().to(dtype)
+    v0norm = V0.norm(dim=1, keepdim=True)
+    bad_start = ~(torch.isfinite(V0).all(1) & torch.isfinite(Om0).all(1) & (v0norm[:, 0] > 0))
+    fallback_V = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=V0.device).expand(V0.shape[0], 3)
+    V0 = torch.where(bad_start[:, None], fallback_V, V0 / v0norm.clamp(min=torch.finfo(dtype).tiny))
+    return V0, torch.where(bad_start[:, None], torch.zeros_like(Om0), Om0), bad_start
+
+
 def solve_pose(build, inputs, valid, V0, Omega0, options: LayerOptions) -> PoseResult:
     """Shared forward of the cheirality and epipolar layers (see :func:`cheirality_pose`).
 
@@ -378,19 +394,10 @@ def solve_pose(build, inputs, valid, V0, Omega0, options: LayerOptions) -> PoseR
     o = options
     tol, xtol = _tolerances(inputs[0].dtype, o)
     method, max_iter, damping, sign_ratio = o.method, o.max_iter, o.damping, o.sign_ratio
-    ref = inputs[0]
-    dtype, dev = ref.dtype, ref.device
-    B = ref.shape[0]
     with torch.no_grad():
         model = build(*inputs, valid)
         count, scale = model.d.count, model.d.s[:, 0]
-        V0 = V0.detach().to(dtype)
-        Om0 = Omega0.detach().to(dtype)
-        v0norm = V0.norm(dim=1, keepdim=True)
-        bad_start = ~(torch.isfinite(V0).all(1) & torch.isfinite(Om0).all(1) & (v0norm[:, 0] > 0))
-        fallback_V = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=dev).expand(B, 3)
-        V0 = torch.where(bad_start[:, None], fallback_V, V0 / v0norm.clamp(min=torch.finfo(dtype).tiny))
-        Om0 = torch.where(bad_start[:, None], torch.zeros_like(Om0), Om0)
+        V0, Om0, bad_start = _clean_starts(V0, Omega0, inputs[0].dtype)
         too_few = count < o.min_pixels
         no_motion = ~too_few & (scale <= o.no_motion_tol)
         trust = ~(too_few | no_motion)

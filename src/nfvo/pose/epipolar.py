@@ -80,15 +80,8 @@ class EpipolarModel(PenaltyModel):
         """d^2 e / dV dOmega = -a_y b_x^T + a_x b_y^T (e is bilinear)."""
         a, b = self.d.a, self.d.b
         c = (coef / self.s)[:, None]
-        cross = (a[:, :3] * c) @ b[:, 3:].transpose(1, 2) - (a[:, 3:] * c) @ b[:, :3].transpose(1, 2)
-        S = torch.zeros(coef.shape[0], 6, 6, dtype=coef.dtype, device=coef.device)
-        S[:, :3, 3:] = cross
-        S[:, 3:, :3] = cross.transpose(1, 2)
-        return S
-
-    def objective(self, V, Om):
-        z, _ = self.z(V[:, None], Om[:, None])
-        return (self.d.w * self.value(z[:, 0])).sum(1)
+        return self.bilinear_second((a[:, :3] * c) @ b[:, 3:].transpose(1, 2)
+                                    - (a[:, 3:] * c) @ b[:, :3].transpose(1, 2))
 
     def _cheirality(self, V, Om):
         mx, my, dx, dy = self._parts(V[:, None], Om[:, None])

@@ -42,7 +42,7 @@ BEHIND_RESIDUAL = 10.0  # expected errors: the residual of such a row (as bad as
 DENSE_UNKNOWNS = 16
 # expected errors: the scale of the Cauchy loss on the rows and the step priors. 1.5-4 gave the 100-frame suite's
 # KITTI, drives and TUM 5-30 % less ATE, but the 300-frame drone 4-16 % more (past the peer's) and exact flow on the
-# drive 1.5-3x more: rows the flow calls ordinary carry the patch model's own errors (docs/BENCHMARKS.md)
+# drive 1.5-3x more: rows the flow calls ordinary carry the patch model's own errors (docs/decisions.md)
 CAUCHY_SCALE = 1.0
 
 
