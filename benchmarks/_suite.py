@@ -112,30 +112,21 @@ def path_length(poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
 
-def parse_sets(items: list[str]) -> dict:
-    """``["keep=0.3", "max_rotation_change=none"]`` -> TrackConfig keyword arguments of the field's type."""
-    from nfvo.pipeline.config import TrackConfig
+def parse_sets(items: list[str], files: tuple[str, ...] = ()) -> dict:
+    """TrackConfig keyword arguments of config ``files`` (paths or preset names) and then ``["keep=0.3",
+    "max_rotation_change=none"]``, typed and validated as ``nfvo track --config/--set`` does: the keys that
+    differ from the defaults, and every key that is set."""
+    from nfvo.errors import NfvoError
+    from nfvo.pipeline.config import TrackConfig, load_config, parse_set
 
-    types = {f.name: str(f.type) for f in dataclasses.fields(TrackConfig)}
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in types:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(types)}")
-        kind = types[key]
-        if value.lower() in ("none", "null") and "None" in kind:
-            out[key] = None
-        elif kind.startswith("bool"):
-            out[key] = value.lower() in ("1", "true", "yes", "on")
-        elif kind.startswith("int"):
-            out[key] = int(value)
-        elif kind.startswith("float"):
-            out[key] = float(value)
-        else:
-            out[key] = value
-    TrackConfig(**out).validate()
-    return out
+    try:
+        config = load_config(files, items)
+        keys = [k for item in items for k in parse_set(item)]
+    except NfvoError as exc:
+        raise SystemExit(f"--config/--set: {exc}") from None
+    default = TrackConfig()
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(TrackConfig)
+            if f.name in keys or getattr(config, f.name) != getattr(default, f.name)}
 
 
 def machine_state() -> dict:

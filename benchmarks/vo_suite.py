@@ -154,6 +154,8 @@ def main() -> None:
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated of {', '.join(METHODS)}, or 'all' (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--only", default=None, help="comma-separated substrings of sequence names")
+    p.add_argument("--config", dest="configs", action="append", default=[], metavar="FILE|PRESET",
+                   help="settings of every nfvo row from a config file or preset (before --set)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                    help="TrackConfig override for every nfvo row (repeatable), e.g. max_rotation_change=4")
     p.add_argument("--label", default=None, help="name of this run; writes benchmarks/out/vo_suite_LABEL.json")
@@ -173,7 +175,7 @@ def main() -> None:
     if "nfvo" in keys:  # first, so that a start equal to the default can reuse its row
         keys.remove("nfvo")
         keys.insert(0, "nfvo")
-    sets = parse_sets(a.sets)
+    sets = parse_sets(a.sets, tuple(a.configs))
     w, h = (int(v) for v in a.size.lower().split("x"))
 
     import cv2

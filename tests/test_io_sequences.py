@@ -85,7 +85,7 @@ def test_kitti_dataset_layout_times_and_camera2(tmp_path):
     # default camera: the only image_N present
     assert open_sequence(seq_dir).camera.fx == 700
     (seq_dir / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    with pytest.raises(CalibrationError, match="P2.*`fx`"):
+    with pytest.raises(CalibrationError, match="P2.*`intrinsics`"):
         open_sequence(seq_dir, camera=2)
     assert open_sequence(seq_dir, camera=2, fx=500).camera.cx == pytest.approx(29.5)
 
@@ -269,7 +269,7 @@ def test_tum_fr1_undistorts_and_unknown_camera_needs_flags(tmp_path):
     f = seq[0]
     assert not np.array_equal(f.color, _texture(480, 640, 0))  # remapped
     other, _, _ = _tum_fixture(tmp_path / "b", name="my_recording", n=2)
-    with pytest.raises(CalibrationError, match="freiburg.*`fx`"):
+    with pytest.raises(CalibrationError, match="freiburg.*`intrinsics`"):
         open_sequence(other)
     seq = open_sequence(other, fx=525, fy=525, cx=319.5, cy=239.5)
     assert seq.camera == Camera(525, 525, 319.5, 239.5, 640, 480) and not seq.undistorted
@@ -313,7 +313,7 @@ def test_tum_ground_truth_not_covering_frames_warns(tmp_path):
 
 def test_folder_natural_sort_fov_times(tmp_path):
     folder = _image_folder(tmp_path, names=["img10.png", "img2.png", "img1.png"])
-    with pytest.raises(CalibrationError, match="`fx`.*`fov`"):
+    with pytest.raises(CalibrationError, match="`intrinsics`.*`fov`"):
         open_sequence(folder)
     seq = open_sequence(folder, fov=90.0)
     assert seq.camera == Camera.from_fov(90.0, 64, 48)

@@ -148,7 +148,7 @@ def test_a_pair_without_texture_is_flagged_and_chained(estimator):
     f0 = Frame(0, 0.0, flat, None, None, None, "a")
     f1 = Frame(1, 0.1, flat, None, None, None, "b")
     pair = est(f0, f1)
-    assert pair.flags == ("too_few_pixels",) and pair.policy == "repeat-previous" and pair.failed
+    assert pair.layer.flags == ("too_few_pixels",) and pair.policy == "repeat-previous" and pair.failed
     np.testing.assert_array_equal(pair.T_rel, np.eye(4))
 
 
