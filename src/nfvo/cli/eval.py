@@ -84,7 +84,9 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option(
     "--plot", type=click.Path(dir_okay=False), help="Write a picture: top view and ATE over time (PNG)."
 )
-@click.option("--save-aligned", type=click.Path(dir_okay=False), help="Write the aligned, matched EST.")
+@click.option("--save-aligned", type=click.Path(dir_okay=False),
+              help="Write the aligned, matched EST (missing folders are created).")
+@click.option("--force", is_flag=True, help="Write --save-aligned or --plot even over one of the input files.")
 @click.option(
     "--aligned-format",
     type=click.Choice(OUTPUT_FORMATS),
@@ -99,6 +101,7 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
     _check_numbers(o)
+    _guard(est, gt, o)
     kitti = o["kitti"] or o["max_t_rel"] is not None
     est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
     gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
@@ -146,6 +149,18 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     if failures:
         click.echo(f"nfvo: gate failed: {'; '.join(failures)}", err=True)
         ctx.exit(1)
+
+
+def _guard(est: str, gt: str, o: dict) -> None:
+    """Refuse, before reading anything, outputs that would replace an input file or cannot be written."""
+    from nfvo.cli._outputs import guard_outputs
+    from nfvo.io.safety import Inputs
+
+    inputs = Inputs()
+    for path, what in ((est, "EST"), (gt, "GT"), (o["est_times"], "EST's times file"),
+                       (o["gt_times"], "GT's times file"), (o["gt_sensor"], "the --gt-sensor file")):
+        inputs.add_file(path, what)
+    guard_outputs({"save_aligned": o["save_aligned"]}, inputs, o["force"], plot=o["plot"])
 
 
 _NON_NEGATIVE = ("max_ate", "max_rpe_trans", "max_rpe_rot", "max_t_rel", "max_diff")

@@ -12,7 +12,8 @@ from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 @click.command()
 @click.argument("path", type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Output folder (must not exist or be empty): DIR/%06d.npy per pair (float32 H x W x 2, "
+              help="Output folder (must not exist or be empty; missing parents are created; never a folder "
+                   "holding the sequence): DIR/%06d.npy per pair (float32 H x W x 2, "
                    "pixels, zeros where undefined).")
 @click.option("--method", type=click.Choice(FLOW_METHODS), default="nflownet", show_default=True,
               help="nflownet (shipped network), classical (coarse-to-fine derivative normal flow), derivative "
@@ -43,8 +44,11 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
     """
     from nfvo.errors import NfvoError
     from nfvo.flow.infer import NormalFlowEstimator
+    from nfvo.cli._outputs import guard_sequence_outputs
     from nfvo.io.files import atomic_folder, refuse_non_empty
 
+    seq = _open(path, sequence_kwargs(options))
+    guard_sequence_outputs(seq, {"out": out_dir}, force, folders=("out",))
     refuse_non_empty(out_dir, force)
     if threads is not None:
         import cv2
@@ -52,7 +56,6 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
 
         torch.set_num_threads(threads)
         cv2.setNumThreads(threads)
-    seq = _open(path, sequence_kwargs(options))
     if len(seq) < 2:
         raise NfvoError(f"{path}: need at least 2 frames for a pair, the selection has {len(seq)}")
     estimator = NormalFlowEstimator(method, weights, min_gradient)

@@ -24,11 +24,13 @@ was re-anchored)."""
 \b
 {_COLUMNS_HELP}""")
 @click.argument("seq", metavar="SEQ")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="CSV file (with a header row).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False),
+              help="CSV file (with a header row); missing folders are created.")
+@click.option("--force", is_flag=True, help="Write OUT even where it is one of the sequence's files.")
 @pipeline_options
 @sequence_options
 @click.option("--json", "as_json", is_flag=True, help="Also print one JSON object: summary and every pair.")
-def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
+def pose_cmd(seq: str, out: str, force: bool, as_json: bool, **options) -> None:
     import csv
 
     from nfvo.io.files import atomic_write
@@ -37,7 +39,7 @@ def pose_cmd(seq: str, out: str, as_json: bool, **options) -> None:
 
     seq_kwargs = sequence_kwargs(options)
     config = config_from(options)
-    sequence = open_checked(seq, seq_kwargs, config)
+    sequence = open_checked(seq, seq_kwargs, config, {"out": out}, force)
     frontend = Frontend(sequence.camera, config)  # a bad weights file fails before any output
     rows, pairs, policies = [], 0, Counter()  # rows are kept only for --json
     with atomic_write(out) as fh, progress("pose", len(sequence), enabled=not as_json) as bar:

@@ -18,6 +18,16 @@ def _size(value: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def _guard(out: str, textures: str | None) -> None:
+    """Refuse an OUT that holds, or lies inside, the folder the textures are read from (replacing it deletes it)."""
+    from nfvo.cli._outputs import guard_outputs
+    from nfvo.io.safety import Inputs
+
+    inputs = Inputs()
+    inputs.add_folder(textures, "the --textures folder")
+    guard_outputs({"out": out}, inputs, folders=("out",))
+
+
 @click.command()
 @click.argument("out", type=click.Path())
 @click.option("--layout", type=click.Choice(SYNTH_LAYOUTS), default="tartanair", show_default=True,
@@ -54,12 +64,13 @@ def synth(out: str, layout: str, profile: str, scene: str | None, frames: int, s
 
     OUT gets the real dataset's layout (TartanAir, TUM RGB-D or KITTI odometry) plus nfvo_synth.json
     (seed, camera, the real-image textures used, if any), so `nfvo info` and every reader can read it back.
-    The folder appears only when complete.
+    The folder appears only when complete (missing parents are created).
     """
     from nfvo.synth.layouts import METADATA, synthesize
     from nfvo.synth.render import Nuisance
     if not re.fullmatch(r"\d{2}", kitti_sequence):
         raise InputError(f"--kitti-sequence must be two digits like 00, got {kitti_sequence!r}")
+    _guard(out, textures)
     nuisance = None
     if noise or blur or exposure != 1.0 or vignette:
         nuisance = Nuisance(noise=noise, blur=blur, gain=exposure, bias=0.0, vignette=vignette)

@@ -95,12 +95,15 @@ def config_from(o: dict):
     return TrackConfig(flow=flow, flow_weights=weights, **{name: o.pop(name) for name in names})
 
 
-def open_checked(path: str, seq_kwargs: dict, config):
-    """The sequence, with every frame's size checked and the options that need ground truth validated."""
+def open_checked(path: str, seq_kwargs: dict, config, outputs: dict, force: bool = False, plot: str | None = None):
+    """The sequence, with the output paths checked against its files (:func:`guard_sequence_outputs`), every
+    frame's header checked and the options that need ground truth validated: all before any work."""
+    from nfvo.cli._outputs import guard_sequence_outputs
     from nfvo.errors import NfvoError
     from nfvo.io.sequences import open_sequence
 
     seq = open_sequence(path, **seq_kwargs, warn=warn)
+    guard_sequence_outputs(seq, outputs, force, plot=plot)
     seq.check_sizes()
     if (config.scale == "gt" or config.flow == "groundtruth") and seq.ground_truth is None:
         raise NfvoError(f"{path}: --scale gt / --flow groundtruth need ground truth; pass --gt FILE")
@@ -128,16 +131,21 @@ def warn_counts(summary) -> None:
 @click.command("track")
 @click.argument("seq", metavar="SEQ")
 @click.option("--out", required=True, type=click.Path(dir_okay=False),
-              help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity).")
+              help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity); missing "
+                   "folders are created. With --format kitti, OUT.json beside it records the frames of its rows "
+                   "(read by nfvo eval).")
 @click.option("--format", "fmt", type=click.Choice(OUTPUT_FORMATS), default="tum", show_default=True,
               help="TUM (timestamp tx ty tz qx qy qz qw) or KITTI (12 numbers of the 3x4 pose, no time).")
 @pipeline_options
 @sequence_options
 @click.option("--resume", is_flag=True, help="Continue a killed run from OUT.partial.")
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
-              help="PNG of the trajectory against the ground truth (needs ground truth).")
+              help="PNG of the trajectory against the ground truth (needs ground truth; checked before the run).")
+@click.option("--force", is_flag=True,
+              help="Write OUT or --plot even where it is one of the sequence's files or inside its image folders.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary (frames, fps, per-stage ms, flags).")
-def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_json: bool, **options) -> None:
+def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, force: bool, as_json: bool,
+              **options) -> None:
     """Track the camera through SEQ (any layout `nfvo info` reads) and write its trajectory.
 
     Normal flow -> starts -> cheirality layer -> patch-depth refinement -> step lengths -> chained poses,
@@ -151,7 +159,7 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
     seq_kwargs = sequence_kwargs(options)
     gt_given = seq_kwargs.get("gt") is not None
     config = config_from(options)
-    sequence = open_checked(seq, seq_kwargs, config)
+    sequence = open_checked(seq, seq_kwargs, config, {"out": out}, force, plot=plot)
     if plot and sequence.ground_truth is None:
         raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
     frontend = Frontend(sequence.camera, config)  # loads the networks: a bad weights file fails before any output

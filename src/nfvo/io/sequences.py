@@ -133,6 +133,16 @@ class Sequence:
         """How many selected frames have a ground-truth pose."""
         return 0 if self.ground_truth is None else len(self.ground_truth)
 
+    @property
+    def image_paths(self) -> list[str]:
+        """The selected frames' files, in order (``video.mp4#i`` for video frames)."""
+        return list(self._images)
+
+    @property
+    def depth_paths(self) -> list[str | None]:
+        """The selected frames' depth-map files (None where a frame has none; empty without depth)."""
+        return list(self._depths or [])
+
     # decoding ------------------------------------------------------------------------------------
 
     def _decode(self, i: int, depth: bool = True):

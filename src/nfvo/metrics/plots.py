@@ -70,3 +70,24 @@ def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None
     fig.tight_layout()
     fig.savefig(os.fspath(path), dpi=110)
     plt.close(fig)
+
+
+def check_plot_path(path: str | os.PathLike) -> None:
+    """Refuse, before any work, a plot path matplotlib cannot write: matplotlib missing or an unknown suffix.
+
+    Raises:
+        NfvoError: one line with the install command or the formats there are.
+    """
+    from pathlib import Path
+
+    from nfvo.errors import NfvoError
+
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+    except ImportError:
+        raise NfvoError(f"{path}: plots need matplotlib, which is not installed; pip install matplotlib") from None
+    formats = FigureCanvasAgg.get_supported_filetypes()
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in formats:
+        raise NfvoError(f"{path}: cannot tell the picture format from the suffix {suffix or '(none)'!r}; "
+                        f"end the name with one of {', '.join('.' + f for f in sorted(formats))}")
