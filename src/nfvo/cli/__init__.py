@@ -17,6 +17,27 @@ from nfvo.errors import NfvoError, as_flags
 
 
 class _Group(click.Group):
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        """click's main, with its usage errors as one line (click prints usage, a hint and the error: 4 lines)."""
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _NO_ARGS as exc:  # plain `nfvo`: the help, as click shows it
+            exc.show()
+            rv = exc.exit_code
+        except click.UsageError as exc:
+            where = exc.ctx.command_path if exc.ctx is not None else "nfvo"
+            click.echo(f"nfvo: error: {_one_line(exc.format_message())} (see {where} --help)", err=True)
+            rv = exc.exit_code
+        except click.ClickException as exc:
+            click.echo(f"nfvo: error: {_one_line(exc.format_message())}", err=True)
+            rv = exc.exit_code
+        except click.Abort:
+            click.echo("nfvo: interrupted", err=True)
+            rv = 130
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
@@ -26,6 +47,13 @@ class _Group(click.Group):
         except KeyboardInterrupt:  # click would print "Aborted!" and exit 1, the code of a failed CI gate
             click.echo("nfvo: interrupted", err=True)
             ctx.exit(130)
+
+
+_NO_ARGS = getattr(click.exceptions, "NoArgsIsHelpError", ())
+
+
+def _one_line(message: str) -> str:
+    return " ".join(message.split())
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

@@ -15,15 +15,19 @@ import click
 
 _console = None
 _err_console = None
+UNBOUNDED_WIDTH = 10_000  # columns of the stdout console outside a terminal (tables then take their natural width)
 
 
 def console():
-    """The rich console on stdout (created on first use)."""
+    """The rich console on stdout (created on first use). Outside a terminal it is as wide as what it prints:
+    a table keeps its natural width, so a pipe or a CI log gets whole rows, not rows split at 80 columns."""
     global _console
     if _console is None:
         from rich.console import Console
 
         _console = Console(soft_wrap=True, highlight=False)
+        if not _console.is_terminal:
+            _console = Console(soft_wrap=True, highlight=False, width=UNBOUNDED_WIDTH)
     return _console
 
 

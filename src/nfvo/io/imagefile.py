@@ -38,6 +38,31 @@ def header_size(path: str) -> tuple[int, int] | None:
     return None
 
 
+# the first bytes of each image format, by extension (a frame whose bytes are another file's is found unread)
+_MAGIC = {".png": (PNG_SIGNATURE,), ".jpg": (b"\xff\xd8\xff",), ".jpeg": (b"\xff\xd8\xff",), ".bmp": (b"BM",),
+          ".tif": (b"II*\x00", b"MM\x00*"), ".tiff": (b"II*\x00", b"MM\x00*"), ".webp": (b"RIFF",),
+          ".ppm": (b"P6", b"P3"), ".pgm": (b"P5", b"P2")}
+
+
+def check_header(path: str) -> tuple[tuple[int, int] | None, str | None]:
+    """(width, height) from the header (None when the format has no size parser here) and why the file's first
+    bytes are not an image of its extension (None when they are): the cheap check of every frame, no decoding."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except FileNotFoundError:
+        return None, "file is missing"
+    except OSError as exc:
+        return None, f"cannot read the file ({exc.strerror})"
+    if not head:
+        return None, "empty file"
+    suffix = path[path.rfind("."):].lower() if "." in path else ""
+    magic = _MAGIC.get(suffix)
+    if magic is not None and not any(head.startswith(m) for m in magic):
+        return None, f"not a {suffix[1:].upper()} image (its first bytes are {head[:8]!r})"
+    return header_size(path), None
+
+
 def _png_problem(data: bytes) -> str | None:
     """Why a PNG file is broken (a chunk cut short or failing its CRC, no IHDR first, no IEND), or None."""
     if len(data) >= 16 and data[12:16] != b"IHDR":

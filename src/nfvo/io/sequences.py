@@ -24,7 +24,7 @@ from nfvo.errors import SequenceError
 from nfvo.geometry.camera import Camera
 from nfvo.io.calibration import resolve_camera
 from nfvo.io.groundtruth import GroundTruth, attach_ground_truth
-from nfvo.io.imagefile import header_size, read_image
+from nfvo.io.imagefile import check_header, read_image
 from nfvo.io.layouts import READERS, Request, Source, detect_layout
 from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 
@@ -287,18 +287,22 @@ class Sequence:
         return frame
 
     def check_sizes(self) -> int:
-        """Compare every image's header size with the sequence's (no decoding); returns how many were checked.
+        """Check every image's first bytes (the format its extension names) and header size against the
+        sequence's, without decoding; returns how many headers passed.
 
-        Raises SequenceError at the first mismatch unless ``skip_bad`` (then each mismatch is a warning).
+        Raises SequenceError at the first bad header unless ``skip_bad`` (then each is a warning).
         """
         checked = 0
         if self.layout == "video":
             return 0
         for i, path in enumerate(self._images):
-            size = header_size(path)
-            if size is None:
+            size, why = check_header(path)
+            if why is not None:
+                self._checked(_Bad(i, path, why))
                 continue
             checked += 1
+            if size is None:
+                continue
             if size != self.source_size:
                 self._checked(_Bad(i, path, f"image is {size[0]}x{size[1]} but the sequence is "
                                             f"{self.source_size[0]}x{self.source_size[1]}; all frames must have "
@@ -356,6 +360,8 @@ def _check_options(*, fps, fx, fy, resize, max_width, stride, fov, start, stop) 
 
 
 def _layout_and_root(path, layout: str | None, camera: int | None) -> tuple[str, Path]:
+    if layout == "video" and Path(path).is_file():  # the caller says it is a video, whatever its extension
+        return layout, Path(path)
     detected, root = detect_layout(path)
     if layout is None:
         layout = detected

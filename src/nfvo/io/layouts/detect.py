@@ -29,6 +29,10 @@ def detect_layout(path: str | os.PathLike) -> tuple[str, Path]:
     if path.is_file():
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise SequenceError(f"{path}: a single image, not a sequence; pass the folder that holds the images")
+        if path.suffix.lower() not in VIDEO_SUFFIXES:
+            raise SequenceError(f"{path}: a file that is not a video ({path.suffix or 'no extension'}; videos end "
+                                f"in {', '.join(sorted(VIDEO_SUFFIXES))}); pass a folder of images or a video, or "
+                                "`layout` video if it is one")
         return "video", path
     if re.fullmatch(r"image_\d", path.name) and (path.parent / "calib.txt").is_file():
         return "kitti", path.parent
@@ -42,6 +46,10 @@ def detect_layout(path: str | os.PathLike) -> tuple[str, Path]:
             return detect_layout(seq)
     if (path / "rgb.txt").is_file():
         return "tum", path
+    tum_files = [n for n in ("depth.txt", "groundtruth.txt") if (path / n).is_file()]
+    if (path / "rgb").is_dir() and tum_files:
+        raise SequenceError(f"{path}: a TUM RGB-D folder (rgb/, {tum_files[0]}) without rgb.txt, which lists the "
+                            "frames and their timestamps; restore rgb.txt from the dataset's archive")
     if (path / "image_left").is_dir():
         return "tartanair", path
     if any((c / "data.csv").is_file() for c in (path / "mav0" / "cam0", path / "cam0", path)):

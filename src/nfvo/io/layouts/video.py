@@ -1,4 +1,6 @@
-"""Any video file OpenCV opens; timestamps are frame index / its frame rate (``fps`` overrides)."""
+"""A video file: OpenCV must open it, report a codec and more than one frame; timestamps are frame index / its
+frame rate (``fps`` overrides). A file counts as a video only with a known video extension (or ``layout``
+video), since FFmpeg opens almost anything: a text file decodes as rendered text frames."""
 
 from __future__ import annotations
 
@@ -21,7 +23,12 @@ def read_video(path: Path, request: Request) -> Source:
         raise SequenceError(f"{path}: OpenCV cannot open this video; convert it (e.g. ffmpeg -i IN out.mp4)")
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     native = cap.get(cv2.CAP_PROP_FPS)
+    codec = int(cap.get(cv2.CAP_PROP_FOURCC))
     cap.release()
+    if codec <= 0 or count <= 1:
+        what = "no video codec" if codec <= 0 else f"{max(count, 0)} frame(s)"
+        raise SequenceError(f"{path}: not a video OpenCV can read ({what}); pass a video of more than one frame "
+                            "or a folder of images")
     notes = []
     rate = request.fps or (native if native and np.isfinite(native) and native > 0 else None)
     if rate is None:
