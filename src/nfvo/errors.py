@@ -37,3 +37,15 @@ class CalibrationError(SequenceError):
 
 class ModelError(NfvoError):
     """A weights file is missing, corrupt or of the wrong kind."""
+
+
+class FrameError(SequenceError):
+    """One frame of a sequence cannot be delivered (unreadable, corrupt, wrongly sized).
+
+    ``what`` says which frame and why; the message adds what to do (``hint``).
+    """
+
+    def __init__(self, what: str, hint: str = ""):
+        super().__init__(f"{what}; {hint}" if hint else what)
+        self.what = what
+

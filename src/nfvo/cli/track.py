@@ -118,14 +118,28 @@ def interrupted(out: str) -> None:
                "to continue", err=True)
 
 
-def warn_counts(summary) -> None:
-    """Warnings for poses missing from the output and pairs that could not be measured."""
+MOSTLY_STATIC = 0.5  # share of static pairs above which a run is warned about: its trajectory is mostly guessed
+
+
+def warn_counts(summary) -> list[str]:
+    """Warn of poses missing from the output, pairs that could not be measured and a mostly static run; returns
+    the warnings (``--json`` carries them)."""
+    pairs = sum(summary.policies.values())
+    static = summary.policies.get("static", 0)
+    found = []
     if summary.poses < summary.frames:
-        warn(f"wrote {summary.poses} poses for {summary.frames} selected frames (frames were skipped or the "
-             "sequence ended early; see the warnings above)")
+        found.append(f"wrote {summary.poses} poses for {summary.frames} selected frames (frames were skipped or "
+                     "the sequence ended early; see the warnings above)")
     if summary.failed:
-        warn(f"{summary.failed} of {sum(summary.policies.values())} pairs could not be measured and repeat the "
-             "previous pair's motion")
+        found.append(f"{summary.failed} of {pairs} pairs could not be measured and repeat the previous pair's "
+                     "motion")
+    if pairs and static / pairs > MOSTLY_STATIC:
+        found.append(f"mostly static: {static} of {pairs} pairs ({100 * static / pairs:.0f}%) show no motion above "
+                     "the flow's noise, so their steps are zero; check that the camera moves and the frames are "
+                     "footage")
+    for message in found:
+        warn(message)
+    return found
 
 
 @click.command("track")
@@ -170,14 +184,12 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, forc
     except KeyboardInterrupt:
         interrupted(out)
         click.get_current_context().exit(130)
-    warn_counts(summary)
-    result = None
-    if (gt_given or plot) and fmt == "kitti" and summary.poses < summary.frames:
-        warn(f"{out}: not evaluated: KITTI rows carry no time and {summary.frames - summary.poses} frames have no "
-             "pose, so the rows cannot be matched to the ground truth; rerun with --format tum")
-    elif gt_given or plot:
-        result = _evaluate(out, fmt, sequence, plot, seq)
+    warnings = warn_counts(summary)
+    result = _evaluate(out, fmt, sequence, plot, seq) if gt_given or plot else None
     d = summary.to_dict()
+    pairs = sum(summary.policies.values())
+    d["static_fraction"] = summary.policies.get("static", 0) / pairs if pairs else None
+    d["warnings"] = warnings
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
                      "rpe_rot": result.rpe.rot.as_dict(), "matched": result.matched,

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.choices import LAYOUTS
-from nfvo.errors import SequenceError
+from nfvo.errors import FrameError, SequenceError
 from nfvo.geometry.camera import Camera
 from nfvo.io.calibration import resolve_camera
 from nfvo.io.groundtruth import GroundTruth, attach_ground_truth
@@ -229,8 +229,8 @@ class Sequence:
         if isinstance(item, Frame):
             return item
         if not self._skip_bad:
-            raise SequenceError(f"{item.path}: {item.reason} (frame {item.index}); fix or remove it, "
-                                f"or pass `skip_bad` to skip bad frames")
+            raise FrameError(f"{item.path}: {item.reason} (frame {item.index})",
+                             "fix or remove it, or pass `skip_bad` to skip bad frames")
         self._note(f"skipped {item.path}: {item.reason} (frame {item.index}, t={self.timestamps[item.index]:.6f})")
         return None
 

@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 
 from nfvo.choices import OUTPUT_FORMATS
-from nfvo.errors import InputError, NfvoError
+from nfvo.errors import FrameError, InputError, NfvoError
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
@@ -165,8 +165,10 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
                 if on_pose is not None:
                     on_pose(pose, done)
         pairs_total = sum(counts.policies.values())
-        if pairs_total and counts.failed == pairs_total:
+        if pairs_total and counts.failed + counts.policies.get("static", 0) == pairs_total:
             raise InputError(_total_failure(seq, counts))
+    except FrameError as exc:  # a bad frame late in a long run: keep what is done for a resume past it
+        raise FrameError(exc.what, _resume_hint(files, done)) from None
     except BaseException as exc:
         # bad input cannot be resumed: leave nothing behind; an interrupted run keeps OUT.partial for a resume
         if isinstance(exc, NfvoError) or (done <= 1 and checkpoint is None):
@@ -183,10 +185,21 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
     summary.window = counts.window
 
 
+def _resume_hint(files: RunFiles, done: int) -> str:
+    return (f"{files.partial} keeps the {done} poses written so far: fix the frame and rerun with `resume`, or rerun "
+            "with `resume` and `skip_bad` to continue past it")
+
+
 def _total_failure(seq, counts: _Counts) -> str:
+    """Why nothing could be measured: every pair static (no motion above the flow's noise) or unmeasurable."""
+    static = counts.policies.get("static", 0)
+    if static:
+        return (f"{seq.path}: nothing could be measured: {static} of {sum(counts.policies.values())} pairs show no "
+                f"motion above the flow's noise and {counts.failed} could not be solved; check that the camera "
+                "moves and the frames are footage (not one image repeated, not noise)")
     why = ", ".join(f"{k} {v}" for k, v in counts.flags.most_common(3)) or "no usable pixels"
-    return (f"{seq.path}: no pair of the sequence could be measured ({why}); check that the frames are exposed "
-            "and textured, the intrinsics (`fx` or `fov`) and the weights")
+    return (f"{seq.path}: nothing could be measured: no pair of the sequence could be solved ({why}); check that "
+            "the frames are exposed and textured, the intrinsics (`fx` or `fov`) and the weights")
 
 
 WINDOW_COLUMNS = ("window_solved", "window_cost", "scale_reset")
