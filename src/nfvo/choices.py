@@ -38,3 +38,7 @@ DELTA_UNITS = ("frames", "meters")
 LAYOUTS = ("kitti", "tum", "tartanair", "euroc", "folder", "video")
 TRAJECTORY_FORMATS = ("tum", "kitti", "tartanair", "euroc")
 OUTPUT_FORMATS = ("tum", "kitti")  # what a streamed run writes
+
+# seconds: the one tolerance of timestamp association, for `nfvo eval` (--max-diff) and for ground truth meeting a
+# sequence's frames (`nfvo track --gt`, --scale gt): one tolerance, so both pair the same poses
+MAX_DIFF_S = 0.01

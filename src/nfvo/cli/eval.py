@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from nfvo.choices import ALIGN_MODES, DELTA_UNITS, OUTPUT_FORMATS, TRAJECTORY_FORMATS
+from nfvo.choices import ALIGN_MODES, DELTA_UNITS, MAX_DIFF_S, OUTPUT_FORMATS, TRAJECTORY_FORMATS
 from nfvo.cli._common import console, print_json, warn
 from nfvo.errors import InputError
 
@@ -14,9 +14,10 @@ _HELP = """Score the estimated trajectory EST against the ground truth GT.
 
 \b
 Formats (detected from name and content; --format/--gt-format override): tum (t tx ty tz qx qy qz qw),
-kitti (12 numbers, 3x4 camera-to-world; optional times file, else matched by frame index, or row by row
-with a timed file of as many poses), tartanair (pose_left.txt, NED, converted to camera axes),
-euroc (ground-truth csv).
+kitti (12 numbers, 3x4 camera-to-world; optional times file, else matched by frame index: the frames
+in EST.json when nfvo track wrote one, or --gt-start; two files of different lengths that state no frames
+are refused; row by row with a timed file of as many poses), tartanair (pose_left.txt, NED, converted to
+camera axes), euroc (ground-truth csv).
 
 \b
 Figures and the evo flags they equal (fmt = tum|kitti|euroc):
@@ -40,6 +41,9 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option("--gt-format", type=click.Choice(TRAJECTORY_FORMATS), help="Format of GT (default: detect).")
 @click.option("--est-times", type=click.Path(), help="KITTI times file of EST (one timestamp per line, s).")
 @click.option("--gt-times", type=click.Path(), help="KITTI times file of GT.")
+@click.option("--gt-start", type=click.IntRange(min=0), metavar="N",
+              help="EST's first row is GT's frame N (rows one frame apart): for an EST without timestamps, frame "
+                   "column or EST.json record (nfvo track writes one beside a KITTI output).")
 @click.option(
     "--gt-sensor",
     type=click.Path(dir_okay=False),
@@ -51,7 +55,8 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 @click.option(
     "--fps", type=float, default=10.0, show_default=True, help="Frame rate of files without timestamps."
 )
-@click.option("--max-diff", type=float, default=0.01, show_default=True, help="Association window (s).")
+@click.option("--max-diff", type=float, default=MAX_DIFF_S, show_default=True,
+              help="Association window (s); nfvo track --gt uses the default.")
 @click.option("--offset", type=float, default=0.0, show_default=True, help="Added to EST's timestamps (s).")
 @click.option(
     "--align",
@@ -97,14 +102,17 @@ Exit codes: 0 ok, 1 a --max-* gate failed (one line says which), 2 bad input or 
 )
 @click.pass_context
 def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
+    from nfvo.io.sidecar import read_estimate
     from nfvo.io.trajectory import read_trajectory, write_trajectory
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
     _check_numbers(o)
     _guard(est, gt, o)
     kitti = o["kitti"] or o["max_t_rel"] is not None
-    est_traj = read_trajectory(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], warn=warn)
+    est_traj = read_estimate(est, o["est_format"], fps=o["fps"], times_path=o["est_times"], gt_start=o["gt_start"],
+                             warn=warn)
     gt_traj = read_trajectory(gt, o["gt_format"], fps=o["fps"], times_path=o["gt_times"], warn=warn)
+    _warn_other_ground_truth(est, gt)
     if o["gt_sensor"]:
         from nfvo.io.groundtruth import body_to_camera_of
 
@@ -124,7 +132,7 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
     if result.association.note:
         warn(result.association.note + " (pass --est-times/--gt-times to match by time)")
     # TartanAir files never carry time (frame / fps is their documented clock); a KITTI file may have a times file.
-    untimed = [t.path for t in (est_traj, gt_traj) if not t.timed and t.format != "tartanair"]
+    untimed = [t.path for t in (est_traj, gt_traj) if not t.timed and t.format != "tartanair" and not t.frames_from]
     if len(untimed) == 1 and result.association.by == "time":
         warn(
             f"{untimed[0]} has no timestamps: its frame index / {o['fps']:g} Hz stands in for time "
@@ -151,14 +159,28 @@ def eval_cmd(ctx: click.Context, est: str, gt: str, **o) -> None:
         ctx.exit(1)
 
 
+def _warn_other_ground_truth(est: str, gt: str) -> None:
+    """Say so when EST's frame record names another ground-truth file than GT (another sequence, perhaps)."""
+    from nfvo.io.sidecar import read_record
+
+    record = read_record(est)
+    had = record.get("ground_truth") if record else None
+    if had and Path(had).name != Path(gt).name:
+        warn(f"{est} was tracked on {record.get('sequence')} with the ground truth {had}; scoring it against {gt} "
+             "(a file of another name: check it is the same sequence)")
+
+
 def _guard(est: str, gt: str, o: dict) -> None:
     """Refuse, before reading anything, outputs that would replace an input file or cannot be written."""
     from nfvo.cli._outputs import guard_outputs
     from nfvo.io.safety import Inputs
 
     inputs = Inputs()
-    for path, what in ((est, "EST"), (gt, "GT"), (o["est_times"], "EST's times file"),
-                       (o["gt_times"], "GT's times file"), (o["gt_sensor"], "the --gt-sensor file")):
+    from nfvo.io.sidecar import sidecar_path
+
+    for path, what in ((est, "EST"), (gt, "GT"), (sidecar_path(est), "EST's frame record"),
+                       (o["est_times"], "EST's times file"), (o["gt_times"], "GT's times file"),
+                       (o["gt_sensor"], "the --gt-sensor file")):
         inputs.add_file(path, what)
     guard_outputs({"save_aligned": o["save_aligned"]}, inputs, o["force"], plot=o["plot"])
 

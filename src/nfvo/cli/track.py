@@ -174,6 +174,7 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, forc
     gt_given = seq_kwargs.get("gt") is not None
     config = config_from(options)
     sequence = open_checked(seq, seq_kwargs, config, {"out": out}, force, plot=plot)
+    _guard_record(sequence, out, fmt, force)
     if plot and sequence.ground_truth is None:
         raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
     frontend = Frontend(sequence.camera, config)  # loads the networks: a bad weights file fails before any output
@@ -200,18 +201,31 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, forc
     _print_summary(summary, out, config, result)
 
 
+def _guard_record(sequence, out: str, fmt: str, force: bool) -> None:
+    """A KITTI output's frame record (OUT.json) must not replace one of the sequence's files either."""
+    if fmt != "kitti" or force:
+        return
+    from nfvo.errors import InputError
+    from nfvo.io.safety import sequence_inputs
+    from nfvo.io.sidecar import sidecar_path
+
+    record = sidecar_path(out)
+    what = sequence_inputs(sequence).hit(record)
+    if what is not None:
+        raise InputError(f"{out}: its frame record {record.name} would {what}; choose another --out")
+
+
 def _info(pose) -> str:
     return "" if pose.pair is None or pose.pair.policy == "solved" else pose.pair.policy
 
 
 def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
-    from nfvo.io.trajectory import from_poses, read_trajectory
+    """Score the written file as ``nfvo eval OUT GT`` would: the same reading (a KITTI file with its frame
+    record), the same association (the whole ground truth, the default tolerance), the same figures."""
+    from nfvo.io.sidecar import read_estimate
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
-    est = read_trajectory(out, fmt)
-    if fmt == "kitti":  # KITTI rows carry no time: they are the sequence's frames in order, none missing
-        est = from_poses(sequence.timestamps[: len(est)], est.poses)
-    result = evaluate(est, sequence.ground_truth, EvalOptions())
+    result = evaluate(read_estimate(out, fmt), sequence.gt_trajectory, EvalOptions())
     if plot:
         from nfvo.io.files import atomic_path
         from nfvo.metrics.plots import plot_eval

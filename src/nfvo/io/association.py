@@ -1,7 +1,9 @@
 """Which pose of an estimate goes with which pose of the ground truth.
 
 By time when both carry timestamps: evo's nearest-stamp matching within ``max_diff`` seconds, made one-to-one.
-By frame index when neither has real timestamps (two KITTI files, as evo does). When only one side has real
+By frame index when neither has real timestamps (two KITTI files, as evo does), but only when their lengths
+agree or one side states its frames (a frame column, the ``.json`` record nfvo writes beside a KITTI output,
+the caller's first frame): rows of different lengths could pair any frames with any. When only one side has real
 timestamps: an untimed KITTI file with as many poses as the timed side is matched row by row (an nfvo output
 of a KITTI sequence carries times.txt's stamps, its ground truth none); otherwise the untimed side's nominal
 ``frames / fps`` stands in for time (so an nfvo output of TartanAir frames 80-99, stamped 8.0-9.9 s, meets rows
@@ -59,7 +61,21 @@ def _nearest(short: np.ndarray, long: np.ndarray, max_diff: float) -> tuple[np.n
     return i_short, i_long
 
 
+def _refuse_rows(est: Trajectory, gt: Trajectory) -> None:
+    """Two trajectories of different lengths whose rows are just row numbers cannot be paired row by row: the
+    estimate may start anywhere in the ground truth (``--start 100``) or be of another sequence."""
+    if len(est) == len(gt) or est.frames_from or gt.frames_from:
+        return
+    raise TrajectoryError(
+        f"{est.path or 'the estimate'} has {len(est)} poses and {gt.path or 'the ground truth'} {len(gt)}, and "
+        "neither says which frames its rows are (no timestamps, no frame column, no .json record): matching row "
+        "by row could pair the wrong frames; pass `gt_start` N when the estimate's first row is frame N of the "
+        "ground truth, or the times files (`est_times`, `gt_times`)"
+    )
+
+
 def _by_frames(est: Trajectory, gt: Trajectory) -> Association:
+    _refuse_rows(est, gt)
     fe = est.frames if est.frames is not None else np.arange(len(est))
     fg = gt.frames if gt.frames is not None else np.arange(len(gt))
     _, ie, ig = np.intersect1d(fe, fg, assume_unique=True, return_indices=True)
@@ -73,9 +89,19 @@ def _by_frames(est: Trajectory, gt: Trajectory) -> Association:
 def _untimed_kitti_side(est: Trajectory, gt: Trajectory) -> Trajectory | None:
     """The side that is a KITTI file without timestamps, when the other side has real ones."""
     for this, other in ((gt, est), (est, gt)):
-        if not this.timed and this.format == "kitti" and other.timed:
+        if not this.timed and this.format == "kitti" and not this.frames_from and other.timed:
             return this
     return None
+
+
+def _no_match_hint(est: Trajectory, gt: Trajectory) -> str:
+    """What to try when no stamps meet: a side without timestamps needs its times file, not a clock offset."""
+    for this, name in ((est, "est"), (gt, "gt")):
+        if not this.timed and not this.frames_from:
+            return (f"{this.path or 'one side'} has no timestamps (its frame index / fps stands in): pass its times "
+                    f"file (`{name}_times`) or the frame rate (`fps`), not a clock offset")
+    return (f"if the clocks differ pass `offset` (about {gt.timestamps[0] - est.timestamps[0]:.6f} aligns the "
+            "starts), if the rates differ raise `max_diff`")
 
 
 def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.01, offset: float = 0.0) -> Association:
@@ -110,9 +136,7 @@ def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.01, offset: f
         shift = f" (after `offset` {offset:g})" if offset else ""
         raise TrajectoryError(
             f"no matching timestamps within `max_diff` {max_diff:g} s: estimate spans "
-            f"{te[0]:.6f}..{te[-1]:.6f}{shift}, ground truth {tg[0]:.6f}..{tg[-1]:.6f}; "
-            f"if the clocks differ pass `offset` (about {tg[0] - est.timestamps[0]:.6f} aligns the starts), "
-            f"if the rates differ raise `max_diff`"
+            f"{te[0]:.6f}..{te[-1]:.6f}{shift}, ground truth {tg[0]:.6f}..{tg[-1]:.6f}; {_no_match_hint(est, gt)}"
         )
     return Association(ie, ig, "time")
 

@@ -3,7 +3,7 @@
 Poses are camera-to-world ``T_wc`` (4, 4) in metres, camera axes x right, y down, z forward. EuRoC ground
 truth holds body (IMU) poses ``T_WB``; they are moved into the camera with the sensor's ``T_BS``
 (``T_WC = T_WB T_BS``). Association: by row for KITTI and TartanAir (row i is frame i), else the nearest
-timestamp within 20 ms.
+timestamp within ``GT_MAX_DIFF`` (10 ms, the tolerance of ``nfvo eval``).
 """
 
 from __future__ import annotations
@@ -27,11 +27,14 @@ class GroundTruth:
         poses: (N, 4, 4) float64 camera-to-world poses, metres, NaN for frames without one.
         path: the file they came from.
         frame: which frame the poses are of, in words (``camera frame``, and how body poses were moved into it).
+        trajectory: the whole ground truth as read (in the camera frame), before it met the frames: what
+            ``nfvo track --gt`` scores against, as ``nfvo eval`` does with the file.
     """
 
     poses: np.ndarray
     path: str | None
     frame: str
+    trajectory: object = None
 
 
 def body_to_camera(traj, T_BS: np.ndarray):
@@ -46,7 +49,7 @@ def body_to_camera(traj, T_BS: np.ndarray):
     from nfvo.io.trajectory import Trajectory
 
     return Trajectory(traj.timestamps.copy(), traj.poses @ T_BS, traj.format, traj.path,
-                      None if traj.frames is None else traj.frames.copy())
+                      None if traj.frames is None else traj.frames.copy(), traj.frames_from)
 
 
 def body_to_camera_of(traj, sensor_yaml: str | os.PathLike):
@@ -139,4 +142,4 @@ def attach_ground_truth(src: Source, selection: np.ndarray, *, gt: str | os.Path
     poses = _associate(src, traj, selection, by_index, path or "", note)
     if not np.isfinite(poses[:, 0, 0]).any():
         return None
-    return GroundTruth(poses, path, frame)
+    return GroundTruth(poses, path, frame, traj)

@@ -110,9 +110,10 @@ def _check_writable(out: Path, name: str) -> None:
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if not parent.is_dir():
-        raise InputError(f"{out}: cannot write `{name}` there ({parent} is a file); choose another path")
+        raise InputError(f"{out}: cannot write there (`{name}`: {parent} is a file); choose a writable location")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{out}: cannot write `{name}` there ({parent} is not writable); choose another path")
+        raise InputError(f"{out}: cannot write there (`{name}`: {parent} is not writable); choose a writable "
+                         "location or fix its permissions")
 
 
 def check_outputs(outputs: dict[str, str | os.PathLike | None], inputs: Inputs, force: bool = False, *,

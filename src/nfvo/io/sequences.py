@@ -6,7 +6,7 @@ layout, selects frames, resolves the camera (:func:`nfvo.io.calibration.resolve_
 caller's intrinsics, resizing) and attaches the ground truth (:func:`nfvo.io.groundtruth.attach_ground_truth`).
 
 Ground truth is always camera-to-world in the camera convention (x right, y down, z forward), associated to the
-frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp within 20 ms otherwise.
+frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp within 10 ms otherwise.
 """
 
 from __future__ import annotations
@@ -73,6 +73,8 @@ class Sequence:
         timestamps_from: where the timestamps came from (``times.txt``, ``nominal 10 Hz`` ...).
         frame_indices: (N,) indices of the selected frames in the full sequence.
         ground_truth: ``Trajectory`` (camera-to-world) at the timestamps of the frames it covers, or None.
+        gt_trajectory: the whole ground-truth ``Trajectory`` as read (camera frame), or None: what evaluation
+            scores against, so ``nfvo track --gt`` and ``nfvo eval`` associate the same way.
         gt_path: file the ground truth came from, or None.
         gt_frame: which frame the ground-truth poses are of, in words (EuRoC: body poses moved by ``T_BS``).
         has_depth: whether frames carry depth.
@@ -97,6 +99,7 @@ class Sequence:
         self.undistorted = undistort_maps is not None
         self.gt_path = gt.path if gt is not None else None
         self.gt_frame = gt.frame if gt is not None else None
+        self.gt_trajectory = gt.trajectory if gt is not None else None
         self.warnings: list[str] = []
         self._warn = warn
         self._images = [src.images[i] for i in selection]

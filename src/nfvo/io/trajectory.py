@@ -45,7 +45,11 @@ class Trajectory:
         format: the format it was read from (one of :data:`FORMATS`).
         path: the file it was read from, if any.
         frames: (N,) int frame indices when the file carries no timestamps (then ``timestamps`` are
-            ``frames / fps``); None when the timestamps are real.
+            ``frames / fps``, or the frames' own stamps when a record gives them); None when the timestamps
+            are real.
+        frames_from: where ``frames`` came from when something states them (``frame column`` of a 13-column
+            KITTI file, a ``.json`` record beside the file, the caller's first frame); "" when they are just
+            the row numbers.
     """
 
     timestamps: np.ndarray
@@ -53,6 +57,7 @@ class Trajectory:
     format: str = "tum"
     path: str | None = None
     frames: np.ndarray | None = None
+    frames_from: str = ""
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -82,6 +87,7 @@ class Trajectory:
             self.format,
             self.path,
             None if self.frames is None else self.frames[idx],
+            self.frames_from,
         )
 
 
@@ -120,7 +126,8 @@ def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
     m = to_matrix(
         path, rows, lines, (12, 13), "KITTI (12 numbers of a 3x4 pose, optionally after a frame index)"
     )
-    if m.shape[1] == 13:
+    m13 = m.shape[1] == 13
+    if m13:
         frames = m[:, 0]
         if np.any(frames != np.round(frames)) or np.any(frames < 0):
             raise TrajectoryError(f"{path}: the first of 13 columns must be a frame index (integer >= 0)")
@@ -144,7 +151,7 @@ def _read_kitti(path: Path, fps: float, times_path) -> Trajectory:
     if times_path is not None:
         t = _read_times(times_path, int(frames[-1]) + 1)[frames]
         return Trajectory(t, T, "kitti", str(path))
-    return Trajectory(frames / float(fps), T, "kitti", str(path), frames)
+    return Trajectory(frames / float(fps), T, "kitti", str(path), frames, "frame column" if m13 else "")
 
 
 def _read_tartanair(path: Path, fps: float, warn) -> Trajectory:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfvo.choices import MAX_DIFF_S
 from nfvo.errors import TrajectoryError
 from nfvo.io.association import Association, associate, matchable
 from nfvo.io.trajectory import Trajectory
@@ -47,7 +48,7 @@ class EvalOptions:
     delta_unit: str = "frames"
     all_pairs: bool = False
     kitti: bool = False
-    max_diff: float = 0.01
+    max_diff: float = MAX_DIFF_S
     offset: float = 0.0
 
 

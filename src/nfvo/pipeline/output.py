@@ -122,8 +122,18 @@ class RunFiles:
         with atomic_write(self.state_path) as fh:
             fh.write(json.dumps(state))
 
-    def finish(self) -> None:
-        """The partial trajectory becomes OUT; the checkpoint goes."""
+    def finish(self, record: dict | None = None) -> None:
+        """The partial trajectory becomes OUT, after its frame ``record`` (:mod:`nfvo.io.sidecar`) is written
+        beside it, or an earlier run's record is removed; the checkpoint goes."""
+        from nfvo.io.sidecar import read_record, sidecar_path
+
+        if record is not None:
+            with atomic_write(sidecar_path(self.out)) as fh:
+                fh.write(json.dumps(record))
+        else:
+            with contextlib.suppress(InputError):  # an unreadable file of that name is not ours: left alone
+                if read_record(self.out) is not None:  # a KITTI run's record would misdescribe these rows
+                    sidecar_path(self.out).unlink()
         os.replace(self.partial, self.out)
         with contextlib.suppress(FileNotFoundError):
             self.state_path.unlink()

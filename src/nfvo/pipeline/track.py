@@ -2,7 +2,8 @@
 
 Streaming: one line per final pose is appended (and flushed) to ``OUT.partial``; every few poses a checkpoint
 (the stream's state and the counts so far) goes to ``OUT.partial.state.json``; at the end ``OUT.partial`` is
-renamed to ``OUT``. Memory does not grow with the sequence. ``resume=True`` continues from the checkpoint, so
+renamed to ``OUT`` (a KITTI-format ``OUT`` gets ``OUT.json``, the record of its rows' frames, just
+before: :mod:`nfvo.io.sidecar`). Memory does not grow with the sequence. ``resume=True`` continues from the checkpoint, so
 a killed run finishes with the same bytes as an uninterrupted one. ``OUT.lock`` keeps a second run off the
 same output while the first runs.
 """
@@ -18,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 
 from nfvo.choices import OUTPUT_FORMATS
 from nfvo.errors import FrameError, InputError, NfvoError
+from nfvo.io.sidecar import frame_record
 from nfvo.pipeline.backend import FramePose
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
@@ -74,6 +76,17 @@ class _Counts:
         self.flags, self.policies, self.inits = (Counter(state.get(k, {})) for k in ("flags", "policies", "inits"))
         self.refined, self.failed = int(state.get("refined", 0)), int(state.get("failed", 0))
         self.window = list(state.get("window", []))
+        self.rows = [list(r) for r in state.get("rows", [])]  # the written rows' frame positions, as [first, last]
+
+    def add_row(self, position: int) -> None:
+        if self.rows and self.rows[-1][1] == position - 1:
+            self.rows[-1][1] = position
+        else:
+            self.rows.append([position, position])
+
+    def positions(self) -> list[int]:
+        """The positions in the selection of the frames written, row by row."""
+        return [p for first, last in self.rows for p in range(first, last + 1)]
 
     def add(self, pose: FramePose) -> None:
         pair = pose.pair
@@ -88,7 +101,7 @@ class _Counts:
 
     def to_dict(self) -> dict:
         return {"flags": dict(self.flags), "policies": dict(self.policies), "inits": dict(self.inits),
-                "refined": self.refined, "failed": self.failed, "window": self.window}
+                "refined": self.refined, "failed": self.failed, "window": self.window, "rows": self.rows}
 
 
 def _fingerprint(config: TrackConfig, seq, fmt: str) -> str:
@@ -155,6 +168,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
                 fh.write(pose_line(fmt, pose.timestamp, pose.T_wc))
                 fh.flush()
                 done += 1
+                counts.add_row(pose.index)
                 if pose.pair is not None:
                     counts.add(pose)
                 if stream.at_checkpoint and (stream.backend.lag == 0 or t - last_checkpoint > CHECKPOINT_SECONDS):
@@ -174,7 +188,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
         if isinstance(exc, NfvoError) or (done <= 1 and checkpoint is None):
             files.discard()
         raise
-    files.finish()
+    files.finish(frame_record(seq, counts.positions(), fmt) if fmt == "kitti" else None)
     wall = time.perf_counter() - t_start
     summary.poses, summary.pairs, summary.wall_s = done, stream.pairs, wall
     summary.fps = stream.pairs / wall if wall > 0 else float("nan")

@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
+from nfvo.choices import MAX_DIFF_S
 from nfvo.errors import CalibrationError, SequenceError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"}
 DEFAULT_FPS = 10.0
-GT_MAX_DIFF = 0.02  # seconds, nearest-timestamp association (TUM's associate.py default)
+GT_MAX_DIFF = MAX_DIFF_S  # seconds, ground truth to frames: the tolerance of `nfvo eval` too
+DEPTH_MAX_DIFF = 0.02  # seconds, depth maps to colour frames (TUM's associate.py default)
 SYNTH_METADATA = "nfvo_synth.json"  # written by `nfvo synth` beside the layout it writes
 CALIBRATION_HINT = "pass `fx`/`fy`/`cx`/`cy` (pixels) or `fov` (degrees)"
 

@@ -5,7 +5,7 @@ The camera is TUM's published freiburg1/2/3 calibration, told from the folder na
 (``# file: 'rgbd_dataset_freiburg1_rpy.bag'``). fr1 and fr2 images and depth are undistorted with TUM's published
 coefficients, keeping those intrinsics (fr3 images are already undistorted), rather than taking the ROS default
 525 525 319.5 239.5 on raw images; the residual error of that default is what this avoids. Depth and ground
-truth are matched to the colour frames by nearest timestamp within 20 ms.
+truth are matched to the colour frames by nearest timestamp, within 20 ms and 10 ms.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from nfvo.errors import SequenceError
 from nfvo.io.layouts.base import (
-    GT_MAX_DIFF,
+    DEPTH_MAX_DIFF,
     SYNTH_METADATA,
     Request,
     Source,
@@ -79,7 +79,7 @@ def read_tum(root: Path, request: Request) -> Source:
     if (root / "depth.txt").is_file():
         d_stamps, d_names, _ = _read_assoc_list(root / "depth.txt")
         d_order = np.argsort(d_stamps, kind="stable")
-        match = nearest(stamps, d_stamps[d_order], GT_MAX_DIFF)
+        match = nearest(stamps, d_stamps[d_order], DEPTH_MAX_DIFF)
         depths = [str(root / d_names[d_order[j]]) if j >= 0 else None for j in match]
     K = distortion = K_size = None
     calib_from = ""
