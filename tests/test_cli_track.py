@@ -168,16 +168,19 @@ def test_kitti_format_output_reads_back(tmp_path):
     assert len(kitti.read_text().split("\n")[0].split()) == 12
 
 
-def test_kitti_output_with_a_skipped_frame_is_not_evaluated_against_the_wrong_times(tmp_path):
+def test_kitti_output_with_a_skipped_frame_is_evaluated_by_its_frame_record(tmp_path):
     folder = write_frames(tmp_path / "frames", example_images(8))
     (folder / "000003.png").write_bytes(b"not a png")  # a gap: KITTI rows alone cannot say where
     out = tmp_path / "k.txt"
+    gt = EXAMPLE / "pose_left.txt"
     r = CliRunner().invoke(cli, ["track", str(folder), *CALIB, *FAST, "--skip-bad", "--format", "kitti",
-                                 "--gt", str(EXAMPLE / "pose_left.txt"), "--out", str(out), "--json"])
+                                 "--gt", str(gt), "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert d["poses"] == 7 and "eval" not in d
-    assert "not evaluated" in r.stderr and "--format tum" in r.stderr
+    record = json.loads((tmp_path / "k.txt.json").read_text())
+    assert d["poses"] == 7 and record["frames"] == [0, 1, 2, 4, 5, 6, 7] and d["eval"]["matched"] == 7
+    e = json.loads(CliRunner().invoke(cli, ["eval", str(out), str(gt), "--json"]).stdout)
+    assert e["matched"] == 7 and e["ate"]["rmse"] == d["eval"]["ate"]["rmse"]
 
 
 def test_outside_a_terminal_progress_is_plain_lines_before_the_end(tmp_path):

@@ -212,8 +212,8 @@ def _total_failure(seq, counts: _Counts) -> str:
                 f"motion above the flow's noise and {counts.failed} could not be solved; check that the camera "
                 "moves and the frames are footage (not one image repeated, not noise)")
     why = ", ".join(f"{k} {v}" for k, v in counts.flags.most_common(3)) or "no usable pixels"
-    return (f"{seq.path}: nothing could be measured: no pair of the sequence could be solved ({why}); check that "
-            "the frames are exposed and textured, the intrinsics (`fx` or `fov`) and the weights")
+    return (f"{seq.path}: no pair of the sequence could be measured ({why}); check that the frames are exposed "
+            "and textured, the intrinsics (`fx` or `fov`) and the weights")
 
 
 WINDOW_COLUMNS = ("window_solved", "window_cost", "scale_reset")
