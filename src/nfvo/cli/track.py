@@ -236,6 +236,10 @@ def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
 
 
 def _print_summary(summary, out: str, config, result) -> None:
+    if summary.pairs == 0 and summary.resumed_from == summary.poses:  # --resume of a finished run
+        console().print(f"{out}: already complete ({summary.poses} poses); nothing to resume")
+        _print_eval(result)
+        return
     stages = "  ".join(f"{k} {v:.1f}" for k, v in summary.stage_ms.items())
     pairs = ", ".join(f"{k} {v}" for k, v in sorted(summary.policies.items()))
     resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
@@ -247,6 +251,10 @@ def _print_summary(summary, out: str, config, result) -> None:
     if resets:
         refined += f", scale re-anchored at frames {', '.join(map(str, resets[:8]))}{' ...' if len(resets) > 8 else ''}"
     console().print(f"  ms/pair: {stages}   pairs: {pairs}{refined}", style="dim")
+    _print_eval(result)
+
+
+def _print_eval(result) -> None:
     if result is not None:
         console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "
                         f"{result.rpe.trans.rmse:.4f} m   rot {result.rpe.rot.rmse:.4f} deg")

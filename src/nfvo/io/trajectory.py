@@ -259,6 +259,7 @@ def read_trajectory(
         ('tum', 2, 1.0)
     """
     path = Path(path)
+    detected = fmt is None
     fmt = detect_format(path) if fmt is None else fmt.lower()
     if fmt not in FORMATS:
         raise TrajectoryError(f"unknown trajectory format {fmt!r}; choose one of {', '.join(FORMATS)}")
@@ -271,7 +272,14 @@ def read_trajectory(
     if fmt == "kitti":
         return _read_kitti(path, fps, times_path)
     if fmt == "tartanair":
-        return _read_tartanair(path, fps, warn)
+        try:
+            return _read_tartanair(path, fps, warn)
+        except TrajectoryError as exc:
+            if not detected or path.name.startswith("pose_"):
+                raise
+            # 7 columns were taken for TartanAir: more often a TUM file that lost a column
+            raise TrajectoryError(f"{exc}; its 7 columns were read as TartanAir (tx ty tz qx qy qz qw): a TUM file "
+                                  "needs 8 (timestamp tx ty tz qx qy qz qw)") from None
     return _read_euroc(path, warn)
 
 

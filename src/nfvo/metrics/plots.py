@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 
+CAMERA_AXES_FORMATS = ("kitti", "tartanair")  # their world axes are the first camera's: x right, y down, z forward
+
 
 def _plane(points: np.ndarray) -> tuple[int, int]:
     """The two axes of largest spread of ``points`` ((N, 3) world positions, metres): the top view whatever
@@ -18,6 +20,23 @@ def _plane(points: np.ndarray) -> tuple[int, int]:
     spread = points.max(axis=0) - points.min(axis=0)
     a, b = sorted(np.argsort(spread)[1:])
     return int(a), int(b)
+
+
+def _top_view(gt) -> tuple[int, int]:
+    """The axes of the top view of the trajectory ``gt``: x and z (the ground plane; y points down) for
+    formats in camera axes (KITTI, TartanAir after conversion), else the two of largest spread."""
+    if gt.format in CAMERA_AXES_FORMATS:
+        return 0, 2
+    return _plane(gt.positions)
+
+
+def time_axis(result) -> tuple[np.ndarray, str]:
+    """(N,) seconds since the first matched pose, from the side with real timestamps (a times file, TUM, EuRoC),
+    and the axis label: it says "frame index / fps" only when neither side has real time."""
+    gt, est = result.gt_matched, result.est_aligned
+    side = gt if gt.timed or not est.timed else est
+    label = "time since first matched pose (s)" if side.timed else "time since first matched pose (s, frame index / fps)"
+    return side.timestamps - side.timestamps[0], label
 
 
 def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None:
@@ -36,8 +55,8 @@ def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None
     gt = result.gt_matched.positions
     est = result.est_aligned.positions
     err = result.ate_errors
-    t = result.gt_matched.timestamps - result.gt_matched.timestamps[0]
-    a, b = _plane(gt)
+    t, label = time_axis(result)
+    a, b = _top_view(result.gt_matched)
     names = "xyz"
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
@@ -56,11 +75,7 @@ def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None
     ax1.axhline(
         result.ate.median, color="tab:orange", lw=1, ls=":", label=f"median {result.ate.median:.4g} m"
     )
-    ax1.set_xlabel(
-        "time since first matched pose (s)"
-        if result.association.by == "time"
-        else "time (s, from frame index)"
-    )
+    ax1.set_xlabel(label)
     ax1.set_ylabel("translation error (m)")
     ax1.set_title(f"ATE over time ({result.matched} matched poses)")
     ax1.grid(alpha=0.3)
