@@ -12,7 +12,7 @@ from nfvo.cli._sequence_options import sequence_kwargs, sequence_options
 @click.command()
 @click.argument("path", type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Output folder (must not exist or be empty; missing parents are created; never a folder "
+              help="Output folder (must not exist or be empty; missing parent folders are created; never a folder "
                    "holding the sequence): DIR/%06d.npy per pair (float32 H x W x 2, "
                    "pixels, zeros where undefined).")
 @click.option("--method", type=click.Choice(FLOW_METHODS), default="nflownet", show_default=True,

@@ -22,7 +22,7 @@ def _plane(points: np.ndarray) -> tuple[int, int]:
     return int(a), int(b)
 
 
-def _top_view(gt) -> tuple[int, int]:
+def top_view_axes(gt) -> tuple[int, int]:
     """The axes of the top view of the trajectory ``gt``: x and z (the ground plane; y points down) for
     formats in camera axes (KITTI, TartanAir after conversion), else the two of largest spread."""
     if gt.format in CAMERA_AXES_FORMATS:
@@ -56,7 +56,7 @@ def plot_eval(result, path: str | os.PathLike, title: str | None = None) -> None
     est = result.est_aligned.positions
     err = result.ate_errors
     t, label = time_axis(result)
-    a, b = _top_view(result.gt_matched)
+    a, b = top_view_axes(result.gt_matched)
     names = "xyz"
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
