@@ -42,9 +42,9 @@ def nflow(path, out_dir, method, weights, png, confidence, min_gradient, max_flo
     sequence's input resolution (after --resize/--max-width). DIR must not exist or be empty (--force
     replaces it); it appears only when complete.
     """
+    from nfvo.cli._outputs import guard_sequence_outputs
     from nfvo.errors import NfvoError
     from nfvo.flow.infer import NormalFlowEstimator
-    from nfvo.cli._outputs import guard_sequence_outputs
     from nfvo.io.files import atomic_folder, refuse_non_empty
 
     seq = _open(path, sequence_kwargs(options))
