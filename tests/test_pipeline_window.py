@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import EXAMPLE, EXAMPLE_CALIB, example_images, write_frames
+from nfvo.errors import InputError
 from nfvo.geometry.lie import relative_poses
 from nfvo.io.sequences import open_sequence
 from nfvo.pipeline.config import TrackConfig
@@ -69,7 +70,10 @@ def test_window_resume_gives_the_same_bytes(tmp_path, monkeypatch, refine):
 def test_a_standing_camera_gives_finite_zero_steps(tmp_path):
     images = example_images()
     folder = write_frames(tmp_path / "frames", [images[0]] * 6)
-    poses = _steps(open_sequence(folder, **EXAMPLE_CALIB), TrackConfig(**FAST, window=4), tmp_path)
+    poses = []
+    with pytest.raises(InputError, match="nothing could be measured"):  # the run is refused, its steps still zero
+        track(open_sequence(folder, **EXAMPLE_CALIB), tmp_path / "traj.txt", TrackConfig(**FAST, window=4),
+              on_pose=lambda pose, done: poses.append(pose))
     assert len(poses) == 6 and np.isfinite([p.T_wc for p in poses]).all()
     assert {p.pair.policy for p in poses[1:]} == {"static"}
     np.testing.assert_allclose(np.array([p.T_wc for p in poses]), np.tile(np.eye(4), (6, 1, 1)), atol=1e-12)
