@@ -63,12 +63,15 @@ def config_from(o: dict):
     return config
 
 
-def open_checked(path: str, seq_kwargs: dict, config):
-    """The sequence, with every frame's size checked and the options that need ground truth validated."""
+def open_checked(path: str, seq_kwargs: dict, config, outputs: dict, force: bool = False, plot: str | None = None):
+    """The sequence, with the output paths checked against its files (:func:`guard_sequence_outputs`), every
+    frame's header checked and the options that need ground truth validated: all before any work."""
+    from nfvo.cli._outputs import guard_sequence_outputs
     from nfvo.errors import NfvoError
     from nfvo.io.sequences import open_sequence
 
     seq = open_sequence(path, **seq_kwargs, warn=warn)
+    guard_sequence_outputs(seq, outputs, force, plot=plot)
     seq.check_sizes()
     if (config.scale == "gt" or config.flow == "groundtruth") and seq.ground_truth is None:
         raise NfvoError(f"{path}: --scale gt / --flow groundtruth need ground truth; pass --gt FILE")
@@ -92,29 +95,48 @@ def interrupted(out: str) -> None:
                "to continue", err=True)
 
 
-def warn_counts(summary) -> None:
-    """Warnings for poses missing from the output and pairs that could not be measured."""
+MOSTLY_STATIC = 0.5  # share of static pairs above which a run is warned about: its trajectory is mostly guessed
+
+
+def warn_counts(summary) -> list[str]:
+    """Warn of poses missing from the output, pairs that could not be measured and a mostly static run; returns
+    the warnings (``--json`` carries them)."""
+    pairs = sum(summary.policies.values())
+    static = summary.policies.get("static", 0)
+    found = []
     if summary.poses < summary.frames:
-        warn(f"wrote {summary.poses} poses for {summary.frames} selected frames (frames were skipped or the "
-             "sequence ended early; see the warnings above)")
+        found.append(f"wrote {summary.poses} poses for {summary.frames} selected frames (frames were skipped or "
+                     "the sequence ended early; see the warnings above)")
     if summary.failed:
-        warn(f"{summary.failed} of {sum(summary.policies.values())} pairs could not be measured and repeat the "
-             "previous pair's motion")
+        found.append(f"{summary.failed} of {pairs} pairs could not be measured and repeat the previous pair's "
+                     "motion")
+    if pairs and static / pairs > MOSTLY_STATIC:
+        found.append(f"mostly static: {static} of {pairs} pairs ({100 * static / pairs:.0f}%) show no motion above "
+                     "the flow's noise, so their steps are zero; check that the camera moves and the frames are "
+                     "footage")
+    for message in found:
+        warn(message)
+    return found
 
 
 @click.command("track")
 @click.argument("seq", metavar="SEQ", required=False)
 @click.option("--out", type=click.Path(dir_okay=False),
-              help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity).")
+              help="Trajectory file (camera-to-world, the sequence's timestamps, first pose identity); missing "
+                   "folders are created. With --format kitti, OUT.json beside it records the frames of its rows "
+                   "(read by nfvo eval).")
 @click.option("--format", "fmt", type=click.Choice(OUTPUT_FORMATS), default="tum", show_default=True,
               help="TUM (timestamp tx ty tz qx qy qz qw) or KITTI (12 numbers of the 3x4 pose, no time).")
 @pipeline_options
 @tracking_sequence_options
 @click.option("--resume", is_flag=True, help="Continue a killed run from OUT.partial.")
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
-              help="PNG of the trajectory against the ground truth (needs ground truth).")
+              help="PNG of the trajectory against the ground truth (needs ground truth; checked before the run).")
+@click.option("--force", is_flag=True,
+              help="Write OUT or --plot even where it is one of the sequence's files or inside its image folders.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary (frames, fps, per-stage ms, flags).")
-def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_json: bool, **options) -> None:
+def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, force: bool, as_json: bool,
+              **options) -> None:
     """Track the camera through SEQ (any layout `nfvo info` reads) and write its trajectory.
 
     Normal flow -> starts -> cheirality layer -> patch-depth refinement -> step lengths -> chained poses,
@@ -131,7 +153,8 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
     if config is None:
         return
     require(seq=seq, out=out)
-    sequence = open_checked(seq, seq_kwargs, config)
+    sequence = open_checked(seq, seq_kwargs, config, {"out": out}, force, plot=plot)
+    _guard_record(sequence, out, fmt, force)
     if plot and sequence.ground_truth is None:
         raise NfvoError(f"{seq}: --plot needs ground truth; pass --gt FILE")
     frontend = Frontend(sequence.camera, config)  # loads the networks: a bad weights file fails before any output
@@ -142,14 +165,12 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
     except KeyboardInterrupt:
         interrupted(out)
         click.get_current_context().exit(130)
-    warn_counts(summary)
-    result = None
-    if (gt_given or plot) and fmt == "kitti" and summary.poses < summary.frames:
-        warn(f"{out}: not evaluated: KITTI rows carry no time and {summary.frames - summary.poses} frames have no "
-             "pose, so the rows cannot be matched to the ground truth; rerun with --format tum")
-    elif gt_given or plot:
-        result = _evaluate(out, fmt, sequence, plot, seq)
+    warnings = warn_counts(summary)
+    result = _evaluate(out, fmt, sequence, plot, seq) if gt_given or plot else None
     d = {**summary.to_dict(), "config": dataclasses.asdict(config)}
+    pairs = sum(summary.policies.values())
+    d["static_fraction"] = summary.policies.get("static", 0) / pairs if pairs else None
+    d["warnings"] = warnings
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
                      "rpe_rot": result.rpe.rot.as_dict(), "matched": result.matched,
@@ -160,18 +181,31 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, as_j
     _print_summary(summary, out, config, result)
 
 
+def _guard_record(sequence, out: str, fmt: str, force: bool) -> None:
+    """A KITTI output's frame record (OUT.json) must not replace one of the sequence's files either."""
+    if fmt != "kitti" or force:
+        return
+    from nfvo.errors import InputError
+    from nfvo.io.safety import sequence_inputs
+    from nfvo.io.sidecar import sidecar_path
+
+    record = sidecar_path(out)
+    what = sequence_inputs(sequence).hit(record)
+    if what is not None:
+        raise InputError(f"{out}: its frame record {record.name} would {what}; choose another --out")
+
+
 def _info(pose) -> str:
     return "" if pose.pair is None or pose.pair.policy == "solved" else pose.pair.policy
 
 
 def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
-    from nfvo.io.trajectory import from_poses, read_trajectory
+    """Score the written file as ``nfvo eval OUT GT`` would: the same reading (a KITTI file with its frame
+    record), the same association (the whole ground truth, the default tolerance), the same figures."""
+    from nfvo.io.sidecar import read_estimate
     from nfvo.metrics.evaluate import EvalOptions, evaluate
 
-    est = read_trajectory(out, fmt)
-    if fmt == "kitti":  # KITTI rows carry no time: they are the sequence's frames in order, none missing
-        est = from_poses(sequence.timestamps[: len(est)], est.poses)
-    result = evaluate(est, sequence.ground_truth, EvalOptions())
+    result = evaluate(read_estimate(out, fmt), sequence.gt_trajectory, EvalOptions())
     if plot:
         from nfvo.io.files import atomic_path
         from nfvo.metrics.plots import plot_eval
@@ -182,6 +216,10 @@ def _evaluate(out: str, fmt: str, sequence, plot: str | None, name: str):
 
 
 def _print_summary(summary, out: str, config, result) -> None:
+    if summary.pairs == 0 and summary.resumed_from == summary.poses:  # --resume of a finished run
+        console().print(f"{out}: already complete ({summary.poses} poses); nothing to resume")
+        _print_eval(result)
+        return
     stages = "  ".join(f"{k} {v:.1f}" for k, v in summary.stage_ms.items())
     pairs = ", ".join(f"{k} {v}" for k, v in sorted(summary.policies.items()))
     resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
@@ -193,6 +231,10 @@ def _print_summary(summary, out: str, config, result) -> None:
     if resets:
         refined += f", scale re-anchored at frames {', '.join(map(str, resets[:8]))}{' ...' if len(resets) > 8 else ''}"
     console().print(f"  ms/pair: {stages}   pairs: {pairs}{refined}", style="dim")
+    _print_eval(result)
+
+
+def _print_eval(result) -> None:
     if result is not None:
         console().print(f"  ATE {result.ate.rmse:.4f} m (sim3, {result.matched} poses)   RPE trans "
                         f"{result.rpe.trans.rmse:.4f} m   rot {result.rpe.rot.rmse:.4f} deg")

@@ -6,7 +6,7 @@ layout, selects frames, resolves the camera (:func:`nfvo.io.calibration.resolve_
 caller's intrinsics, resizing) and attaches the ground truth (:func:`nfvo.io.groundtruth.attach_ground_truth`).
 
 Ground truth is always camera-to-world in the camera convention (x right, y down, z forward), associated to the
-frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp within 20 ms otherwise.
+frames: by row for KITTI and TartanAir (row i is frame i), by nearest timestamp within 10 ms otherwise.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from nfvo.choices import LAYOUTS
-from nfvo.errors import SequenceError
+from nfvo.errors import FrameError, SequenceError
 from nfvo.geometry.camera import Camera
 from nfvo.io.calibration import resolve_camera
 from nfvo.io.groundtruth import GroundTruth, attach_ground_truth
-from nfvo.io.imagefile import header_size, read_image
+from nfvo.io.imagefile import check_header, read_image
 from nfvo.io.layouts import READERS, Request, Source, detect_layout
 from nfvo.io.layouts.tum import TUM_CAMERAS, TUM_DEPTH_FACTOR
 
@@ -73,6 +73,8 @@ class Sequence:
         timestamps_from: where the timestamps came from (``times.txt``, ``nominal 10 Hz`` ...).
         frame_indices: (N,) indices of the selected frames in the full sequence.
         ground_truth: ``Trajectory`` (camera-to-world) at the timestamps of the frames it covers, or None.
+        gt_trajectory: the whole ground-truth ``Trajectory`` as read (camera frame), or None: what evaluation
+            scores against, so ``nfvo track --gt`` and ``nfvo eval`` associate the same way.
         gt_path: file the ground truth came from, or None.
         gt_frame: which frame the ground-truth poses are of, in words (EuRoC: body poses moved by ``T_BS``).
         has_depth: whether frames carry depth.
@@ -97,6 +99,7 @@ class Sequence:
         self.undistorted = undistort_maps is not None
         self.gt_path = gt.path if gt is not None else None
         self.gt_frame = gt.frame if gt is not None else None
+        self.gt_trajectory = gt.trajectory if gt is not None else None
         self.warnings: list[str] = []
         self._warn = warn
         self._images = [src.images[i] for i in selection]
@@ -132,6 +135,16 @@ class Sequence:
     def gt_frames(self) -> int:
         """How many selected frames have a ground-truth pose."""
         return 0 if self.ground_truth is None else len(self.ground_truth)
+
+    @property
+    def image_paths(self) -> list[str]:
+        """The selected frames' files, in order (``video.mp4#i`` for video frames)."""
+        return list(self._images)
+
+    @property
+    def depth_paths(self) -> list[str | None]:
+        """The selected frames' depth-map files (None where a frame has none; empty without depth)."""
+        return list(self._depths or [])
 
     # decoding ------------------------------------------------------------------------------------
 
@@ -219,8 +232,8 @@ class Sequence:
         if isinstance(item, Frame):
             return item
         if not self._skip_bad:
-            raise SequenceError(f"{item.path}: {item.reason} (frame {item.index}); fix or remove it, "
-                                f"or pass `skip_bad` to skip bad frames")
+            raise FrameError(f"{item.path}: {item.reason} (frame {item.index})",
+                             "fix or remove it, or pass `skip_bad` to skip bad frames")
         self._note(f"skipped {item.path}: {item.reason} (frame {item.index}, t={self.timestamps[item.index]:.6f})")
         return None
 
@@ -277,18 +290,22 @@ class Sequence:
         return frame
 
     def check_sizes(self) -> int:
-        """Compare every image's header size with the sequence's (no decoding); returns how many were checked.
+        """Check every image's first bytes (the format its extension names) and header size against the
+        sequence's, without decoding; returns how many headers passed.
 
-        Raises SequenceError at the first mismatch unless ``skip_bad`` (then each mismatch is a warning).
+        Raises SequenceError at the first bad header unless ``skip_bad`` (then each is a warning).
         """
         checked = 0
         if self.layout == "video":
             return 0
         for i, path in enumerate(self._images):
-            size = header_size(path)
-            if size is None:
+            size, why = check_header(path)
+            if why is not None:
+                self._checked(_Bad(i, path, why))
                 continue
             checked += 1
+            if size is None:
+                continue
             if size != self.source_size:
                 self._checked(_Bad(i, path, f"image is {size[0]}x{size[1]} but the sequence is "
                                             f"{self.source_size[0]}x{self.source_size[1]}; all frames must have "
@@ -346,6 +363,8 @@ def _check_options(*, fps, fx, fy, resize, max_width, stride, fov, start, stop) 
 
 
 def _layout_and_root(path, layout: str | None, camera: int | None) -> tuple[str, Path]:
+    if layout == "video" and Path(path).is_file():  # the caller says it is a video, whatever its extension
+        return layout, Path(path)
     detected, root = detect_layout(path)
     if layout is None:
         layout = detected

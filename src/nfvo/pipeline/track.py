@@ -2,7 +2,8 @@
 
 Streaming: one line per final pose is appended (and flushed) to ``OUT.partial``; every few poses a checkpoint
 (the stream's state and the counts so far) goes to ``OUT.partial.state.json``; at the end ``OUT.partial`` is
-renamed to ``OUT``. Memory does not grow with the sequence. ``resume=True`` continues from the checkpoint, so
+renamed to ``OUT`` (a KITTI-format ``OUT`` gets ``OUT.json``, the record of its rows' frames, just
+before: :mod:`nfvo.io.sidecar`). Memory does not grow with the sequence. ``resume=True`` continues from the checkpoint, so
 a killed run finishes with the same bytes as an uninterrupted one. ``OUT.lock`` keeps a second run off the
 same output while the first runs.
 """
@@ -17,7 +18,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 
 from nfvo.choices import OUTPUT_FORMATS
-from nfvo.errors import InputError, NfvoError
+from nfvo.errors import FrameError, InputError, NfvoError
+from nfvo.io.sidecar import frame_record
 from nfvo.pipeline.config import TrackConfig
 from nfvo.pipeline.frontend import Frontend
 from nfvo.pipeline.output import RunFiles, pose_line
@@ -73,6 +75,17 @@ class _Counts:
         self.flags, self.policies, self.inits = (Counter(state.get(k, {})) for k in ("flags", "policies", "inits"))
         self.refined, self.failed = int(state.get("refined", 0)), int(state.get("failed", 0))
         self.window = list(state.get("window", []))
+        self.rows = [list(r) for r in state.get("rows", [])]  # the written rows' frame positions, as [first, last]
+
+    def add_row(self, position: int) -> None:
+        if self.rows and self.rows[-1][1] == position - 1:
+            self.rows[-1][1] = position
+        else:
+            self.rows.append([position, position])
+
+    def positions(self) -> list[int]:
+        """The positions in the selection of the frames written, row by row."""
+        return [p for first, last in self.rows for p in range(first, last + 1)]
 
     def add(self, pose: FramePose) -> None:
         pair = pose.pair
@@ -87,7 +100,7 @@ class _Counts:
 
     def to_dict(self) -> dict:
         return {"flags": dict(self.flags), "policies": dict(self.policies), "inits": dict(self.inits),
-                "refined": self.refined, "failed": self.failed, "window": self.window}
+                "refined": self.refined, "failed": self.failed, "window": self.window, "rows": self.rows}
 
 
 def _fingerprint(config: TrackConfig, seq, fmt: str) -> str:
@@ -154,6 +167,7 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
                 fh.write(pose_line(fmt, pose.timestamp, pose.T_wc))
                 fh.flush()
                 done += 1
+                counts.add_row(pose.index)
                 if pose.pair is not None:
                     counts.add(pose)
                 if stream.at_checkpoint and (stream.backend.lag == 0 or t - last_checkpoint > CHECKPOINT_SECONDS):
@@ -164,14 +178,16 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
                 if on_pose is not None:
                     on_pose(pose, done)
         pairs_total = sum(counts.policies.values())
-        if pairs_total and counts.failed == pairs_total:
+        if pairs_total and counts.failed + counts.policies.get("static", 0) == pairs_total:
             raise InputError(_total_failure(seq, counts))
+    except FrameError as exc:  # a bad frame late in a long run: keep what is done for a resume past it
+        raise FrameError(exc.what, _resume_hint(files, done)) from None
     except BaseException as exc:
         # bad input cannot be resumed: leave nothing behind; an interrupted run keeps OUT.partial for a resume
         if isinstance(exc, NfvoError) or (done <= 1 and checkpoint is None):
             files.discard()
         raise
-    files.finish()
+    files.finish(frame_record(seq, counts.positions(), fmt) if fmt == "kitti" else None)
     wall = time.perf_counter() - t_start
     summary.poses, summary.pairs, summary.wall_s = done, stream.pairs, wall
     summary.fps = stream.pairs / wall if wall > 0 else float("nan")
@@ -182,7 +198,18 @@ def _run(seq, config, fmt, files: RunFiles, fingerprint, checkpoint, frontend, o
     summary.window = counts.window
 
 
+def _resume_hint(files: RunFiles, done: int) -> str:
+    return (f"{files.partial} keeps the {done} poses written so far: fix the frame and rerun with `resume`, or rerun "
+            "with `resume` and `skip_bad` to continue past it")
+
+
 def _total_failure(seq, counts: _Counts) -> str:
+    """Why nothing could be measured: every pair static (no motion above the flow's noise) or unmeasurable."""
+    static = counts.policies.get("static", 0)
+    if static:
+        return (f"{seq.path}: nothing could be measured: {static} of {sum(counts.policies.values())} pairs show no "
+                f"motion above the flow's noise and {counts.failed} could not be solved; check that the camera "
+                "moves and the frames are footage (not one image repeated, not noise)")
     why = ", ".join(f"{k} {v}" for k, v in counts.flags.most_common(3)) or "no usable pixels"
     return (f"{seq.path}: no pair of the sequence could be measured ({why}); check that the frames are exposed "
             "and textured, the intrinsics (`intrinsics` or `fov`) and the weights")
