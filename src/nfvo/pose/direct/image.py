@@ -1,0 +1,111 @@
+"""Images of the direct solver: the pyramid, bilinear sampling of intensity and gradient, the pixel pattern, and
+a gradient-based point selector.
+
+A pyramid level l halves level l-1 with ``cv2.pyrDown`` (5x5 Gaussian, then every other pixel from pixel 0), so
+level-l pixel (u, v) sits at level-0 pixel 2^l (u, v): its intrinsics are fx/2^l, fy/2^l, cx/2^l, cy/2^l (not
+``Camera.resized``, whose pixel-centre convention belongs to block averaging).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nfvo.geometry.camera import Camera
+
+# DSO's 8-pixel residual pattern, (du, dv) pixels of the level it is used on: a sparse diamond of radius 2
+PATTERN = np.array([[0, -2], [-1, -1], [1, -1], [-2, 0], [0, 0], [2, 0], [-1, 1], [0, 2]], np.float64)
+BORDER = 3.0  # pixels: a sample needs its bilinear cell and the gradient's central differences inside the image
+
+
+@dataclass(frozen=True)
+class Pyramid:
+    """Coarse-to-fine images of one frame.
+
+    Attributes:
+        levels: per level l, (H_l, W_l, 3) float32 (intensity in grey levels 0-255, d/du, d/dv in grey
+            levels per level-l pixel, central differences).
+        cameras: per level, the pinhole intrinsics of that level's pixels.
+    """
+
+    levels: tuple[np.ndarray, ...]
+    cameras: tuple[Camera, ...]
+
+    def __len__(self) -> int:
+        return len(self.levels)
+
+
+def level_camera(camera: Camera, level: int, width: int, height: int) -> Camera:
+    """Intrinsics of pyramid level ``level`` (pixel (u, v) there is level-0 pixel 2^level (u, v))."""
+    s = 0.5**level
+    return Camera(camera.fx * s, camera.fy * s, camera.cx * s, camera.cy * s, width, height)
+
+
+def build_pyramid(gray: np.ndarray, camera: Camera, n_levels: int = 3) -> Pyramid:
+    """The pyramid of a grey image (H, W), grey levels 0-255, of a camera with those intrinsics."""
+    import cv2
+
+    img = np.ascontiguousarray(gray, np.float32)
+    if img.shape != (camera.height, camera.width):
+        raise ValueError(f"image {img.shape} does not match the camera's {camera.height}x{camera.width}")
+    levels, cameras = [], []
+    for lv in range(n_levels):
+        if lv:
+            img = cv2.pyrDown(img)
+        gu = np.gradient(img, axis=1)
+        gv = np.gradient(img, axis=0)
+        levels.append(np.stack([img, gu, gv], axis=-1).astype(np.float32))
+        cameras.append(level_camera(camera, lv, img.shape[1], img.shape[0]))
+    return Pyramid(tuple(levels), tuple(cameras))
+
+
+def sample(image3: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of a (H, W, C) image at pixels (u, v) of any shape S.
+
+    Returns:
+        values (*S, C) float64 (zero where invalid) and valid (*S,) bool: finite positions at least
+        :data:`BORDER` pixels inside the image.
+    """
+    H, W = image3.shape[:2]
+    valid = (u >= BORDER) & (u <= W - 1 - BORDER) & (v >= BORDER) & (v <= H - 1 - BORDER)
+    uc = np.where(valid, u, BORDER)
+    vc = np.where(valid, v, BORDER)
+    u0 = np.floor(uc).astype(np.intp)
+    v0 = np.floor(vc).astype(np.intp)
+    fu = (uc - u0)[..., None]
+    fv = (vc - v0)[..., None]
+    flat = image3.reshape(H * W, -1)
+    i00 = v0 * W + u0
+    top = flat[i00] * (1 - fu) + flat[i00 + 1] * fu
+    bottom = flat[i00 + W] * (1 - fu) + flat[i00 + W + 1] * fu
+    out = top * (1 - fv) + bottom * fv
+    out[~valid] = 0.0
+    return out, valid
+
+
+def select_points(gray: np.ndarray, block: int = 8, min_gradient: float = 8.0,
+                  relative: float = 1.5) -> np.ndarray:
+    """High-gradient pixels, at most one per ``block`` x ``block`` cell (DSO's pixel selector, one level).
+
+    A cell keeps its strongest pixel when |grad I| (central differences, grey levels/px) exceeds both
+    ``min_gradient`` and ``relative`` times the median of the whole image (the texture's own level).
+
+    Returns:
+        (N, 2) float64 integer pixel centres (u, v), at least ``BORDER + 2`` pixels inside the image (the
+        pattern's reach); empty on a textureless image.
+    """
+    img = np.asarray(gray, np.float64)
+    mag = np.hypot(np.gradient(img, axis=1), np.gradient(img, axis=0))
+    margin = int(BORDER) + 2
+    mag[:margin], mag[-margin:], mag[:, :margin], mag[:, -margin:] = 0, 0, 0, 0
+    threshold = max(min_gradient, relative * float(np.median(mag)))
+    H, W = mag.shape
+    hb, wb = H // block, W // block
+    cells = mag[: hb * block, : wb * block].reshape(hb, block, wb, block).transpose(0, 2, 1, 3)
+    cells = cells.reshape(hb, wb, block * block)
+    best = cells.argmax(-1)
+    keep = np.take_along_axis(cells, best[..., None], -1)[..., 0] > threshold
+    rows, cols = np.nonzero(keep)
+    k = best[rows, cols]
+    return np.stack([cols * block + k % block, rows * block + k // block], axis=1).astype(np.float64)

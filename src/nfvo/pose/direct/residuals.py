@@ -1,0 +1,156 @@
+"""Photometric residuals of points hosted in one frame and seen in another, their analytic Jacobians, and the
+robust weights.
+
+A point hosted in frame h at pixel (u, v) with inverse depth rho (1/metres, along the host's z) is, for each
+pattern pixel with calibrated homogeneous coordinates xbar = (x, y, 1) (the same rho for the whole pattern,
+as DSO), at X_h = xbar / rho in host coordinates. In a target frame t, with ``T_th = T_wc(t)^{-1} T_wc(h)``,
+the scaled point P = rho X_t = R_th xbar + rho t_th projects to (fx P0/P2 + cx, fy P1/P2 + cy).
+
+Affine brightness (DSO's form): frame k's image is I_k = exp(a_k) L + b_k of a common radiance L, so the
+residual in grey levels is r = I_t(warped) - exp(a_t - a_h) (I_h - b_h) - b_t.
+
+Pose updates are right perturbations in the camera frame, on SO(3) x R^3: a frame's ``T_wc = (R, t)`` moves by
+xi = (v, w) (metres, radians) to (R exp([w]x), t + R v). Each frame's state block is (v, w, a, b), 8 numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nfvo.geometry.camera import Camera
+from nfvo.geometry.lie import inverse, so3_exp, so3_log
+from nfvo.pose.direct.image import PATTERN, Pyramid, sample
+
+FRAME_DOF = 8  # v (3), w (3), a, b
+MIN_SCALED_DEPTH = 1e-6  # P2 = rho Z_t: a warped point this close to (or behind) the target's plane is invalid
+
+
+def retract(T_wc: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """Poses (F, 4, 4) moved by right perturbations xi (F, 6) = (v, w): (R exp([w]x), t + R v)."""
+    T = np.array(T_wc, np.float64, copy=True).reshape(-1, 4, 4)
+    xi = np.asarray(xi, np.float64).reshape(-1, 6)
+    T[:, :3, 3] += np.einsum("fij,fj->fi", T[:, :3, :3], xi[:, :3])
+    T[:, :3, :3] = T[:, :3, :3] @ so3_exp(xi[:, 3:])
+    return T
+
+
+def box_minus(T_wc: np.ndarray, T0_wc: np.ndarray) -> np.ndarray:
+    """The perturbations (F, 6) that :func:`retract` applies to T0 (F, 4, 4) to reach T (F, 4, 4)."""
+    T = np.asarray(T_wc, np.float64).reshape(-1, 4, 4)
+    T0 = np.asarray(T0_wc, np.float64).reshape(-1, 4, 4)
+    R0t = np.swapaxes(T0[:, :3, :3], 1, 2)
+    v = np.einsum("fij,fj->fi", R0t, T[:, :3, 3] - T0[:, :3, 3])
+    return np.concatenate([v, so3_log(R0t @ T[:, :3, :3])], axis=1)
+
+
+def host_rays(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Calibrated homogeneous coordinates (..., 3) of pixels (..., 2) of ``camera``."""
+    xy = camera.to_calibrated(uv)
+    return np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+
+
+def warp(xbar: np.ndarray, inv_depth: np.ndarray, T_th: np.ndarray) -> np.ndarray:
+    """Scaled target-frame points P = R_th xbar + rho t_th (n, K, 3) of host rays xbar (n, K, 3), rho (n,)."""
+    return xbar @ T_th[:3, :3].T + inv_depth[:, None, None] * T_th[:3, 3]
+
+
+def project(camera: Camera, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (u, v) of scaled points P (..., 3) and ok (...,): P2 above :data:`MIN_SCALED_DEPTH`."""
+    ok = P[..., 2] > MIN_SCALED_DEPTH
+    z = np.where(ok, P[..., 2], 1.0)
+    return camera.fx * P[..., 0] / z + camera.cx, camera.fy * P[..., 1] / z + camera.cy, ok
+
+
+@dataclass
+class PairTerms:
+    """Residuals of the points hosted in frame h as seen in frame t, pattern of K pixels each.
+
+    Attributes:
+        r: (n, K) residuals, grey levels (zero where invalid).
+        valid: (n, K) the warped pixel lies inside the target (and the host sample was valid).
+        grad_sq: (n, K) |grad I_t|^2 at the warped pixel, (grey levels/px)^2.
+        J_host, J_target: (n, K, 8) dr/d(v, w, a, b) of the host's and the target's state block (None
+            without Jacobians).
+        J_rho: (n, K) dr/d rho, grey levels x metres.
+    """
+
+    r: np.ndarray
+    valid: np.ndarray
+    grad_sq: np.ndarray
+    J_host: np.ndarray | None = None
+    J_target: np.ndarray | None = None
+    J_rho: np.ndarray | None = None
+
+
+def pair_terms(camera: Camera, target3: np.ndarray, xbar: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
+               inv_depth: np.ndarray, T_wh: np.ndarray, T_wt: np.ndarray, aff_h: np.ndarray, aff_t: np.ndarray,
+               jacobians: bool = True) -> PairTerms:
+    """Residuals (and Jacobians) of one host-target pair at one pyramid level.
+
+    Args:
+        camera: intrinsics of the level.
+        target3: (H, W, 3) the target's level image (intensity, d/du, d/dv), see :class:`Pyramid`.
+        xbar: (n, K, 3) host pattern rays (calibrated homogeneous, level intrinsics).
+        host_I: (n, K) host intensities at the pattern, grey levels; host_ok (n, K) where they are valid.
+        inv_depth: (n,) inverse depths in the host frame, 1/metres.
+        T_wh, T_wt: (4, 4) camera-to-world poses of host and target.
+        aff_h, aff_t: (2,) affine brightness (a, b) of host and target.
+    """
+    T_th = inverse(T_wt) @ T_wh
+    P = warp(xbar, inv_depth, T_th)
+    u, v, ok = project(camera, P)
+    It, inside = sample(target3, u, v)
+    valid = ok & inside & host_ok
+    scale = np.exp(aff_t[0] - aff_h[0])
+    centred = host_I - aff_h[1]
+    r = np.where(valid, It[..., 0] - scale * centred - aff_t[1], 0.0)
+    grad_sq = It[..., 1] ** 2 + It[..., 2] ** 2
+    if not jacobians:
+        return PairTerms(r, valid, grad_sq)
+    z = np.where(ok, P[..., 2], 1.0)
+    gu, gv = It[..., 1] * camera.fx / z, It[..., 2] * camera.fy / z
+    # dr/dP = (g_u fx/P2, g_v fy/P2, -(g_u fx P0 + g_v fy P1)/P2^2)
+    Jp = np.stack([gu, gv, -(gu * P[..., 0] + gv * P[..., 1]) / z], axis=-1)
+    Jp[~valid] = 0.0
+    rho = inv_depth[:, None, None]
+    a_row = Jp @ T_th[:3, :3]  # Jp^T R_th
+    J_host = np.concatenate([rho * a_row, np.cross(xbar, a_row),
+                             (scale * centred)[..., None], np.full(r.shape + (1,), scale)], axis=-1)
+    J_target = np.concatenate([-rho * Jp, np.cross(Jp, P),
+                               -(scale * centred)[..., None], -np.ones(r.shape + (1,))], axis=-1)
+    J_host[~valid] = 0.0
+    J_target[~valid] = 0.0
+    return PairTerms(r, valid, grad_sq, J_host, J_target, Jp @ T_th[:3, 3])
+
+
+def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber: float,
+                   grad_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """IRLS weights and robust costs of residuals (any shape), with invalid residuals weighted 0.
+
+    The cost of a residual is w_g rho_H(r): Huber with threshold ``huber`` (grey levels) times DSO's gradient
+    weight w_g = c^2 / (c^2 + |grad I|^2), c = ``grad_scale`` (grey levels/px), which lowers strong edges
+    where a sub-pixel warp error makes a large residual. An invalid residual costs the Huber cost at
+    3 ``huber`` so that leaving the image never lowers the energy.
+
+    Returns:
+        weights (w_g min(1, huber/|r|)) and costs, both of r's shape.
+    """
+    w_g = grad_scale**2 / (grad_scale**2 + grad_sq)
+    a = np.abs(r)
+    inlier = a <= huber
+    cost = np.where(inlier, 0.5 * r * r, huber * (a - 0.5 * huber)) * w_g
+    weight = np.where(inlier, 1.0, huber / np.maximum(a, huber)) * w_g
+    return np.where(valid, weight, 0.0), np.where(valid, cost, 2.5 * huber * huber)
+
+
+def host_pattern(pyramid: Pyramid, level: int, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pattern of points at level-0 pixels ``uv`` (n, 2) on level ``level`` of their host's pyramid.
+
+    Returns:
+        xbar (n, K, 3) calibrated homogeneous rays, intensities (n, K) grey levels, ok (n, K) bool.
+    """
+    at = np.asarray(uv, np.float64)[:, None, :] * 0.5**level + PATTERN[None]
+    values, ok = sample(pyramid.levels[level], at[..., 0], at[..., 1])
+    return host_rays(pyramid.cameras[level], at), values[..., 0], ok

@@ -1,0 +1,126 @@
+"""Direct alignment of one new frame to a keyframe's points (DSO's CoarseTracker): the new frame's pose and
+affine brightness by Levenberg-Marquardt, coarse to fine, with the points' inverse depths and the keyframe held.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from nfvo.pose.direct.image import Pyramid
+from nfvo.pose.direct.residuals import FRAME_DOF, host_pattern, pair_terms, retract, robust_weights
+
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """``levels`` coarse to fine, ``max_iterations`` per level, ``huber`` and ``grad_scale`` of
+    :func:`robust_weights`, initial LM ``damping``, ``tolerance`` on the relative energy decrease; success
+    needs ``min_valid_fraction`` of the residuals inside the new frame and an RMS below ``max_rms``."""
+
+    levels: int = 3
+    max_iterations: int = 30
+    huber: float = 9.0
+    grad_scale: float = 50.0
+    damping: float = 1e-4
+    tolerance: float = 1e-7
+    min_valid_fraction: float = 0.5
+    max_rms: float = 15.0
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """The new frame's ``T_wc`` (4, 4, camera-to-world, metres) and ``affine`` (a, b); ``rms`` of the valid
+    level-0 residuals (grey levels), their ``valid_fraction``, accepted LM steps per level (coarse to fine),
+    ``success`` and the ``reason`` when not ("" when it is). On failure the start pose comes back."""
+
+    T_wc: np.ndarray
+    affine: np.ndarray
+    rms: float
+    valid_fraction: float
+    iterations: tuple[int, ...]
+    success: bool
+    reason: str = ""
+
+
+def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobians: bool):
+    """(energy, rss, n_valid, n_rows, H (8, 8), g (8,)) of the keyframe's points in the new frame."""
+    xbar, host_I, host_ok, inv_depth, T_wk, affine_k = keyframe[level]
+    terms = pair_terms(target.cameras[level], target.levels[level], xbar, host_I, host_ok, inv_depth, T_wk,
+                       T_wc, affine_k, affine, jacobians)
+    w, cost = robust_weights(terms.r, terms.grad_sq, terms.valid, opts.huber, opts.grad_scale)
+    H = g = None
+    if jacobians:
+        J = terms.J_target.reshape(-1, FRAME_DOF)
+        WJ = J * w.reshape(-1, 1)
+        H, g = WJ.T @ J, WJ.T @ terms.r.ravel()
+    return float(cost.sum()), float((terms.r**2).sum()), int(terms.valid.sum()), terms.r.size, H, g
+
+
+def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_key: np.ndarray,
+                affine_key: np.ndarray, target: Pyramid, T_wc_start: np.ndarray,
+                affine_start: np.ndarray | None = None, options: AlignOptions | None = None) -> AlignResult:
+    """Pose and affine brightness of ``target`` from the keyframe's points, started at ``T_wc_start``.
+
+    Args:
+        keyframe: the keyframe's pyramid; uv (N, 2) its points' level-0 pixels; inv_depth (N,) their inverse
+            depths in the keyframe (1/metres); T_wc_key (4, 4) its camera-to-world pose; affine_key (2,) its
+            (a, b).
+        target: the new frame's pyramid (same camera).
+        T_wc_start: (4, 4) start of the new frame's camera-to-world pose; affine_start (2,) of its (a, b)
+            (default: the keyframe's).
+    """
+    opts = options or AlignOptions()
+    T_start = np.asarray(T_wc_start, np.float64)
+    a_start = np.array(affine_key if affine_start is None else affine_start, np.float64)
+    rho = np.asarray(inv_depth, np.float64)
+    if len(rho) == 0:
+        return AlignResult(T_start, a_start, 0.0, 0.0, (), False, "no points")
+    n_levels = min(opts.levels, len(keyframe), len(target))
+    key = {lv: (*host_pattern(keyframe, lv, uv), rho, np.asarray(T_wc_key, np.float64),
+                np.asarray(affine_key, np.float64)) for lv in range(n_levels)}
+    T, a, iterations = T_start, a_start, []
+    for level in reversed(range(n_levels)):
+        T, a, n = _lm(key, target, level, T, a, opts)
+        iterations.append(n)
+    energy, rss, n_valid, n_rows, H, _ = _evaluate(key, target, 0, T, a, opts, True)
+    rms, valid_fraction = float(np.sqrt(rss / max(n_valid, 1))), n_valid / max(n_rows, 1)
+    reason = ""
+    if not (np.isfinite(T).all() and np.isfinite(a).all() and np.isfinite(energy)):
+        reason = "non-finite pose"
+    elif valid_fraction < opts.min_valid_fraction:
+        reason = "too few points inside the new frame"
+    elif np.linalg.eigvalsh(H[:6, :6])[0] <= 1e-12 * max(np.trace(H[:6, :6]), 1e-300):
+        reason = "pose not observed (no texture)"
+    elif rms > opts.max_rms:
+        reason = "residual too large"
+    if reason:
+        return AlignResult(T_start, a_start, rms, valid_fraction, tuple(iterations), False, reason)
+    return AlignResult(T, a, rms, valid_fraction, tuple(iterations), True)
+
+
+def _lm(key, target, level, T, a, opts: AlignOptions):
+    """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps)."""
+    energy, _, _, _, H, g = _evaluate(key, target, level, T, a, opts, True)
+    damping, accepted = opts.damping, 0
+    for _ in range(opts.max_iterations):
+        A = H + np.diag(damping * (np.diag(H) + 1e-6))
+        try:
+            step = -cho_solve(cho_factor(A), g)
+        except LinAlgError:
+            damping *= 10.0
+            continue
+        T_new, a_new = retract(T, step[:6])[0], a + step[6:]
+        trial = _evaluate(key, target, level, T_new, a_new, opts, False)[0]
+        if not np.isfinite(trial) or trial >= energy:
+            damping *= 4.0
+            if damping > 1e8:
+                break
+            continue
+        decrease = (energy - trial) / max(energy, 1e-300)
+        T, a, accepted, damping = T_new, a_new, accepted + 1, max(damping / 3.0, 1e-10)
+        energy, _, _, _, H, g = _evaluate(key, target, level, T, a, opts, True)
+        if decrease < opts.tolerance:
+            break
+    return T, a, accepted
