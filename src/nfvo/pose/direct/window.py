@@ -159,7 +159,7 @@ class _Eval:
     rss: float
     n_valid: int
     n_rows: int
-    outliers: dict
+    active: dict
     eq: NormalEquations | None = None
 
 
@@ -187,25 +187,28 @@ def _prior_terms(prior: Prior | None, state: _State, F: int) -> tuple[float, np.
     return float(prior.g @ d + 0.5 * d @ prior.H @ d), g, H
 
 
-def _outlier_blocks(pairs: list, opts: DirectOptions) -> dict:
-    """Per pair, the points (n,) whose pattern RMS exceeds ``outlier_factor`` times the median over all
-    (point, target) blocks, and at least ``outlier_floor``: occluded or not the same surface (DSO drops them)."""
+def _active_rows(pairs: list, opts: DirectOptions) -> dict:
+    """Per pair, the rows (n, K) a linearisation counts: valid ones, less the (point, target) blocks whose
+    pattern RMS exceeds ``outlier_factor`` times the median over all blocks and at least ``outlier_floor``
+    (occluded, or not the same surface: DSO drops them)."""
     rms = {}
     for h, t, _, terms in pairs:
         n = terms.valid.sum(1)
         rms[h, t] = np.where(n > 0, np.sqrt((terms.r**2).sum(1) / np.maximum(n, 1)), np.nan)
-    every = np.concatenate([v for v in rms.values()]) if rms else np.zeros(0)
+    every = np.concatenate(list(rms.values())) if rms else np.zeros(0)
     seen = every[np.isfinite(every)]
     limit = max(opts.outlier_floor, opts.outlier_factor * float(np.median(seen))) if len(seen) else np.inf
-    return {key: np.nan_to_num(v, nan=0.0) > limit for key, v in rms.items()}
+    return {(h, t): terms.valid & ~(np.nan_to_num(rms[h, t], nan=0.0) > limit)[:, None]
+            for h, t, _, terms in pairs}
 
 
 def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts: DirectOptions,
-              prior: Prior | None, jacobians: bool, outliers: dict | None = None) -> _Eval:
+              prior: Prior | None, jacobians: bool, active: dict | None = None) -> _Eval:
     """Robust energy of every host-target pair (and the prior), with the normal equations if ``jacobians``.
 
-    ``outliers`` (from the evaluation this one is compared with) holds the (point, target) blocks left out;
-    None decides them here (:func:`_outlier_blocks`).
+    Only the rows of ``active`` count (from the linearisation a trial is compared with; None decides them
+    here, :func:`_active_rows`): an active row that leaves its target costs a constant, and a row that was not
+    active costs nothing, so that no step gains by moving points into or out of view.
     """
     F, N = len(window), len(window.points)
     camera = window.pyramids[0].cameras[level]
@@ -213,15 +216,15 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
                                     state.inv_depth[idx], state.poses[h], state.poses[t], state.affine[h],
                                     state.affine[t], jacobians))
              for h, idx, xbar, host_I, host_ok in hosts for t in range(F) if t != h]
-    if outliers is None:
-        outliers = _outlier_blocks(pairs, opts)
+    if active is None:
+        active = _active_rows(pairs, opts)
     energy, g_c, H_cc = _prior_terms(prior, state, F)
     H_cp, H_pp, g_p = np.zeros((F * FRAME_DOF, N)), np.zeros(N), np.zeros(N)
     rss, n_valid, n_rows = 0.0, 0, 0
     for h, t, idx, terms in pairs:
-        valid = terms.valid & ~outliers[h, t][:, None]
+        valid = terms.valid & active[h, t]
         w, cost = robust_weights(terms.r, terms.grad_sq, valid, opts.huber, opts.grad_scale)
-        energy += float(cost.sum())
+        energy += float(cost[active[h, t]].sum())
         rss += float((terms.r[valid] ** 2).sum())
         n_valid += int(valid.sum())
         n_rows += terms.r.size
@@ -236,7 +239,7 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
         H_pp[idx] += (w * terms.J_rho**2).sum(1)
         g_p[idx] += (w * terms.J_rho * terms.r).sum(1)
     eq = NormalEquations(H_cc, g_c, H_cp, H_pp, g_p) if jacobians else None
-    return _Eval(energy, rss, n_valid, n_rows, outliers, eq)
+    return _Eval(energy, rss, n_valid, n_rows, active, eq)
 
 
 def _gauge_basis(state: _State, gauge: Gauge) -> np.ndarray:
@@ -284,7 +287,7 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
             damping *= 10.0
             continue
         trial_state = _apply(state, B @ dc, dp, gauge)
-        trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.outliers)
+        trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active)
         if not np.isfinite(trial.energy) or trial.energy >= current.energy:
             damping *= 4.0
             if damping > 1e8:

@@ -1,0 +1,290 @@
+"""Direct (photometric) window and frame alignment: Jacobians against finite differences, recovery of steps and
+depths on rendered frames with exact depth and poses, exposure changes, marginalisation against the batch
+solve, degenerate inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from nfvo.geometry import Camera, rotation_angle, so3_exp
+from nfvo.pose.direct import (
+    DirectOptions,
+    DirectWindow,
+    Gauge,
+    Points,
+    align_frame,
+    build_pyramid,
+    marginalize_frame,
+    select_points,
+    solve_window,
+)
+from nfvo.pose.direct.linalg import NormalEquations, marginalize, schur_solve
+from nfvo.pose.direct.residuals import host_pattern, pair_terms, retract
+from nfvo.synth.camera_paths import make_path
+from nfvo.synth.render import render
+from nfvo.synth.scenes import make_scene
+from nfvo.synth.textures import make_bank
+
+CAM = Camera(150.0, 150.0, 99.5, 74.5, 200, 150)
+FRAMES = 5
+
+
+def _steps(poses):
+    return np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+
+
+@pytest.fixture(scope="module")
+def desk():
+    """Five hand-held frames over a desk (~1-3 m away, 0.1 m steps), their exact poses, and points hosted in
+    every frame on its strongest-gradient pixels with the rendered inverse depth."""
+    bank = make_bank(3, n=8, data_dir=None)
+    path = make_path("handheld", 40, 4, speed=0.1, stretches=False)
+    scene = make_scene("desk", path.poses[:, :3, 3], np.random.default_rng(4), len(bank), path.focus)
+    poses = path.poses[10 : 10 + FRAMES]
+    views = [render(scene, bank, CAM, T, psf=1.0) for T in poses]
+    host, uv, rho = [], [], []
+    for k, view in enumerate(views):
+        px = select_points(view.image, block=8)
+        depth = view.depth[px[:, 1].astype(int), px[:, 0].astype(int)]
+        seen = np.isfinite(depth)
+        host.append(np.full(seen.sum(), k))
+        uv.append(px[seen])
+        rho.append(1.0 / depth[seen])
+    return dict(images=[v.image for v in views], poses=poses, host=np.concatenate(host), uv=np.concatenate(uv),
+                rho=np.concatenate(rho))
+
+
+def _perturbed_start(desk, seed=0):
+    """Every step 5 % too long or short, every frame turned by 1 degree, inverse depths with 10 % noise."""
+    rng = np.random.default_rng(seed)
+    poses = desk["poses"].copy()
+    for k in range(1, FRAMES):
+        step = desk["poses"][k, :3, 3] - desk["poses"][k - 1, :3, 3]
+        poses[k, :3, 3] = poses[k - 1, :3, 3] + step * (1 + rng.choice([-0.05, 0.05]))
+        axis = rng.normal(size=3)
+        poses[k, :3, :3] = desk["poses"][k, :3, :3] @ so3_exp(np.radians(1.0) * axis / np.linalg.norm(axis))[0]
+    return poses, desk["rho"] * (1 + 0.1 * rng.normal(size=len(desk["rho"])))
+
+
+def _window(desk, images, poses, rho):
+    return DirectWindow(CAM, tuple(build_pyramid(im, CAM, 3) for im in images), poses, np.zeros((len(poses), 2)),
+                        Points(desk["host"], desk["uv"], rho))
+
+
+def _check_recovered(sol, desk):
+    step_error = np.abs(_steps(sol.poses) / _steps(desk["poses"]) - 1)
+    depth_error = np.median(np.abs(sol.inv_depth / desk["rho"] - 1))
+    turn = rotation_angle(np.swapaxes(sol.poses[:, :3, :3], 1, 2) @ desk["poses"][:, :3, :3])
+    assert sol.success, sol.reason
+    assert step_error.max() < 0.005, step_error
+    assert depth_error < 0.01
+    assert np.degrees(turn).max() < 0.1
+    return step_error, depth_error
+
+
+# ------------------------------------------------------------------------------------------ Jacobians
+
+
+@pytest.mark.parametrize("slope", [(2.0, 0.7), (-0.6, 1.8)])
+def test_jacobians_match_finite_differences(slope):
+    """On a linear ramp, bilinear sampling and central-difference gradients are exact, so the analytic
+    Jacobians of every state must equal central finite differences of the residuals."""
+    cam = Camera(80.0, 80.0, 47.5, 35.5, 96, 72)
+    v, u = np.mgrid[0:72, 0:96].astype(np.float64)
+    host = build_pyramid(128 + 40 * np.sin(0.21 * u + 0.13 * v), cam, 1)
+    target = build_pyramid(60 + slope[0] * u + slope[1] * v, cam, 1)
+    rng = np.random.default_rng(0)
+    uv = np.stack([rng.uniform(20, 76, 12), rng.uniform(20, 52, 12)], 1)
+    xbar, I, ok = host_pattern(host, 0, uv)
+    rho = rng.uniform(0.2, 0.5, 12)
+    T_h, T_t = np.eye(4), np.eye(4)
+    T_h[:3, :3], T_h[:3, 3] = so3_exp([0.01, 0.02, -0.01])[0], [0.1, -0.05, 0.2]
+    T_t[:3, :3], T_t[:3, 3] = so3_exp([-0.02, 0.01, 0.03])[0], [0.3, 0.05, 0.5]
+    a_h, a_t = np.array([0.1, 3.0]), np.array([-0.05, -2.0])
+
+    def residuals(T_h, T_t, a_h, a_t, rho):
+        return pair_terms(cam, target.levels[0], xbar, I, ok, rho, T_h, T_t, a_h, a_t, False).r
+
+    terms = pair_terms(cam, target.levels[0], xbar, I, ok, rho, T_h, T_t, a_h, a_t)
+    assert terms.valid.all()
+    eps = 1e-6
+    for i in range(8):
+        d = np.zeros(8)
+        d[i] = eps
+        num_h = (residuals(retract(T_h, d[:6])[0], T_t, a_h + d[6:], a_t, rho)
+                 - residuals(retract(T_h, -d[:6])[0], T_t, a_h - d[6:], a_t, rho)) / (2 * eps)
+        num_t = (residuals(T_h, retract(T_t, d[:6])[0], a_h, a_t + d[6:], rho)
+                 - residuals(T_h, retract(T_t, -d[:6])[0], a_h, a_t - d[6:], rho)) / (2 * eps)
+        np.testing.assert_allclose(terms.J_host[..., i], num_h, atol=1e-4 * np.abs(num_h).max())
+        np.testing.assert_allclose(terms.J_target[..., i], num_t, atol=1e-4 * np.abs(num_t).max())
+    num_rho = (residuals(T_h, T_t, a_h, a_t, rho + eps) - residuals(T_h, T_t, a_h, a_t, rho - eps)) / (2 * eps)
+    np.testing.assert_allclose(terms.J_rho, num_rho, atol=1e-4 * np.abs(num_rho).max())
+
+
+# ------------------------------------------------------------------------------------------ rendered window
+
+
+def test_window_recovers_steps_and_depths(desk):
+    poses, rho = _perturbed_start(desk)
+    start_error = np.abs(_steps(poses) / _steps(desk["poses"]) - 1)
+    assert start_error.min() > 0.04
+    step0 = float(_steps(desk["poses"])[0])
+    sol = solve_window(_window(desk, desk["images"], poses, rho), Gauge(0, (1, step0)))
+    _check_recovered(sol, desk)
+    np.testing.assert_allclose(sol.poses[0], desk["poses"][0], atol=1e-12)  # the gauge's frame stays put
+    assert np.isfinite(sol.inv_depth_std).all() and sol.rms < 4.0
+
+
+def test_exposure_change_is_absorbed_by_affine_brightness(desk):
+    gains = np.array([1.0, 1.2, 0.85, 1.1, 0.9])
+    offsets = np.array([0.0, -10.0, 6.0, 12.0, -4.0])
+    images = [im.astype(np.float64) * g + o for im, g, o in zip(desk["images"], gains, offsets, strict=True)]
+    poses, rho = _perturbed_start(desk)
+    sol = solve_window(_window(desk, images, poses, rho), Gauge(0, (1, float(_steps(desk["poses"])[0]))))
+    _check_recovered(sol, desk)
+    # the renderer's own contrast drifts by ~1 %/frame (texture level of detail), hence the loose bound
+    np.testing.assert_allclose(sol.affine[:, 0], np.log(gains), atol=0.05)
+
+
+def test_marginalised_prior_holds_the_scale(desk):
+    """After frame 0 leaves through the prior, a start whose every step is 5 % long comes back to the true
+    steps with no step length held: the scale is the prior's."""
+    rest, prior = marginalize_frame(_window(desk, desk["images"], desk["poses"], desk["rho"]), 0, fixed_frame=0)
+    assert prior.frames == (0, 1, 2, 3) and prior.H.shape == (32, 32)
+    long_poses = rest.poses.copy()
+    long_poses[:, :3, 3] = rest.poses[0, :3, 3] + 1.05 * (rest.poses[:, :3, 3] - rest.poses[0, :3, 3])
+    start = dataclasses.replace(rest, poses=long_poses)
+    sol = solve_window(start, Gauge(0, None), prior, options=DirectOptions(levels=2))
+    ratio = _steps(sol.poses) / _steps(desk["poses"][1:])
+    assert sol.success and np.abs(ratio - 1).max() < 0.01, ratio
+
+
+# ------------------------------------------------------------------------------------------ marginalisation
+
+
+def _linear_problem(rng, n_frames=5, points_per_frame=6, dof=8):
+    """A linear least-squares problem in the window's layout: camera-side blocks of ``dof`` per frame, points
+    hosted in a frame and seen by the later frames (rows touch host, target and the point), and a few rows on
+    each frame alone. Returns the row Jacobians (dense), right-hand sides, and each point's host."""
+    C, N = n_frames * dof, n_frames * points_per_frame
+    rows, host = [], np.repeat(np.arange(n_frames), points_per_frame)
+    for p in range(N):
+        for t in range(host[p] + 1, min(host[p] + 3, n_frames)):
+            for _ in range(3):
+                J = np.zeros(C + N)
+                J[host[p] * dof:(host[p] + 1) * dof] = rng.normal(size=dof)
+                J[t * dof:(t + 1) * dof] = rng.normal(size=dof)
+                J[C + p] = rng.normal() + 2.0
+                rows.append(J)
+    for f in range(n_frames):
+        for _ in range(dof):
+            J = np.zeros(C + N)
+            J[f * dof:(f + 1) * dof] = rng.normal(size=dof)
+            rows.append(J)
+    for p in np.flatnonzero(host == n_frames - 1):  # the newest frame's points: a depth prior of their own
+        J = np.zeros(C + N)
+        J[C + p] = 1.0
+        rows.append(J)
+    rows = np.array(rows)
+    return rows, rng.normal(size=len(rows)), host, C
+
+
+def _equations(J, y, x0, C, keep_rows=None):
+    """Normal equations of 1/2 |J x - y|^2 at x0, in the window's blocks."""
+    if keep_rows is not None:
+        J, y = J[keep_rows], y[keep_rows]
+    H, g = J.T @ J, J.T @ (J @ x0 - y)
+    return NormalEquations(H[:C, :C], g[:C], H[:C, C:], np.diag(H)[C:].copy(), g[C:])
+
+
+def test_marginalisation_equals_the_batch_solve_on_a_linear_problem():
+    rng = np.random.default_rng(3)
+    dof = 8
+    J, y, host, C = _linear_problem(rng, dof=dof)
+    x_batch = np.linalg.lstsq(J, y, rcond=None)[0]
+    eq = _equations(J, y, np.zeros(len(x_batch)), C)
+    dc, dp = schur_solve(eq)
+    np.testing.assert_allclose(np.r_[dc, dp], x_batch, atol=1e-10)
+
+    x0 = rng.normal(size=len(x_batch))  # any linearisation point: the problem is linear
+    frame_of = np.r_[np.arange(C) // dof, C + host]
+    prior_H, prior_g, kept_cams, gone = None, None, np.arange(C), np.zeros(J.shape[1], bool)
+    for m in (0, 1):  # marginalise frame 0, then frame 1 with the prior folded in
+        touches = (J[:, np.r_[np.flatnonzero(frame_of[:C] == m), C + np.flatnonzero(host == m)]] != 0).any(1)
+        eq = _equations(J, y, x0, C, touches)
+        if prior_H is not None:
+            eq.H_cc[np.ix_(kept_cams, kept_cams)] += prior_H
+            eq.g_c[kept_cams] += prior_g
+        prior_H, prior_g = marginalize(eq, (frame_of[:C] == m) & ~gone[:C], host == m, gone[:C])
+        gone[:C] |= frame_of[:C] == m
+        gone[C:] |= host == m
+        kept_cams = np.flatnonzero(~gone[:C])
+        J, y = J[~touches], y[~touches]
+    eq = _equations(J, y, x0, C)
+    eq.H_cc[np.ix_(kept_cams, kept_cams)] += prior_H
+    eq.g_c[kept_cams] += prior_g
+    keep_points = ~gone[C:]
+    reduced = NormalEquations(eq.H_cc[np.ix_(kept_cams, kept_cams)], eq.g_c[kept_cams],
+                              eq.H_cp[np.ix_(kept_cams, keep_points)], eq.H_pp[keep_points], eq.g_p[keep_points])
+    dc, dp = schur_solve(reduced)
+    np.testing.assert_allclose(x0[kept_cams] + dc, x_batch[kept_cams], atol=1e-8)
+    np.testing.assert_allclose(x0[C:][keep_points] + dp, x_batch[C:][keep_points], atol=1e-8)
+
+
+def test_marginalize_refuses_a_kept_point_coupled_with_a_removed_frame():
+    eq = NormalEquations(np.eye(4), np.zeros(4), np.ones((4, 2)), np.ones(2), np.zeros(2))
+    with pytest.raises(ValueError, match="coupled"):
+        marginalize(eq, np.array([1, 1, 0, 0], bool), np.array([True, False]))
+
+
+# ------------------------------------------------------------------------------------------ frame alignment
+
+
+def test_align_frame_recovers_a_perturbed_pose(desk):
+    key, new = 2, 3
+    hosted = desk["host"] == key
+    start = desk["poses"][new].copy()
+    start[:3, 3] += [0.01, -0.008, 0.012]
+    start[:3, :3] = start[:3, :3] @ so3_exp(np.radians([0.8, -0.5, 0.4]))[0]
+    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM),
+                         start)
+    assert result.success, result.reason
+    T = desk["poses"][new]
+    assert np.linalg.norm(result.T_wc[:3, 3] - T[:3, 3]) < 1e-3  # metres, of a 0.1 m step
+    assert np.degrees(rotation_angle(result.T_wc[:3, :3].T @ T[:3, :3])) < 0.05
+    assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.03) and result.rms < 4.0
+
+
+# ------------------------------------------------------------------------------------------ degenerate inputs
+
+
+def test_textureless_images_fail_cleanly(desk):
+    flat = np.full((CAM.height, CAM.width), 120.0)
+    assert len(select_points(flat)) == 0
+    empty = DirectWindow(CAM, (build_pyramid(flat, CAM),) * 3, desk["poses"][:3], np.zeros((3, 2)),
+                         Points(np.zeros(0, int), np.zeros((0, 2)), np.zeros(0)))
+    sol = solve_window(empty, Gauge(0, (1, 0.1)))
+    assert not sol.success and np.isfinite(sol.poses).all()
+    hosted = desk["host"] == 2
+    result = align_frame(build_pyramid(desk["images"][2], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][2], np.zeros(2), build_pyramid(flat, CAM), desk["poses"][3])
+    assert not result.success and np.isfinite(result.T_wc).all() and np.isfinite(result.rms)
+    np.testing.assert_array_equal(result.T_wc, desk["poses"][3])
+
+
+def test_zero_baseline_fails_cleanly(desk):
+    """Four copies of one frame: the held step cannot be seen, no depth is observed."""
+    hosted = desk["host"] == 0
+    still = np.repeat(desk["poses"][:1], 4, axis=0)
+    start = still.copy()
+    start[1:, :3, 3] += 0.1 * np.arange(1, 4)[:, None] * np.array([1.0, 0.0, 0.0])
+    window = DirectWindow(CAM, (build_pyramid(desk["images"][0], CAM),) * 4, start, np.zeros((4, 2)),
+                          Points(np.zeros(hosted.sum(), int), desk["uv"][hosted], desk["rho"][hosted]))
+    sol = solve_window(window, Gauge(0, (1, 0.1)), options=DirectOptions())
+    assert not sol.success and "parallax" in sol.reason
+    for value in (sol.poses, sol.affine, sol.inv_depth, sol.rms):
+        assert np.isfinite(value).all()
