@@ -145,6 +145,16 @@ def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber:
     return np.where(valid, weight, 0.0), np.where(valid, cost, 2.5 * huber * huber)
 
 
+def active_rows(terms: list[PairTerms], factor: float, floor: float) -> list[np.ndarray]:
+    """The rows (n, K) of each pair that a linearisation counts: the valid ones, less the (point, target)
+    blocks whose pattern RMS exceeds ``factor`` times the median over all blocks and at least ``floor`` grey
+    levels (occluded, or not the same surface: DSO drops them)."""
+    rms = [np.sqrt((t.r**2).sum(1) / np.maximum(t.valid.sum(1), 1)) for t in terms]
+    seen = np.concatenate([r[t.valid.any(1)] for r, t in zip(rms, terms, strict=True)]) if terms else []
+    limit = max(floor, factor * float(np.median(seen))) if len(seen) else np.inf
+    return [t.valid & (r <= limit)[:, None] for r, t in zip(rms, terms, strict=True)]
+
+
 def host_pattern(pyramid: Pyramid, level: int, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pattern of points at level-0 pixels ``uv`` (n, 2) on level ``level`` of their host's pyramid.
 

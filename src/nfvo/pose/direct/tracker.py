@@ -10,14 +10,22 @@ import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from nfvo.pose.direct.image import Pyramid
-from nfvo.pose.direct.residuals import FRAME_DOF, host_pattern, pair_terms, retract, robust_weights
+from nfvo.pose.direct.residuals import (
+    FRAME_DOF,
+    active_rows,
+    host_pattern,
+    pair_terms,
+    retract,
+    robust_weights,
+)
 
 
 @dataclass(frozen=True)
 class AlignOptions:
     """``levels`` coarse to fine, ``max_iterations`` per level, ``huber`` and ``grad_scale`` of
     :func:`robust_weights`, initial LM ``damping``, ``tolerance`` on the relative energy decrease; success
-    needs ``min_valid_fraction`` of the residuals inside the new frame and an RMS below ``max_rms``."""
+    needs ``min_valid_fraction`` of the residuals inside the new frame and an RMS below ``max_rms``; outlier
+    blocks as :func:`active_rows` (``outlier_factor``, ``outlier_floor``)."""
 
     levels: int = 3
     max_iterations: int = 30
@@ -27,6 +35,8 @@ class AlignOptions:
     tolerance: float = 1e-7
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
+    outlier_factor: float = 3.0
+    outlier_floor: float = 6.0
 
 
 @dataclass(frozen=True)
@@ -44,18 +54,22 @@ class AlignResult:
     reason: str = ""
 
 
-def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobians: bool):
-    """(energy, rss, n_valid, n_rows, H (8, 8), g (8,)) of the keyframe's points in the new frame."""
+def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobians: bool, active=None):
+    """(energy, rss, n_valid, n_rows, H (8, 8), g (8,), active rows (n, K)) of the keyframe's points in the
+    new frame; only ``active`` rows count (None: decided here, see the window's ``_evaluate``)."""
     xbar, host_I, host_ok, inv_depth, T_wk, affine_k = keyframe[level]
     terms = pair_terms(target.cameras[level], target.levels[level], xbar, host_I, host_ok, inv_depth, T_wk,
                        T_wc, affine_k, affine, jacobians)
-    w, cost = robust_weights(terms.r, terms.grad_sq, terms.valid, opts.huber, opts.grad_scale)
+    if active is None:
+        active = active_rows([terms], opts.outlier_factor, opts.outlier_floor)[0]
+    valid = terms.valid & active
+    w, cost = robust_weights(terms.r, terms.grad_sq, valid, opts.huber, opts.grad_scale)
     H = g = None
     if jacobians:
         J = terms.J_target.reshape(-1, FRAME_DOF)
         WJ = J * w.reshape(-1, 1)
         H, g = WJ.T @ J, WJ.T @ terms.r.ravel()
-    return float(cost.sum()), float((terms.r**2).sum()), int(terms.valid.sum()), terms.r.size, H, g
+    return float(cost[active].sum()), float((terms.r[valid] ** 2).sum()), int(valid.sum()), terms.r.size, H, g, active
 
 
 def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_key: np.ndarray,
@@ -84,7 +98,7 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
     for level in reversed(range(n_levels)):
         T, a, n = _lm(key, target, level, T, a, opts)
         iterations.append(n)
-    energy, rss, n_valid, n_rows, H, _ = _evaluate(key, target, 0, T, a, opts, True)
+    energy, rss, n_valid, n_rows, H, _, _ = _evaluate(key, target, 0, T, a, opts, True)
     rms, valid_fraction = float(np.sqrt(rss / max(n_valid, 1))), n_valid / max(n_rows, 1)
     reason = ""
     if not (np.isfinite(T).all() and np.isfinite(a).all() and np.isfinite(energy)):
@@ -102,7 +116,7 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
 
 def _lm(key, target, level, T, a, opts: AlignOptions):
     """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps)."""
-    energy, _, _, _, H, g = _evaluate(key, target, level, T, a, opts, True)
+    energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
     damping, accepted = opts.damping, 0
     for _ in range(opts.max_iterations):
         A = H + np.diag(damping * (np.diag(H) + 1e-6))
@@ -112,7 +126,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             damping *= 10.0
             continue
         T_new, a_new = retract(T, step[:6])[0], a + step[6:]
-        trial = _evaluate(key, target, level, T_new, a_new, opts, False)[0]
+        trial = _evaluate(key, target, level, T_new, a_new, opts, False, active)[0]
         if not np.isfinite(trial) or trial >= energy:
             damping *= 4.0
             if damping > 1e8:
@@ -120,7 +134,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             continue
         decrease = (energy - trial) / max(energy, 1e-300)
         T, a, accepted, damping = T_new, a_new, accepted + 1, max(damping / 3.0, 1e-10)
-        energy, _, _, _, H, g = _evaluate(key, target, level, T, a, opts, True)
+        energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
         if decrease < opts.tolerance:
             break
     return T, a, accepted

@@ -18,7 +18,17 @@ from scipy.linalg import LinAlgError, block_diag
 from nfvo.geometry.camera import Camera
 from nfvo.pose.direct.image import Pyramid
 from nfvo.pose.direct.linalg import NormalEquations, marginalize, schur_solve
-from nfvo.pose.direct.residuals import FRAME_DOF, box_minus, host_pattern, pair_terms, retract, robust_weights
+from nfvo.pose.direct.residuals import (
+    FRAME_DOF,
+    active_rows,
+    box_minus,
+    host_pattern,
+    pair_terms,
+    retract,
+    robust_weights,
+)
+
+SCALE_STIFFNESS = 1e6  # a held step length enters a prior this much stiffer than the prior's own information
 
 
 @dataclass(frozen=True)
@@ -102,7 +112,8 @@ class DirectOptions:
     ``damping``, ``tolerance`` on the relative energy decrease. A solve succeeds with at least
     ``min_valid_fraction`` of the residuals inside their target and at least ``min_observed_fraction`` of the
     points at a positive inverse depth known to ``max_relative_std`` (residual noise at least ``noise_floor``
-    grey levels)."""
+    grey levels) and a final RMS of at most ``max_rms`` grey levels; outlier blocks as :func:`active_rows`
+    (``outlier_factor``, ``outlier_floor``)."""
 
     levels: int = 3
     max_iterations: int = 30
@@ -114,6 +125,7 @@ class DirectOptions:
     min_observed_fraction: float = 0.3
     max_relative_std: float = 0.3
     noise_floor: float = 2.0
+    max_rms: float = 8.0
     outlier_factor: float = 3.0
     outlier_floor: float = 6.0
 
@@ -187,27 +199,12 @@ def _prior_terms(prior: Prior | None, state: _State, F: int) -> tuple[float, np.
     return float(prior.g @ d + 0.5 * d @ prior.H @ d), g, H
 
 
-def _active_rows(pairs: list, opts: DirectOptions) -> dict:
-    """Per pair, the rows (n, K) a linearisation counts: valid ones, less the (point, target) blocks whose
-    pattern RMS exceeds ``outlier_factor`` times the median over all blocks and at least ``outlier_floor``
-    (occluded, or not the same surface: DSO drops them)."""
-    rms = {}
-    for h, t, _, terms in pairs:
-        n = terms.valid.sum(1)
-        rms[h, t] = np.where(n > 0, np.sqrt((terms.r**2).sum(1) / np.maximum(n, 1)), np.nan)
-    every = np.concatenate(list(rms.values())) if rms else np.zeros(0)
-    seen = every[np.isfinite(every)]
-    limit = max(opts.outlier_floor, opts.outlier_factor * float(np.median(seen))) if len(seen) else np.inf
-    return {(h, t): terms.valid & ~(np.nan_to_num(rms[h, t], nan=0.0) > limit)[:, None]
-            for h, t, _, terms in pairs}
-
-
 def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts: DirectOptions,
               prior: Prior | None, jacobians: bool, active: dict | None = None) -> _Eval:
     """Robust energy of every host-target pair (and the prior), with the normal equations if ``jacobians``.
 
     Only the rows of ``active`` count (from the linearisation a trial is compared with; None decides them
-    here, :func:`_active_rows`): an active row that leaves its target costs a constant, and a row that was not
+    here, :func:`active_rows`): an active row that leaves its target costs a constant, and a row that was not
     active costs nothing, so that no step gains by moving points into or out of view.
     """
     F, N = len(window), len(window.points)
@@ -217,7 +214,8 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
                                     state.affine[t], jacobians))
              for h, idx, xbar, host_I, host_ok in hosts for t in range(F) if t != h]
     if active is None:
-        active = _active_rows(pairs, opts)
+        active = active_rows([terms for *_, terms in pairs], opts.outlier_factor, opts.outlier_floor)
+        active = {(h, t): m for (h, t, _, _), m in zip(pairs, active, strict=True)}
     energy, g_c, H_cc = _prior_terms(prior, state, F)
     H_cp, H_pp, g_p = np.zeros((F * FRAME_DOF, N)), np.zeros(N), np.zeros(N)
     rss, n_valid, n_rows = 0.0, 0, 0
@@ -338,6 +336,8 @@ def solve_window(window: DirectWindow, gauge: Gauge, prior: Prior | None = None,
         reason = "too few residuals inside their targets"
     elif observed.mean() < opts.min_observed_fraction:
         reason = "inverse depths not observed (no parallax)"
+    elif rms > opts.max_rms:
+        reason = "residual too large"
     return _solution(state, std, rms, valid_fraction, tuple(iterations), reason)
 
 
@@ -346,29 +346,37 @@ def _solution(state: _State, std, rms, valid_fraction, iterations, reason: str) 
                           reason == "", reason)
 
 
-def marginalize_frame(window: DirectWindow, frame: int, prior: Prior | None = None, fixed_frame: int | None = None,
+def marginalize_frame(window: DirectWindow, frame: int, gauge: Gauge, prior: Prior | None = None,
                       options: DirectOptions | None = None) -> tuple[DirectWindow, Prior]:
     """Remove ``frame`` from the window, folding its states and its points into a prior on the rest.
 
     The residuals of the points ``frame`` hosts (into every other frame) and the old prior are linearised at the
     current states (level 0); the frame's states and those points are then marginalised
     (:func:`nfvo.pose.direct.linalg.marginalize`). As in DSO, residuals of other frames' points into ``frame``
-    are dropped. ``fixed_frame`` (the gauge's) is conditioned on, not marginalised: the prior holds the
-    absolute pose and scale it fixed, and no block of its own.
+    are dropped. The gauge's fixed frame is conditioned on, not marginalised: the prior holds the absolute
+    pose it fixed. When ``frame`` is the fixed frame and a step length is held, the scale it set goes into the
+    prior as a stiff term (:data:`SCALE_STIFFNESS` times the prior's largest diagonal) on the step frame's
+    translation along the baseline, so that the next solves need no step of their own.
 
     Returns:
         the window without ``frame`` (its points removed, hosts renumbered) and the prior, on the remaining
-        non-fixed frames in the new numbering, linearised at their current states.
+        frames other than the fixed one in the new numbering, linearised at their current states.
     """
     opts = options or DirectOptions()
     F = len(window)
     state = _State(window.poses, window.affine, window.points.inv_depth)
     lin = _evaluate(window, _hosts(window, 0, only=frame), state, 0, opts, prior, True)
     block = np.arange(F * FRAME_DOF) // FRAME_DOF
-    fixed = (block == fixed_frame) if fixed_frame is not None else np.zeros(F * FRAME_DOF, bool)
+    fixed = block == (gauge.fixed_frame if gauge.fixed_frame is not None else -1)
     hosted = window.points.host == frame
     H, g = marginalize(lin.eq, (block == frame) & ~fixed, hosted, fixed)
-    kept = [k for k in range(F) if k != frame and k != fixed_frame]
+    kept = [k for k in range(F) if k != frame and k != gauge.fixed_frame]
+    if gauge.step is not None and frame == gauge.fixed_frame:
+        j = gauge.step[0]
+        baseline = window.poses[j, :3, 3] - window.poses[frame, :3, 3]
+        along = window.poses[j, :3, :3].T @ baseline / np.linalg.norm(baseline)
+        v = kept.index(j) * FRAME_DOF + np.arange(3)
+        H[np.ix_(v, v)] += SCALE_STIFFNESS * max(float(np.diag(H).max()), 1.0) * np.outer(along, along)
     renumber = np.cumsum(np.arange(F) != frame) - 1
     keep = [k for k in range(F) if k != frame]
     new_prior = Prior(tuple(int(renumber[k]) for k in kept), H, g, window.poses[kept].copy(),
