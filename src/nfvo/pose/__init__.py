@@ -1,7 +1,7 @@
 """Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, inits.
 
 ``cheirality_pose``, ``epipolar_pose`` and ``PoseResult`` are loaded on first use, so that importing this
-package does not import torch.
+package does not import torch. The photometric (direct) window and frame alignment live in ``nfvo.pose.direct``.
 """
 
 _LAZY = {

@@ -7,6 +7,7 @@ Entry points: :func:`solve_window`, :func:`marginalize_frame`, :func:`align_fram
 """
 
 from nfvo.pose.direct.image import PATTERN, Pyramid, build_pyramid, select_points
+from nfvo.pose.direct.residuals import PhotometricOptions
 from nfvo.pose.direct.tracker import AlignOptions, AlignResult, align_frame
 from nfvo.pose.direct.window import (
     DirectOptions,
@@ -26,6 +27,7 @@ __all__ = [
     "DirectOptions",
     "DirectWindow",
     "Gauge",
+    "PhotometricOptions",
     "Points",
     "Prior",
     "Pyramid",

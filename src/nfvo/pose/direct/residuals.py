@@ -63,6 +63,27 @@ def project(camera: Camera, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return camera.fx * P[..., 0] / z + camera.cx, camera.fy * P[..., 1] / z + camera.cy, ok
 
 
+@dataclass(frozen=True)
+class PhotometricOptions:
+    """Settings shared by the window and the frame alignment: ``levels`` pyramid levels coarse to fine, at most
+    ``max_iterations`` Levenberg-Marquardt iterations each, ``huber`` (grey levels) and ``grad_scale`` (grey
+    levels/px) of :func:`robust_weights`, the initial LM ``damping``, ``tolerance`` on the relative energy
+    decrease, outlier blocks as :func:`active_rows` (``outlier_factor``, ``outlier_floor``). A solve succeeds
+    with at least ``min_valid_fraction`` of the residuals inside their target and a final RMS of at most
+    ``max_rms`` grey levels."""
+
+    levels: int = 3
+    max_iterations: int = 30
+    huber: float = 9.0
+    grad_scale: float = 50.0
+    damping: float = 1e-4
+    tolerance: float = 1e-7
+    outlier_factor: float = 3.0
+    outlier_floor: float = 6.0
+    min_valid_fraction: float = 0.3
+    max_rms: float = 8.0
+
+
 @dataclass
 class PairTerms:
     """Residuals of the points hosted in frame h as seen in frame t, pattern of K pixels each.

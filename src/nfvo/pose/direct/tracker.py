@@ -12,6 +12,7 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from nfvo.pose.direct.image import Pyramid
 from nfvo.pose.direct.residuals import (
     FRAME_DOF,
+    PhotometricOptions,
     active_rows,
     host_pattern,
     pair_terms,
@@ -21,22 +22,12 @@ from nfvo.pose.direct.residuals import (
 
 
 @dataclass(frozen=True)
-class AlignOptions:
-    """``levels`` coarse to fine, ``max_iterations`` per level, ``huber`` and ``grad_scale`` of
-    :func:`robust_weights`, initial LM ``damping``, ``tolerance`` on the relative energy decrease; success
-    needs ``min_valid_fraction`` of the residuals inside the new frame and an RMS below ``max_rms``; outlier
-    blocks as :func:`active_rows` (``outlier_factor``, ``outlier_floor``)."""
+class AlignOptions(PhotometricOptions):
+    """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
+    an RMS of at most 15 grey levels."""
 
-    levels: int = 3
-    max_iterations: int = 30
-    huber: float = 9.0
-    grad_scale: float = 50.0
-    damping: float = 1e-4
-    tolerance: float = 1e-7
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
-    outlier_factor: float = 3.0
-    outlier_floor: float = 6.0
 
 
 @dataclass(frozen=True)

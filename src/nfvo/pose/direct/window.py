@@ -20,6 +20,7 @@ from nfvo.pose.direct.image import Pyramid
 from nfvo.pose.direct.linalg import NormalEquations, marginalize, schur_solve
 from nfvo.pose.direct.residuals import (
     FRAME_DOF,
+    PhotometricOptions,
     active_rows,
     box_minus,
     host_pattern,
@@ -106,28 +107,14 @@ class Prior:
 
 
 @dataclass(frozen=True)
-class DirectOptions:
-    """Solver settings: ``levels`` pyramid levels coarse to fine, at most ``max_iterations`` LM iterations each,
-    ``huber`` (grey levels) and ``grad_scale`` (grey levels/px) of :func:`robust_weights`, the initial LM
-    ``damping``, ``tolerance`` on the relative energy decrease. A solve succeeds with at least
-    ``min_valid_fraction`` of the residuals inside their target and at least ``min_observed_fraction`` of the
-    points at a positive inverse depth known to ``max_relative_std`` (residual noise at least ``noise_floor``
-    grey levels) and a final RMS of at most ``max_rms`` grey levels; outlier blocks as :func:`active_rows`
-    (``outlier_factor``, ``outlier_floor``)."""
+class DirectOptions(PhotometricOptions):
+    """:class:`PhotometricOptions` and the window's depth test: a solve succeeds with at least
+    ``min_observed_fraction`` of the points at a positive inverse depth known to ``max_relative_std``
+    (residual noise taken as at least ``noise_floor`` grey levels)."""
 
-    levels: int = 3
-    max_iterations: int = 30
-    huber: float = 9.0
-    grad_scale: float = 50.0
-    damping: float = 1e-4
-    tolerance: float = 1e-7
-    min_valid_fraction: float = 0.3
     min_observed_fraction: float = 0.3
     max_relative_std: float = 0.3
     noise_floor: float = 2.0
-    max_rms: float = 8.0
-    outlier_factor: float = 3.0
-    outlier_floor: float = 6.0
 
 
 @dataclass(frozen=True)
