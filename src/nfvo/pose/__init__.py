@@ -1,7 +1,8 @@
 """Pose from normal flow: the differentiable cheirality layer, the epipolar counterpart, PoseNet, the starts.
 
 ``cheirality_pose``, ``epipolar_pose``, ``LayerOptions`` and ``PoseResult`` are loaded on first use, so that
-importing this package does not import torch.
+importing this package does not import torch. The photometric (direct) window and frame alignment live in
+``nfvo.pose.direct``.
 """
 
 _LAZY = {
