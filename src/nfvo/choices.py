@@ -22,7 +22,7 @@ PENALTIES = ("smooth_hinge2", "hinge2", "l1_hinge", "cauchy_hinge", "gelu")
 DEVICES = ("cpu", "cuda")
 
 # the step lengths of the trajectory
-SCALES = ("window", "posenet", "gt", "none")
+SCALES = ("window", "posenet", "gt", "none", "direct")
 
 # rendered sequences (``nfvo synth``)
 SYNTH_LAYOUTS = ("tartanair", "tum", "kitti")

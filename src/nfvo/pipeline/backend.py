@@ -55,9 +55,9 @@ class ChainBackend:
         self.T = np.eye(4)
         return FramePose(index, timestamp, self.T.copy())
 
-    def push(self, pair, nf, sample=None) -> list[FramePose]:
-        """The poses made final by one more pair (here: the pair's end frame). nf: the pair's NormalFlow;
-        sample: the frontend's refinement pixels of the pair (:func:`nfvo.pipeline.frontend.refine_sample`)."""
+    def push(self, pair, evidence=None) -> list[FramePose]:
+        """The poses made final by one more pair (here: the pair's end frame). evidence: the frontend's
+        :class:`~nfvo.pipeline.frontend.Evidence` of the pair (its flow, pixels and working-size frames)."""
         self.T = self.T @ pair.T_rel
         return [FramePose(pair.index1, pair.t1, self.T.copy(), pair)]
 
@@ -76,4 +76,8 @@ def make_backend(config: TrackConfig, work_camera):
     """The backend for ``config.scale``: the window for ``window``, else per-pair chaining."""
     if config.scale == "window":
         return WindowBackend(config, work_camera)
+    if config.scale == "direct":
+        from nfvo.pipeline.direct import DirectBackend  # imports the direct solver only where it is used
+
+        return DirectBackend(config, work_camera)
     return ChainBackend()

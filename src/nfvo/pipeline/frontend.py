@@ -47,7 +47,8 @@ REFINE_TOL = 1e-6
 class Evidence:
     """What one pair's flow gives before any memory of earlier pairs: the NormalFlow (working size), the
     layer's pixels, the refinement's pixels and their patch labels, PoseNet's (V, Omega) or None, and the
-    essential start (V, Omega) or None (camera frame at i; V unit, Omega rad/frame)."""
+    essential start (V, Omega) or None (camera frame at i; V unit, Omega rad/frame), and the pair's two frames as
+    (H, W) float32 grey levels at the working size."""
 
     nf: object
     sample: object
@@ -55,6 +56,8 @@ class Evidence:
     patches: np.ndarray
     prior: tuple | None
     essential: tuple | None
+    gray0: np.ndarray
+    gray1: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------- steps
@@ -386,9 +389,10 @@ class Frontend:
         self.prev = None if p is None else (np.array(p[0]), np.array(p[1]))
         self.prev_reliable = bool(state.get("prev_reliable", False))
 
-    def normal_flow(self, f0, f1):
-        """NormalFlow of the pair (two :class:`~nfvo.io.sequences.Frame`) at the working resolution."""
-        g0, g1 = (self._work_gray(f) for f in (f0, f1))
+    def normal_flow(self, f0, f1, grays=None):
+        """NormalFlow of the pair (two :class:`~nfvo.io.sequences.Frame`) at the working resolution (``grays``:
+        the two frames at the working size where already made)."""
+        g0, g1 = grays if grays is not None else (self._work_gray(f) for f in (f0, f1))
         if self.flow_method == "groundtruth":
             return groundtruth_normal_flow(f0, f1, g0, self.work)
         nf = self.flow(g0, g1)
@@ -403,7 +407,8 @@ class Frontend:
         compute it for the next pair while this one is solved); ``ms`` receives its stages' milliseconds."""
         cfg, seed = self.config, int(f0.index)
         clock = _Clock({} if ms is None else ms)
-        nf = self.normal_flow(f0, f1)
+        grays = tuple(self._work_gray(f) for f in (f0, f1))
+        nf = self.normal_flow(f0, f1, grays)
         clock.lap("flow")
         from nfvo.pose.sampling import sample_pixels
 
@@ -414,7 +419,7 @@ class Frontend:
         prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
         essential = essential_evidence(cfg, nf, self.work.K, seed)
         clock.lap("evidence")
-        return Evidence(nf, sample, fine, patches, prior, essential)
+        return Evidence(nf, sample, fine, patches, prior, essential, *grays)
 
     def timed_evidence(self, f0, f1):
         """(Evidence, per-stage milliseconds) of the pair, for a prefetching thread."""

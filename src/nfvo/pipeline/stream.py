@@ -144,7 +144,7 @@ class PoseStream:
             evidence = self.frontend.evidence(f0, f1, ms)
         pair = self.frontend(f0, f1, ms, evidence=evidence)
         t = time.perf_counter()
-        poses = self.backend.push(pair, evidence.nf, evidence.fine)
+        poses = self.backend.push(pair, evidence)
         ms["window"] = 1e3 * (time.perf_counter() - t)
         self.last_index = int(f1.index)
         self.pairs += 1

@@ -141,7 +141,8 @@ class WindowBackend:
         self.T = np.eye(4)
         return FramePose(index, timestamp, self.T.copy(), None, {})
 
-    def push(self, pair: PairResult, nf, sample) -> list[FramePose]:
+    def push(self, pair: PairResult, evidence) -> list[FramePose]:
+        nf, sample = evidence.nf, evidence.fine
         rec = self._admit(pair)
         grid = _Sampler(nf, self.work)
         if rec.kind == "repeat" and rec.pair.failed:  # nothing measured: the flow that tracks patches is suspect too

@@ -1,0 +1,252 @@
+"""The direct keyframe window of ``scale=direct``: poses whose scale comes from the images themselves.
+
+Every frame is aligned photometrically to the latest keyframe's points (:func:`nfvo.pose.direct.align_frame`),
+started from the previous pose chained with the frontend's motion at the previous step length. A frame becomes a
+keyframe once the latest keyframe's points have moved :data:`KEYFRAME_PARALLAX` pixels in it by the translation
+alone (a turn on the spot or a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new
+keyframe hosts points on its strongest-gradient pixels (:func:`nfvo.pose.direct.select_points`), their inverse
+depths started from the window's points seen from there; then the window (at most :data:`KEYFRAMES` keyframes)
+is solved by photometric bundle adjustment (:func:`nfvo.pose.direct.solve_window`: every keyframe's 6-DoF pose and
+affine brightness, every point's inverse depth), and its oldest keyframe leaves through marginalisation into a
+prior that keeps the scale it carried.
+
+Gauge: the first keyframe's pose, and the length of the first keyframe step as the first alignment measured it
+(its points' depths are triangulated from the first pair's flow at the frontend's first step: PoseNet's with
+``posenet``, else 1); after the first marginalisation the prior holds it. Where the alignment fails (textureless,
+blur, nothing in view) the frame takes the frontend's motion at the previous step and is flagged
+``scale_reset``; a failed window solve keeps the aligned poses.
+
+Poses are final at once (no lag): a keyframe's later refinement moves the frames after it, not those written.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+
+import numpy as np
+
+from nfvo.geometry.lie import inverse
+from nfvo.geometry.motion import discrete_from_velocity
+from nfvo.pipeline.pair import FramePose
+from nfvo.pose.direct import (
+    DirectOptions,
+    DirectWindow,
+    Gauge,
+    Points,
+    Prior,
+    align_frame,
+    build_pyramid,
+    marginalize_frame,
+    select_points,
+    solve_window,
+)
+
+KEYFRAMES = 5  # keyframes solved together
+POINT_BLOCK = 12  # px of the working size: one point per block at most (~500 on 320x240)
+KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's points that makes a keyframe
+MIN_IN_VIEW = 0.5  # fraction of the latest keyframe's points in view below which a frame becomes a keyframe
+NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
+MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
+MIN_TRIANGULATION = 0.02  # calibrated: a first-pair pixel needs this much parallax to get a depth
+LEVELS = 3
+# the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
+# leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
+SOLVE = DirectOptions(levels=LEVELS, max_iterations=10, max_rms=20.0)
+
+
+def _encode(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a, np.float32)
+    return {"shape": list(a.shape), "data": base64.b64encode(a.tobytes()).decode()}
+
+
+def _decode(d: dict) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(d["data"]), np.float32).reshape(d["shape"]).copy()
+
+
+def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera) -> np.ndarray:
+    """Inverse depths (N,) in camera 0 (1 / trajectory units; NaN where the pair has too little parallax or the
+    point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2) px into frame 1, with
+    ``T_rel`` (4, 4) the pose of camera 1 in camera 0."""
+    p0 = np.concatenate([camera.to_calibrated(uv0), np.ones((len(uv0), 1))], 1)
+    x1 = camera.to_calibrated(uv0 + flow)
+    R, t = T_rel[:3, :3], T_rel[:3, 3]
+    a, b = p0 @ R, np.broadcast_to(R.T @ t, p0.shape)  # X1 = Z a - b
+    c = a[:, :2] - x1 * a[:, 2:]
+    d = b[:, :2] - x1 * b[:, 2:]
+    cc = (c * c).sum(1)
+    Z = (c * d).sum(1) / np.maximum(cc, 1e-300)
+    ok = (np.sqrt(cc) > MIN_TRIANGULATION * np.linalg.norm(t)) & (Z > 0) & np.isfinite(Z)
+    return np.where(ok, 1.0 / np.where(ok, Z, 1.0), np.nan)
+
+
+@dataclasses.dataclass
+class _Keyframe:
+    index: int
+    gray: np.ndarray  # (H, W) float32 working-size grey levels
+    pyramid: object
+
+
+class DirectBackend:
+    """The keyframe window of the module docstring; the backend interface of :mod:`nfvo.pipeline.backend`."""
+
+    lag = 0  # pairs a pose waits for before it is final
+
+    def __init__(self, config, work_camera):
+        self.config, self.camera = config, work_camera
+        self._reset(np.eye(4))
+
+    def _reset(self, T: np.ndarray) -> None:
+        self.keyframes: list[_Keyframe] = []
+        self.poses = np.zeros((0, 4, 4))  # T_wc of each keyframe
+        self.affine = np.zeros((0, 2))
+        self.points = Points(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
+        self.prior: Prior | None = None
+        self.gauge_step: float | None = None  # the first keyframe step's length, until a prior holds it
+        self.T, self.step, self.a_last = T, None, np.zeros(2)
+
+    # --- the backend interface ---------------------------------------------------------------------
+    def start(self, index: int, timestamp: float) -> FramePose:
+        self._reset(np.eye(4))
+        return FramePose(index, timestamp, self.T.copy(), None, {})
+
+    def push(self, pair, evidence) -> list[FramePose]:
+        """The pose of the pair's second frame, from its working-size images (``evidence.gray0``/``gray1``)."""
+        if not self.keyframes:
+            self._first_keyframe(pair, evidence)
+        step = self.step if self.step is not None else pair.scale
+        predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
+        target = build_pyramid(evidence.gray1, self.camera, LEVELS)
+        kf = len(self.keyframes) - 1
+        own = self.points.host == kf
+        res = align_frame(self.keyframes[kf].pyramid, self.points.uv[own], self.points.inv_depth[own],
+                          self.poses[kf], self.affine[kf], target, predicted, self.a_last)
+        T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
+        info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
+                "keyframe": False}
+        if res.success and self._needs_keyframe(kf, T1):
+            T1, a1, solved = self._add_keyframe(pair.index1, evidence.gray1, target, T1, a1)
+            info.update(keyframe=True, solved=solved)
+        moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
+        T_rel = inverse(self.T) @ T1
+        self.T, self.a_last, self.step = T1, a1, moved
+        out = dataclasses.replace(pair, scale=moved, T_rel=T_rel)
+        return [FramePose(pair.index1, pair.t1, T1.copy(), out, info)]
+
+    def flush(self) -> list[FramePose]:
+        return []
+
+    # --- keyframes --------------------------------------------------------------------------------
+    def _first_keyframe(self, pair, evidence) -> None:
+        """Frame 0 as the first keyframe, its points' depths triangulated from the first pair's flow at the
+        frontend's step."""
+        uv = select_points(evidence.gray0, block=POINT_BLOCK)
+        rho = np.full(len(uv), np.nan)
+        flow = evidence.nf.flow
+        if flow is not None and len(uv) and pair.scale > 0 and np.linalg.norm(pair.V) > 0:
+            T_rel = discrete_from_velocity(pair.scale * pair.V, pair.Omega)[0]
+            at = flow[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64)
+            rho = triangulate(uv, at, T_rel, self.camera)
+        keep = np.isfinite(rho)
+        self.keyframes = [_Keyframe(pair.index0, np.asarray(evidence.gray0, np.float32),
+                                    build_pyramid(evidence.gray0, self.camera, LEVELS))]
+        self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
+        self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
+
+    def _needs_keyframe(self, kf: int, T1: np.ndarray) -> bool:
+        """Whether the latest keyframe's points have moved KEYFRAME_PARALLAX px by the translation to T1, or
+        fewer than MIN_IN_VIEW of them are in view."""
+        own = self.points.host == kf
+        if not own.any():
+            return True
+        T = inverse(T1) @ self.poses[kf]  # keyframe camera -> new camera
+        rays = np.concatenate([self.camera.to_calibrated(self.points.uv[own]), np.ones((int(own.sum()), 1))], 1)
+        X = rays / self.points.inv_depth[own, None]
+        turned = rays @ T[:3, :3].T  # where the points would be with the rotation alone (at infinity)
+        moved = X @ T[:3, :3].T + T[:3, 3]
+        ahead = moved[:, 2] > 0
+        if ahead.mean() < MIN_IN_VIEW:
+            return True
+        uv_t = self.camera.to_pixels(turned[ahead, :2] / turned[ahead, 2:])
+        uv_m = self.camera.to_pixels(moved[ahead, :2] / moved[ahead, 2:])
+        inside = (uv_m[:, 0] >= 0) & (uv_m[:, 0] < self.camera.width) & (uv_m[:, 1] >= 0) & (
+            uv_m[:, 1] < self.camera.height)
+        if inside.sum() < MIN_IN_VIEW * own.sum():
+            return True
+        return float(np.median(np.linalg.norm(uv_m - uv_t, axis=1))) > KEYFRAME_PARALLAX
+
+    def _start_depths(self, uv: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
+        """Inverse depths (N,) in the new keyframe at pixels uv (N, 2): the median of the nearest window points
+        seen from there (NaN where none is within MAX_NEIGHBOUR_PX)."""
+        from scipy.spatial import cKDTree
+
+        rays = np.concatenate([self.camera.to_calibrated(self.points.uv), np.ones((len(self.points.uv), 1))], 1)
+        X_w = np.einsum("nij,nj->ni", self.poses[self.points.host, :3, :3], rays / self.points.inv_depth[:, None])
+        X_w += self.poses[self.points.host, :3, 3]
+        X = (X_w - T_wc[:3, 3]) @ T_wc[:3, :3]
+        ahead = X[:, 2] > 0
+        if ahead.sum() < NEIGHBOURS:
+            return np.full(len(uv), np.nan)
+        seen = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
+        dist, idx = cKDTree(seen).query(uv, k=NEIGHBOURS)
+        rho = np.median(1.0 / X[ahead, 2][idx], axis=1)
+        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, rho, np.nan)
+
+    def _add_keyframe(self, index: int, gray, pyramid, T1: np.ndarray, a1: np.ndarray):
+        """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
+        returns (T1, a1) after the solve and whether it succeeded."""
+        uv = select_points(gray, block=POINT_BLOCK)
+        rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
+        keep = np.isfinite(rho) & (rho > 0)
+        k = len(self.keyframes)
+        self.keyframes.append(_Keyframe(index, np.asarray(gray, np.float32), pyramid))
+        self.poses = np.concatenate([self.poses, T1[None]])
+        self.affine = np.concatenate([self.affine, a1[None]])
+        self.points = Points(np.concatenate([self.points.host, np.full(int(keep.sum()), k)]),
+                             np.concatenate([self.points.uv, uv[keep]]),
+                             np.concatenate([self.points.inv_depth, rho[keep]]))
+        if self.gauge_step is None and self.prior is None:
+            self.gauge_step = float(np.linalg.norm(T1[:3, 3] - self.poses[0, :3, 3]))
+        window = DirectWindow(self.camera, tuple(f.pyramid for f in self.keyframes), self.poses, self.affine,
+                              self.points)
+        sol = solve_window(window, self._gauge(), self.prior, SOLVE)
+        if sol.success:
+            window = sol.applied_to(window)
+            self.poses, self.affine, self.points = window.poses, window.affine, window.points
+        if len(self.keyframes) > KEYFRAMES:
+            window, self.prior = marginalize_frame(window, 0, self._gauge(), self.prior, SOLVE)
+            self.keyframes.pop(0)
+            self.poses, self.affine, self.points = window.poses, window.affine, window.points
+            self.gauge_step = None
+        return self.poses[-1].copy(), self.affine[-1].copy(), bool(sol.success)
+
+    def _gauge(self) -> Gauge:
+        return Gauge(0, None if self.gauge_step is None else (1, self.gauge_step))
+
+    # --- resume -------------------------------------------------------------------------------------
+    def state(self) -> dict:
+        p = self.points
+        prior = None if self.prior is None else {
+            "frames": list(self.prior.frames), "H": self.prior.H.tolist(), "g": self.prior.g.tolist(),
+            "poses0": self.prior.poses0.tolist(), "affine0": self.prior.affine0.tolist()}
+        return {"keyframes": [{"index": f.index, "gray": _encode(f.gray)} for f in self.keyframes],
+                "poses": self.poses.tolist(), "affine": self.affine.tolist(),
+                "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
+                "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "step": self.step,
+                "a_last": self.a_last.tolist()}
+
+    def restore(self, state: dict) -> None:
+        self.keyframes = []
+        for f in state["keyframes"]:
+            gray = _decode(f["gray"])
+            self.keyframes.append(_Keyframe(f["index"], gray, build_pyramid(gray, self.camera, LEVELS)))
+        self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
+        self.affine = np.array(state["affine"], np.float64).reshape(-1, 2)
+        p = state["points"]
+        self.points = Points(np.array(p["host"], np.int64), np.array(p["uv"], np.float64).reshape(-1, 2),
+                             np.array(p["inv_depth"], np.float64))
+        q = state["prior"]
+        self.prior = None if q is None else Prior(tuple(q["frames"]), np.array(q["H"]), np.array(q["g"]),
+                                                  np.array(q["poses0"]), np.array(q["affine0"]))
+        self.gauge_step, self.step = state["gauge_step"], state["step"]
+        self.T, self.a_last = np.array(state["T"], np.float64), np.array(state["a_last"], np.float64)
