@@ -45,7 +45,9 @@ from nfvo.pose.direct import (
 KEYFRAMES = 5  # keyframes solved together
 POINT_BLOCK = 12  # px of the working size: one point per block at most (~500 on 320x240)
 KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's points that makes a keyframe
-MIN_IN_VIEW = 0.5  # fraction of the latest keyframe's points in view below which a frame becomes a keyframe
+# fraction of the latest keyframe's points in view below which a frame becomes a keyframe: above the alignment's
+# own minimum (half its residuals in view), so that a forward drive gets its keyframe before alignment fails
+MIN_IN_VIEW = 0.7
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
 MIN_TRIANGULATION = 0.02  # calibrated: a first-pair pixel needs this much parallax to get a depth
@@ -103,7 +105,7 @@ class DirectBackend:
         self.points = Points(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
         self.prior: Prior | None = None
         self.gauge_step: float | None = None  # the first keyframe step's length, until a prior holds it
-        self.T, self.step, self.a_last = T, None, np.zeros(2)
+        self.T, self.moving_step, self.a_last = T, None, np.zeros(2)
 
     # --- the backend interface ---------------------------------------------------------------------
     def start(self, index: int, timestamp: float) -> FramePose:
@@ -114,7 +116,9 @@ class DirectBackend:
         """The pose of the pair's second frame, from its working-size images (``evidence.gray0``/``gray1``)."""
         if not self.keyframes:
             self._first_keyframe(pair, evidence)
-        step = self.step if self.step is not None else pair.scale
+        step = self.moving_step if self.moving_step is not None else pair.scale
+        if pair.policy in ("static", "pure-rotation"):
+            step = 0.0
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
         target = build_pyramid(evidence.gray1, self.camera, LEVELS)
         kf = len(self.keyframes) - 1
@@ -124,12 +128,14 @@ class DirectBackend:
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
-        if res.success and self._needs_keyframe(kf, T1):
+        if not res.success or self._needs_keyframe(kf, T1):  # a failed alignment starts afresh from the guess
             T1, a1, solved = self._add_keyframe(pair.index1, evidence.gray1, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
         T_rel = inverse(self.T) @ T1
-        self.T, self.a_last, self.step = T1, a1, moved
+        self.T, self.a_last = T1, a1
+        if pair.policy == "solved" and moved > 0:  # the guess of the next pair's step: a stop does not end it
+            self.moving_step = moved
         out = dataclasses.replace(pair, scale=moved, T_rel=T_rel)
         return [FramePose(pair.index1, pair.t1, T1.copy(), out, info)]
 
@@ -189,8 +195,10 @@ class DirectBackend:
             return np.full(len(uv), np.nan)
         seen = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
         dist, idx = cKDTree(seen).query(uv, k=NEIGHBOURS)
-        rho = np.median(1.0 / X[ahead, 2][idx], axis=1)
-        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, rho, np.nan)
+        rho = 1.0 / X[ahead, 2]
+        near = np.median(rho[idx], axis=1)
+        # beyond the window's points (a view just opened): their median, for the solve to correct
+        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, near, np.median(rho))
 
     def _add_keyframe(self, index: int, gray, pyramid, T1: np.ndarray, a1: np.ndarray):
         """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
@@ -232,7 +240,7 @@ class DirectBackend:
         return {"keyframes": [{"index": f.index, "gray": _encode(f.gray)} for f in self.keyframes],
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
-                "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "step": self.step,
+                "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,
                 "a_last": self.a_last.tolist()}
 
     def restore(self, state: dict) -> None:
@@ -248,5 +256,5 @@ class DirectBackend:
         q = state["prior"]
         self.prior = None if q is None else Prior(tuple(q["frames"]), np.array(q["H"]), np.array(q["g"]),
                                                   np.array(q["poses0"]), np.array(q["affine0"]))
-        self.gauge_step, self.step = state["gauge_step"], state["step"]
+        self.gauge_step, self.moving_step = state["gauge_step"], state["moving_step"]
         self.T, self.a_last = np.array(state["T"], np.float64), np.array(state["a_last"], np.float64)

@@ -1,0 +1,88 @@
+"""The direct keyframe backend of ``scale=direct``: the scale carried through a stop on a rendered drive, resume
+identity, and degenerate stretches (a standing camera, a blank frame) giving finite, flagged poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import EXAMPLE, EXAMPLE_CALIB, example_images, interrupted_then_resumed, write_frames
+from nfvo.geometry.lie import relative_poses
+from nfvo.io.sequences import open_sequence
+from nfvo.pipeline.config import TrackConfig
+from nfvo.pipeline.direct import triangulate
+from nfvo.pipeline.stream import PoseStream
+
+FAST = {"flow": "dis-fast", "max_pixels": 600, "scale": "direct"}
+
+
+def _poses(seq, config):
+    return list(PoseStream(seq, config))
+
+
+def test_triangulation_inverts_a_known_pair():
+    from nfvo.geometry.camera import Camera
+    from nfvo.geometry.motion import discrete_from_velocity
+
+    cam = Camera(300.0, 300.0, 159.5, 119.5, 320, 240)
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([20, 20], [300, 220], (50, 2))
+    Z = rng.uniform(2, 10, 50)
+    T = discrete_from_velocity(np.array([0.2, -0.05, 0.5]), np.array([0.01, -0.02, 0.005]))[0]
+    X0 = np.concatenate([cam.to_calibrated(uv), np.ones((50, 1))], 1) * Z[:, None]
+    X1 = (X0 - T[:3, 3]) @ T[:3, :3]
+    flow = cam.to_pixels(X1[:, :2] / X1[:, 2:]) - uv
+    rho = triangulate(uv, flow, T, cam)
+    ok = np.isfinite(rho)
+    assert ok.mean() > 0.8  # the rest lie near the focus of expansion, without parallax to measure
+    np.testing.assert_allclose(rho[ok], 1 / Z[ok], rtol=1e-9)
+    assert np.isnan(triangulate(uv, flow, np.eye(4), cam)).all()  # no baseline: no depth
+
+
+@pytest.fixture(scope="module")
+def stop_and_go(tmp_path_factory):
+    """A rendered drive that brakes from 0.8 to 0.08 m/frame, stands for ~30 frames and drives off again."""
+    from nfvo.synth.layouts import synthesize
+
+    out = tmp_path_factory.mktemp("synth") / "sag"
+    synthesize(out, "tartanair", profile="driving", speed_profile="stop-and-go", frames=160, size=(320, 240),
+               seed=203)
+    return out
+
+
+def test_the_scale_survives_a_stop(stop_and_go):
+    """The frontend's motion exact (ground-truth flow), every step from the images: the steps after the stop keep
+    the scale of those before it."""
+    seq = open_sequence(stop_and_go)
+    gt = np.linalg.norm(relative_poses(seq.ground_truth.poses)[:, :3, 3], axis=1)
+    poses = _poses(seq, TrackConfig(flow="groundtruth", scale="direct"))
+    assert len(poses) == len(seq) and np.isfinite([p.T_wc for p in poses]).all()
+    est = np.linalg.norm(relative_poses(np.array([p.T_wc for p in poses]))[:, :3, 3], axis=1)
+    stood = np.flatnonzero(gt < 0.005)
+    before, after = slice(stood[0] - 12, stood[0] - 2), slice(stood[-1] + 12, stood[-1] + 22)
+    ratio = est / np.maximum(gt, 1e-9)
+    # measured: 1.010 (1.227 before, 1.240 after); standing, the alignment jitters by up to 0.034 of a moving step
+    assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.05)
+    assert est[stood].max() < 0.05 * np.median(est[gt > 0.2])
+
+
+def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
+    from nfvo.pipeline import track as track_module
+
+    monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)
+    seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
+    _, summary, full, resumed = interrupted_then_resumed(seq, TrackConfig(**FAST), tmp_path, 11)
+    assert summary.resumed_from == 11
+    assert resumed == full
+
+
+def test_a_standing_camera_and_a_blank_frame_give_finite_flagged_poses(tmp_path):
+    images = example_images()
+    standing = _poses(open_sequence(write_frames(tmp_path / "still", [images[0]] * 5), **EXAMPLE_CALIB),
+                      TrackConfig(**FAST))
+    np.testing.assert_allclose(np.array([p.T_wc for p in standing]), np.tile(np.eye(4), (5, 1, 1)), atol=1e-6)
+    frames = list(images[:8])
+    frames[4] = np.full_like(frames[4], 128)
+    poses = _poses(open_sequence(write_frames(tmp_path / "blank", frames), **EXAMPLE_CALIB), TrackConfig(**FAST))
+    assert len(poses) == 8 and np.isfinite([p.T_wc for p in poses]).all()
+    assert poses[4].window["scale_reset"]  # nothing to align the blank frame by: the frontend's motion, flagged
