@@ -50,7 +50,8 @@ KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's 
 MIN_IN_VIEW = 0.7
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
-MIN_TRIANGULATION = 0.02  # calibrated: a first-pair pixel needs this much parallax to get a depth
+MIN_PARALLAX_PX = 1.0  # px: a first-pair pixel needs this much translational flow to get a depth
+MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 LEVELS = 3
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
 # leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
@@ -67,9 +68,9 @@ def _decode(d: dict) -> np.ndarray:
 
 
 def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera) -> np.ndarray:
-    """Inverse depths (N,) in camera 0 (1 / trajectory units; NaN where the pair has too little parallax or the
-    point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2) px into frame 1, with
-    ``T_rel`` (4, 4) the pose of camera 1 in camera 0."""
+    """Inverse depths (N,) in camera 0 (1 / trajectory units; NaN where the translation moves the pixel less than
+    MIN_PARALLAX_PX or the point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2)
+    px into frame 1, with ``T_rel`` (4, 4) the pose of camera 1 in camera 0."""
     p0 = np.concatenate([camera.to_calibrated(uv0), np.ones((len(uv0), 1))], 1)
     x1 = camera.to_calibrated(uv0 + flow)
     R, t = T_rel[:3, :3], T_rel[:3, 3]
@@ -78,7 +79,8 @@ def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera) ->
     d = b[:, :2] - x1 * b[:, 2:]
     cc = (c * c).sum(1)
     Z = (c * d).sum(1) / np.maximum(cc, 1e-300)
-    ok = (np.sqrt(cc) > MIN_TRIANGULATION * np.linalg.norm(t)) & (Z > 0) & np.isfinite(Z)
+    # c is the pixel's displacement left after the rotation (calibrated): its parallax
+    ok = (np.sqrt(cc) * camera.fx >= MIN_PARALLAX_PX) & (Z > 0) & np.isfinite(Z)
     return np.where(ok, 1.0 / np.where(ok, Z, 1.0), np.nan)
 
 
@@ -114,8 +116,8 @@ class DirectBackend:
 
     def push(self, pair, evidence) -> list[FramePose]:
         """The pose of the pair's second frame, from its working-size images (``evidence.gray0``/``gray1``)."""
-        if not self.keyframes:
-            self._first_keyframe(pair, evidence)
+        if not self.keyframes and not self._first_keyframe(pair, evidence):
+            return [self._turn_only(pair)]
         step = self.moving_step if self.moving_step is not None else pair.scale
         if pair.policy in ("static", "pure-rotation"):
             step = 0.0
@@ -128,7 +130,8 @@ class DirectBackend:
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
-        if not res.success or self._needs_keyframe(kf, T1):  # a failed alignment starts afresh from the guess
+        lost = not res.success and res.reason.startswith("too few points")  # the keyframe is out of view
+        if lost or (res.success and self._needs_keyframe(kf, T1)):  # a lost view starts afresh from the guess
             T1, a1, solved = self._add_keyframe(pair.index1, evidence.gray1, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
@@ -143,9 +146,17 @@ class DirectBackend:
         return []
 
     # --- keyframes --------------------------------------------------------------------------------
-    def _first_keyframe(self, pair, evidence) -> None:
-        """Frame 0 as the first keyframe, its points' depths triangulated from the first pair's flow at the
-        frontend's step."""
+    def _turn_only(self, pair) -> FramePose:
+        """Before the first keyframe: the frontend's rotation, no translation (nothing measures one yet)."""
+        T_rel = discrete_from_velocity(np.zeros(3), pair.Omega)[0]
+        self.T = self.T @ T_rel
+        out = dataclasses.replace(pair, scale=0.0, T_rel=T_rel)
+        info = {"solved": False, "cost": float("nan"), "scale_reset": True, "keyframe": False}
+        return FramePose(pair.index1, pair.t1, self.T.copy(), out, info)
+
+    def _first_keyframe(self, pair, evidence) -> bool:
+        """The pair's first frame as the first keyframe, its points' depths triangulated from the pair's flow at
+        the frontend's step; False (no keyframe) where fewer than MIN_HOSTED points have the parallax."""
         uv = select_points(evidence.gray0, block=POINT_BLOCK)
         rho = np.full(len(uv), np.nan)
         flow = evidence.nf.flow
@@ -154,10 +165,13 @@ class DirectBackend:
             at = flow[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64)
             rho = triangulate(uv, at, T_rel, self.camera)
         keep = np.isfinite(rho)
+        if keep.sum() < MIN_HOSTED or pair.policy != "solved":
+            return False
         self.keyframes = [_Keyframe(pair.index0, np.asarray(evidence.gray0, np.float32),
                                     build_pyramid(evidence.gray0, self.camera, LEVELS))]
         self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
+        return True
 
     def _needs_keyframe(self, kf: int, T1: np.ndarray) -> bool:
         """Whether the latest keyframe's points have moved KEYFRAME_PARALLAX px by the translation to T1, or
