@@ -50,7 +50,7 @@ KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's 
 MIN_IN_VIEW = 0.7
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
-MIN_PARALLAX_PX = 1.0  # px: a first-pair pixel needs this much translational flow to get a depth
+MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 LEVELS = 3
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
@@ -210,9 +210,7 @@ class DirectBackend:
         seen = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
         dist, idx = cKDTree(seen).query(uv, k=NEIGHBOURS)
         rho = 1.0 / X[ahead, 2]
-        near = np.median(rho[idx], axis=1)
-        # beyond the window's points (a view just opened): their median, for the solve to correct
-        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, near, np.median(rho))
+        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, np.median(rho[idx], axis=1), np.nan)
 
     def _add_keyframe(self, index: int, gray, pyramid, T1: np.ndarray, a1: np.ndarray):
         """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
