@@ -50,6 +50,8 @@ KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's 
 MIN_IN_VIEW = 0.7
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
+FLOW_STRIDE = 4  # px: the grid of the pair's flow triangulated for points the window's do not reach
+FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences must land
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 LEVELS = 3
@@ -132,7 +134,7 @@ class DirectBackend:
                 "keyframe": False}
         lost = not res.success and res.reason.startswith("too few points")  # the keyframe is out of view
         if lost or (res.success and self._needs_keyframe(kf, T1)):  # a lost view starts afresh from the guess
-            T1, a1, solved = self._add_keyframe(pair.index1, evidence.gray1, target, T1, a1)
+            T1, a1, solved = self._add_keyframe(pair.index1, evidence, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
         T_rel = inverse(self.T) @ T1
@@ -212,11 +214,42 @@ class DirectBackend:
         rho = 1.0 / X[ahead, 2]
         return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, np.median(rho[idx], axis=1), np.nan)
 
-    def _add_keyframe(self, index: int, gray, pyramid, T1: np.ndarray, a1: np.ndarray):
+    def _flow_depths(self, uv: np.ndarray, evidence, T1: np.ndarray) -> np.ndarray:
+        """Inverse depths (N,) in the new keyframe at pixels uv (N, 2) from the pair that ends there: its flow's
+        correspondences triangulated with the pair's motion (the previous pose to T1), each new pixel taking the
+        median of those landing within FLOW_LANDING_PX of it (NaN where none does)."""
+        from scipy.spatial import cKDTree
+
+        flow = evidence.nf.flow
+        if flow is None or len(uv) == 0:
+            return np.full(len(uv), np.nan)
+        grid = self.camera.pixel_grid()[::FLOW_STRIDE, ::FLOW_STRIDE].reshape(-1, 2).astype(np.float64)
+        f = flow[::FLOW_STRIDE, ::FLOW_STRIDE].reshape(-1, 2).astype(np.float64)
+        ok = np.isfinite(f).all(1)
+        grid, f = grid[ok], f[ok]
+        T_rel = inverse(self.T) @ T1
+        rho0 = triangulate(grid, f, T_rel, self.camera)
+        ok = np.isfinite(rho0)
+        if ok.sum() < NEIGHBOURS:
+            return np.full(len(uv), np.nan)
+        X0 = np.concatenate([self.camera.to_calibrated(grid[ok]), np.ones((int(ok.sum()), 1))], 1) / rho0[ok, None]
+        Z1 = ((X0 - T_rel[:3, 3]) @ T_rel[:3, :3])[:, 2]
+        ahead = Z1 > 0
+        if ahead.sum() < NEIGHBOURS:
+            return np.full(len(uv), np.nan)
+        dist, idx = cKDTree((grid[ok] + f[ok])[ahead]).query(uv, k=NEIGHBOURS)
+        return np.where(dist.max(1) <= FLOW_LANDING_PX, np.median(1.0 / Z1[ahead][idx], axis=1), np.nan)
+
+    def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
         """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
-        returns (T1, a1) after the solve and whether it succeeded."""
+        returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
+        else the flow of the pair that ends here."""
+        gray = evidence.gray1
         uv = select_points(gray, block=POINT_BLOCK)
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
+        missing = ~np.isfinite(rho)
+        if missing.any():
+            rho[missing] = self._flow_depths(uv[missing], evidence, T1)
         keep = np.isfinite(rho) & (rho > 0)
         k = len(self.keyframes)
         self.keyframes.append(_Keyframe(index, np.asarray(gray, np.float32), pyramid))
