@@ -54,6 +54,7 @@ FLOW_STRIDE = 4  # px: the grid of the pair's flow triangulated for points the w
 FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences must land
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
+SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
 LEVELS = 3
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
 # leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
@@ -69,9 +70,10 @@ def _decode(d: dict) -> np.ndarray:
     return np.frombuffer(base64.b64decode(d["data"]), np.float32).reshape(d["shape"]).copy()
 
 
-def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera) -> np.ndarray:
+def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera,
+                min_parallax_px: float = MIN_PARALLAX_PX) -> np.ndarray:
     """Inverse depths (N,) in camera 0 (1 / trajectory units; NaN where the translation moves the pixel less than
-    MIN_PARALLAX_PX or the point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2)
+    ``min_parallax_px`` or the point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2)
     px into frame 1, with ``T_rel`` (4, 4) the pose of camera 1 in camera 0."""
     p0 = np.concatenate([camera.to_calibrated(uv0), np.ones((len(uv0), 1))], 1)
     x1 = camera.to_calibrated(uv0 + flow)
@@ -82,7 +84,7 @@ def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera) ->
     cc = (c * c).sum(1)
     Z = (c * d).sum(1) / np.maximum(cc, 1e-300)
     # c is the pixel's displacement left after the rotation (calibrated): its parallax
-    ok = (np.sqrt(cc) * camera.fx >= MIN_PARALLAX_PX) & (Z > 0) & np.isfinite(Z)
+    ok = (np.sqrt(cc) * camera.fx >= min_parallax_px) & (Z > 0) & np.isfinite(Z)
     return np.where(ok, 1.0 / np.where(ok, Z, 1.0), np.nan)
 
 
@@ -166,6 +168,8 @@ class DirectBackend:
             T_rel = discrete_from_velocity(pair.scale * pair.V, pair.Omega)[0]
             at = flow[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64)
             rho = triangulate(uv, at, T_rel, self.camera)
+            if np.isfinite(rho).sum() < MIN_HOSTED:  # a slow camera: the points it does move, for the window to refine
+                rho = triangulate(uv, at, T_rel, self.camera, SLOW_PARALLAX_PX)
         keep = np.isfinite(rho)
         if keep.sum() < MIN_HOSTED or pair.policy != "solved":
             return False
