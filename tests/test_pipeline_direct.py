@@ -72,7 +72,7 @@ def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
     monkeypatch.setattr(track_module, "CHECKPOINT_SECONDS", 0.0)
     seq = open_sequence(EXAMPLE, **EXAMPLE_CALIB)
     _, summary, full, resumed = interrupted_then_resumed(seq, TrackConfig(**FAST), tmp_path, 11)
-    assert summary.resumed_from == 11
+    assert 0 < summary.resumed_from <= 11  # the last checkpoint before the kill (poses wait for their keyframe)
     assert resumed == full
 
 

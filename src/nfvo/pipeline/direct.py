@@ -28,7 +28,7 @@ import numpy as np
 
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
-from nfvo.pipeline.pair import FramePose
+from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
     DirectOptions,
     DirectWindow,
@@ -89,6 +89,17 @@ def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera,
 
 
 @dataclasses.dataclass
+class _Pending:
+    """A frame whose pose waits for its keyframe's: the pair that ends there, the keyframe's frame index, the
+    frame's pose in the keyframe's camera (4, 4) and the backend's diagnostics of the pair."""
+
+    pair: object
+    keyframe: int
+    T_kf: np.ndarray
+    info: dict
+
+
+@dataclasses.dataclass
 class _Keyframe:
     index: int
     gray: np.ndarray  # (H, W) float32 working-size grey levels
@@ -98,7 +109,7 @@ class _Keyframe:
 class DirectBackend:
     """The keyframe window of the module docstring; the backend interface of :mod:`nfvo.pipeline.backend`."""
 
-    lag = 0  # pairs a pose waits for before it is final
+    lag = KEYFRAMES  # a pose waits for its keyframe to leave the window (checkpoints: at most every few seconds)
 
     def __init__(self, config, work_camera):
         self.config, self.camera = config, work_camera
@@ -112,10 +123,13 @@ class DirectBackend:
         self.prior: Prior | None = None
         self.gauge_step: float | None = None  # the first keyframe step's length, until a prior holds it
         self.T, self.moving_step, self.a_last = T, None, np.zeros(2)
+        self.T_out = T  # the last pose handed out
+        self.pending: list[_Pending] = []  # frames whose pose waits for their keyframe's final one
+        self.final: dict[int, np.ndarray] = {}  # final T_wc of keyframes that left, by frame index
 
     # --- the backend interface ---------------------------------------------------------------------
     def start(self, index: int, timestamp: float) -> FramePose:
-        self._reset(np.eye(4))
+        self._reset(np.eye(4))  # the first frame: identity
         return FramePose(index, timestamp, self.T.copy(), None, {})
 
     def push(self, pair, evidence) -> list[FramePose]:
@@ -139,24 +153,40 @@ class DirectBackend:
             T1, a1, solved = self._add_keyframe(pair.index1, evidence, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
-        T_rel = inverse(self.T) @ T1
         self.T, self.a_last = T1, a1
         if pair.policy == "solved" and moved > 0:  # the guess of the next pair's step: a stop does not end it
             self.moving_step = moved
-        out = dataclasses.replace(pair, scale=moved, T_rel=T_rel)
-        return [FramePose(pair.index1, pair.t1, T1.copy(), out, info)]
+        ref = len(self.keyframes) - 1
+        self.pending.append(_Pending(pair, self.keyframes[ref].index, inverse(self.poses[ref]) @ T1, info))
+        return self._release()
 
     def flush(self) -> list[FramePose]:
-        return []
+        for k, f in enumerate(self.keyframes):
+            self.final[f.index] = self.poses[k].copy()
+        return self._release()
+
+    def _release(self) -> list[FramePose]:
+        """The pending frames whose keyframe has left the window, at its final pose, in order."""
+        out = []
+        while self.pending and self.pending[0].keyframe in self.final:
+            p = self.pending.pop(0)
+            out.append(self._frame_pose(p.pair, self.final[p.keyframe] @ p.T_kf, p.info))
+        self.final = {k: v for k, v in self.final.items() if any(p.keyframe == k for p in self.pending)}
+        return out
+
+    def _frame_pose(self, pair, T: np.ndarray, info: dict) -> FramePose:
+        """The final pose T (4, 4) of the pair's second frame, the pair's step and T_rel from the pose before."""
+        T_rel = inverse(self.T_out) @ T
+        self.T_out = T
+        out = dataclasses.replace(pair, scale=float(np.linalg.norm(T_rel[:3, 3])), T_rel=T_rel)
+        return FramePose(pair.index1, pair.t1, T.copy(), out, info)
 
     # --- keyframes --------------------------------------------------------------------------------
     def _turn_only(self, pair) -> FramePose:
         """Before the first keyframe: the frontend's rotation, no translation (nothing measures one yet)."""
-        T_rel = discrete_from_velocity(np.zeros(3), pair.Omega)[0]
-        self.T = self.T @ T_rel
-        out = dataclasses.replace(pair, scale=0.0, T_rel=T_rel)
+        self.T = self.T @ discrete_from_velocity(np.zeros(3), pair.Omega)[0]
         info = {"solved": False, "cost": float("nan"), "scale_reset": True, "keyframe": False}
-        return FramePose(pair.index1, pair.t1, self.T.copy(), out, info)
+        return self._frame_pose(pair, self.T, info)
 
     def _first_keyframe(self, pair, evidence) -> bool:
         """The pair's first frame as the first keyframe, its points' depths triangulated from the pair's flow at
@@ -271,6 +301,7 @@ class DirectBackend:
             window = sol.applied_to(window)
             self.poses, self.affine, self.points = window.poses, window.affine, window.points
         if len(self.keyframes) > KEYFRAMES:
+            self.final[self.keyframes[0].index] = self.poses[0].copy()
             window, self.prior = marginalize_frame(window, 0, self._gauge(), self.prior, SOLVE)
             self.keyframes.pop(0)
             self.poses, self.affine, self.points = window.poses, window.affine, window.points
@@ -290,7 +321,10 @@ class DirectBackend:
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
                 "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,
-                "a_last": self.a_last.tolist()}
+                "a_last": self.a_last.tolist(), "T_out": self.T_out.tolist(),
+                "pending": [{"pair": q.pair.to_state(), "keyframe": q.keyframe, "T_kf": q.T_kf.tolist(),
+                             "info": q.info} for q in self.pending],
+                "final": {str(k): v.tolist() for k, v in self.final.items()}}
 
     def restore(self, state: dict) -> None:
         self.keyframes = []
@@ -307,3 +341,7 @@ class DirectBackend:
                                                   np.array(q["poses0"]), np.array(q["affine0"]))
         self.gauge_step, self.moving_step = state["gauge_step"], state["moving_step"]
         self.T, self.a_last = np.array(state["T"], np.float64), np.array(state["a_last"], np.float64)
+        self.T_out = np.array(state["T_out"], np.float64)
+        self.pending = [_Pending(PairResult.from_state(q["pair"]), q["keyframe"], np.array(q["T_kf"], np.float64),
+                                 q["info"]) for q in state["pending"]]
+        self.final = {int(k): np.array(v, np.float64) for k, v in state["final"].items()}
