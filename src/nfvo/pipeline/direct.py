@@ -293,7 +293,8 @@ class DirectBackend:
                              np.concatenate([self.points.uv, uv[keep]]),
                              np.concatenate([self.points.inv_depth, rho[keep]]))
         if self.gauge_step is None and self.prior is None:
-            self.gauge_step = float(np.linalg.norm(T1[:3, 3] - self.poses[0, :3, 3]))
+            baseline = float(np.linalg.norm(T1[:3, 3] - self.poses[0, :3, 3]))
+            self.gauge_step = baseline if baseline > 0 else None  # no baseline yet: the depths hold the scale
         window = DirectWindow(self.camera, tuple(f.pyramid for f in self.keyframes), self.poses, self.affine,
                               self.points)
         sol = solve_window(window, self._gauge(), self.prior, SOLVE)

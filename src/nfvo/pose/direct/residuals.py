@@ -26,6 +26,9 @@ from nfvo.pose.direct.image import PATTERN, Pyramid, sample
 FRAME_DOF = 8  # v (3), w (3), a, b
 MIN_SCALED_DEPTH = 1e-6  # P2 = rho Z_t: a warped point this close to (or behind) the target's plane is invalid
 
+# |a_t - a_h| beyond this is a diverged solve, not an exposure change (a gain of e^10): clipped so it stays finite
+MAX_LOG_GAIN = 10.0
+
 
 def retract(T_wc: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """Poses (F, 4, 4) moved by right perturbations xi (F, 6) = (v, w): (R exp([w]x), t + R v)."""
@@ -137,7 +140,7 @@ def pair_terms(camera: Camera, target3: np.ndarray, xbar: np.ndarray, host_I: np
     u, v, ok = project(camera, P)
     It, inside = sample(target3, u, v)
     valid = ok & inside & host_ok
-    scale = np.exp(aff_t[0] - aff_h[0])
+    scale = np.exp(np.clip(aff_t[0] - aff_h[0], -MAX_LOG_GAIN, MAX_LOG_GAIN))
     centred = host_I - aff_h[1]
     r = np.where(valid, It[..., 0] - scale * centred - aff_t[1], 0.0)
     grad_sq = It[..., 1] ** 2 + It[..., 2] ** 2
