@@ -41,6 +41,7 @@ from nfvo.pose.direct import (
     select_points,
     solve_window,
 )
+from nfvo.pose.direct.residuals import host_rays
 
 KEYFRAMES = 5  # keyframes solved together
 POINT_BLOCK = 12  # px of the working size: one point per block at most (~500 on 320x240)
@@ -75,7 +76,7 @@ def triangulate(uv0: np.ndarray, flow: np.ndarray, T_rel: np.ndarray, camera,
     """Inverse depths (N,) in camera 0 (1 / trajectory units; NaN where the translation moves the pixel less than
     ``min_parallax_px`` or the point falls behind) of pixels uv0 (N, 2) of frame 0 moved by their optical flow (N, 2)
     px into frame 1, with ``T_rel`` (4, 4) the pose of camera 1 in camera 0."""
-    p0 = np.concatenate([camera.to_calibrated(uv0), np.ones((len(uv0), 1))], 1)
+    p0 = host_rays(camera, uv0)
     x1 = camera.to_calibrated(uv0 + flow)
     R, t = T_rel[:3, :3], T_rel[:3, 3]
     a, b = p0 @ R, np.broadcast_to(R.T @ t, p0.shape)  # X1 = Z a - b
@@ -101,9 +102,8 @@ class _Pending:
 
 @dataclasses.dataclass
 class _Keyframe:
-    index: int
-    gray: np.ndarray  # (H, W) float32 working-size grey levels
-    pyramid: object
+    index: int  # the frame's position in the sequence
+    pyramid: object  # its working-size images (level 0's intensity is the frame itself)
 
 
 class DirectBackend:
@@ -203,8 +203,7 @@ class DirectBackend:
         keep = np.isfinite(rho)
         if keep.sum() < MIN_HOSTED or pair.policy != "solved":
             return False
-        self.keyframes = [_Keyframe(pair.index0, np.asarray(evidence.gray0, np.float32),
-                                    build_pyramid(evidence.gray0, self.camera, LEVELS))]
+        self.keyframes = [_Keyframe(pair.index0, build_pyramid(evidence.gray0, self.camera, LEVELS))]
         self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
         return True
@@ -216,7 +215,7 @@ class DirectBackend:
         if not own.any():
             return True
         T = inverse(T1) @ self.poses[kf]  # keyframe camera -> new camera
-        rays = np.concatenate([self.camera.to_calibrated(self.points.uv[own]), np.ones((int(own.sum()), 1))], 1)
+        rays = host_rays(self.camera, self.points.uv[own])
         X = rays / self.points.inv_depth[own, None]
         turned = rays @ T[:3, :3].T  # where the points would be with the rotation alone (at infinity)
         moved = X @ T[:3, :3].T + T[:3, 3]
@@ -236,7 +235,7 @@ class DirectBackend:
         seen from there (NaN where none is within MAX_NEIGHBOUR_PX)."""
         from scipy.spatial import cKDTree
 
-        rays = np.concatenate([self.camera.to_calibrated(self.points.uv), np.ones((len(self.points.uv), 1))], 1)
+        rays = host_rays(self.camera, self.points.uv)
         X_w = np.einsum("nij,nj->ni", self.poses[self.points.host, :3, :3], rays / self.points.inv_depth[:, None])
         X_w += self.poses[self.points.host, :3, 3]
         X = (X_w - T_wc[:3, 3]) @ T_wc[:3, :3]
@@ -266,7 +265,7 @@ class DirectBackend:
         ok = np.isfinite(rho0)
         if ok.sum() < NEIGHBOURS:
             return np.full(len(uv), np.nan)
-        X0 = np.concatenate([self.camera.to_calibrated(grid[ok]), np.ones((int(ok.sum()), 1))], 1) / rho0[ok, None]
+        X0 = host_rays(self.camera, grid[ok]) / rho0[ok, None]
         Z1 = ((X0 - T_rel[:3, 3]) @ T_rel[:3, :3])[:, 2]
         ahead = Z1 > 0
         if ahead.sum() < NEIGHBOURS:
@@ -278,15 +277,14 @@ class DirectBackend:
         """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
         returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
         else the flow of the pair that ends here."""
-        gray = evidence.gray1
-        uv = select_points(gray, block=POINT_BLOCK)
+        uv = select_points(evidence.gray1, block=POINT_BLOCK)
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
             rho[missing] = self._flow_depths(uv[missing], evidence, T1)
         keep = np.isfinite(rho) & (rho > 0)
         k = len(self.keyframes)
-        self.keyframes.append(_Keyframe(index, np.asarray(gray, np.float32), pyramid))
+        self.keyframes.append(_Keyframe(index, pyramid))
         self.poses = np.concatenate([self.poses, T1[None]])
         self.affine = np.concatenate([self.affine, a1[None]])
         self.points = Points(np.concatenate([self.points.host, np.full(int(keep.sum()), k)]),
@@ -318,7 +316,7 @@ class DirectBackend:
         prior = None if self.prior is None else {
             "frames": list(self.prior.frames), "H": self.prior.H.tolist(), "g": self.prior.g.tolist(),
             "poses0": self.prior.poses0.tolist(), "affine0": self.prior.affine0.tolist()}
-        return {"keyframes": [{"index": f.index, "gray": _encode(f.gray)} for f in self.keyframes],
+        return {"keyframes": [{"index": f.index, "gray": _encode(f.pyramid.levels[0][..., 0])} for f in self.keyframes],
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
                 "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,
@@ -331,7 +329,7 @@ class DirectBackend:
         self.keyframes = []
         for f in state["keyframes"]:
             gray = _decode(f["gray"])
-            self.keyframes.append(_Keyframe(f["index"], gray, build_pyramid(gray, self.camera, LEVELS)))
+            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, LEVELS)))
         self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
         self.affine = np.array(state["affine"], np.float64).reshape(-1, 2)
         p = state["points"]
