@@ -98,6 +98,12 @@ def interrupted(out: str) -> None:
 MOSTLY_STATIC = 0.5  # share of static pairs above which a run is warned about: its trajectory is mostly guessed
 
 
+def static_fraction(summary) -> float | None:
+    """The share of the run's pairs that were static (None without pairs)."""
+    pairs = sum(summary.policies.values())
+    return summary.policies.get("static", 0) / pairs if pairs else None
+
+
 def warn_counts(summary) -> list[str]:
     """Warn of poses missing from the output, pairs that could not be measured and a mostly static run; returns
     the warnings (``--json`` carries them)."""
@@ -110,7 +116,7 @@ def warn_counts(summary) -> list[str]:
     if summary.failed:
         found.append(f"{summary.failed} of {pairs} pairs could not be measured and repeat the previous pair's "
                      "motion")
-    if pairs and static / pairs > MOSTLY_STATIC:
+    if pairs and static_fraction(summary) > MOSTLY_STATIC:
         found.append(f"mostly static: {static} of {pairs} pairs ({100 * static / pairs:.0f}%) show no motion above "
                      "the flow's noise, so their steps are zero; check that the camera moves and the frames are "
                      "footage")
@@ -168,8 +174,7 @@ def track_cmd(seq: str, out: str, fmt: str, resume: bool, plot: str | None, forc
     warnings = warn_counts(summary)
     result = _evaluate(out, fmt, sequence, plot, seq) if gt_given or plot else None
     d = {**summary.to_dict(), "config": dataclasses.asdict(config)}
-    pairs = sum(summary.policies.values())
-    d["static_fraction"] = summary.policies.get("static", 0) / pairs if pairs else None
+    d["static_fraction"] = static_fraction(summary)
     d["warnings"] = warnings
     if result is not None:
         d["eval"] = {"ate": result.ate.as_dict(), "rpe_trans": result.rpe.trans.as_dict(),
