@@ -28,16 +28,16 @@ def chain(T_rels, T0: np.ndarray | None = None) -> np.ndarray:
 
 
 def step_length(scale: str, f0, f1, prior, prev) -> float:
-    """Metres per frame of a pair: PoseNet's |V| (``posenet``; for ``window`` the prior the window starts from),
-    the ground truth's (``gt``; the previous step, else 1, where a frame has none), or 1 (``none``, and
-    ``window`` without PoseNet). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
+    """Metres per frame of a pair: PoseNet's |V| (``posenet``; for ``window`` and ``direct`` the prior they start
+    from, which sets the trajectory's unit), the ground truth's (``gt``; the previous step, else 1, where a frame
+    has none), or 1 (``none``, and ``window`` / ``direct`` without PoseNet). f0, f1: the pair's frames; prior: PoseNet's (V, Omega) or
     None; prev: the previous pair's (t, Omega) or None."""
     if scale == "gt":
         if f0.gt_pose is None or f1.gt_pose is None:
             step = 0.0 if prev is None else float(np.linalg.norm(prev[0]))
             return step if step > 0 else 1.0
         return float(np.linalg.norm((inverse(f0.gt_pose) @ f1.gt_pose)[:3, 3]))
-    if scale in ("posenet", "window") and prior is not None:
+    if scale in ("posenet", "window", "direct") and prior is not None:
         return float(np.linalg.norm(prior[0]))
     return 1.0
 
