@@ -59,7 +59,7 @@ SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points
 LEVELS = 3
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
 # leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
-SOLVE = DirectOptions(levels=LEVELS, max_iterations=10, max_rms=20.0)
+SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
 
 
 def _encode(a: np.ndarray) -> dict:

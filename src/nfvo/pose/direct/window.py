@@ -176,20 +176,27 @@ def _prior_terms(prior: Prior | None, state: _State, F: int) -> tuple[float, np.
     return float(prior.g @ d + 0.5 * d @ prior.H @ d), g, H
 
 
+def _pairs(window: DirectWindow, hosts: list, state: _State, level: int, jacobians: bool) -> list:
+    """(host, target, point indices, :class:`PairTerms`) of every host-target pair at ``state``."""
+    camera = window.pyramids[0].cameras[level]
+    return [(h, t, idx, pair_terms(camera, window.pyramids[t].levels[level], xbar, host_I, host_ok,
+                                   state.inv_depth[idx], state.poses[h], state.poses[t], state.affine[h],
+                                   state.affine[t], jacobians))
+            for h, idx, xbar, host_I, host_ok in hosts for t in range(len(window)) if t != h]
+
+
 def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts: DirectOptions,
-              prior: Prior | None, jacobians: bool, active: dict | None = None) -> _Eval:
+              prior: Prior | None, jacobians: bool, active: dict | None = None, pairs: list | None = None) -> _Eval:
     """Robust energy of every host-target pair (and the prior), with the normal equations if ``jacobians``.
 
     Only the rows of ``active`` count (from the linearisation a trial is compared with; None decides them
     here, :func:`active_rows`): an active row that leaves its target costs a constant, and a row that was not
-    active costs nothing, so that no step gains by moving points into or out of view.
+    active costs nothing, so that no step gains by moving points into or out of view. ``pairs`` (from
+    :func:`_pairs` at ``state``, with Jacobians where ``jacobians``) saves sampling them again.
     """
     F, N = len(window), len(window.points.host)
-    camera = window.pyramids[0].cameras[level]
-    pairs = [(h, t, idx, pair_terms(camera, window.pyramids[t].levels[level], xbar, host_I, host_ok,
-                                    state.inv_depth[idx], state.poses[h], state.poses[t], state.affine[h],
-                                    state.affine[t], jacobians))
-             for h, idx, xbar, host_I, host_ok in hosts for t in range(F) if t != h]
+    if pairs is None:
+        pairs = _pairs(window, hosts, state, level, jacobians)
     if active is None:
         active = active_rows([terms for *_, terms in pairs], opts.outlier_factor, opts.outlier_floor)
         active = {(h, t): m for (h, t, _, _), m in zip(pairs, active, strict=True)}
@@ -247,8 +254,10 @@ def _apply(state: _State, dc: np.ndarray, dp: np.ndarray, gauge: Gauge) -> _Stat
 
 
 def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, prior: Prior | None,
-              opts: DirectOptions) -> tuple[_State, int, NormalEquations | None]:
-    """Levenberg-Marquardt on one pyramid level; the state, the accepted steps, the last normal equations."""
+              opts: DirectOptions) -> tuple[_State, int, _Eval]:
+    """Levenberg-Marquardt on one pyramid level; the state, the accepted steps, and its evaluation (normal
+    equations and fresh active rows). A trial is sampled with its Jacobians, so that an accepted one is
+    linearised without sampling again."""
     hosts = _hosts(window, level)
     current = _evaluate(window, hosts, state, level, opts, prior, True)
     damping, accepted = opts.damping, 0
@@ -262,7 +271,8 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
             damping *= 10.0
             continue
         trial_state = _apply(state, B @ dc, dp, gauge)
-        trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active)
+        pairs = _pairs(window, hosts, trial_state, level, True)
+        trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active, pairs)
         if not np.isfinite(trial.energy) or trial.energy >= current.energy:
             damping *= 4.0
             if damping > 1e8:
@@ -270,10 +280,10 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
             continue
         decrease = (current.energy - trial.energy) / max(current.energy, 1e-300)
         state, accepted, damping = trial_state, accepted + 1, max(damping / 3.0, 1e-10)
-        current = _evaluate(window, hosts, state, level, opts, prior, True)
+        current = _evaluate(window, hosts, state, level, opts, prior, True, None, pairs)
         if decrease < opts.tolerance:
             break
-    return state, accepted, current.eq
+    return state, accepted, current
 
 
 def solve_window(window: DirectWindow, gauge: Gauge, prior: Prior | None = None,
@@ -297,9 +307,9 @@ def solve_window(window: DirectWindow, gauge: Gauge, prior: Prior | None = None,
         return _solution(start, np.full(0, np.inf), 0.0, 0.0, (), "no points")
     iterations = []
     for level in reversed(range(min(opts.levels, len(window.pyramids[0])))):
-        state, n, eq = _lm_level(window, state, level, gauge, prior, opts)
+        state, n, final = _lm_level(window, state, level, gauge, prior, opts)
         iterations.append(n)
-    final = _evaluate(window, _hosts(window, 0), state, 0, opts, prior, False)
+    eq = final.eq  # the last level is level 0: its evaluation at the final state
     rms = float(np.sqrt(final.rss / max(final.n_valid, 1)))
     valid_fraction = final.n_valid / max(final.n_rows, 1)
     finite = all(np.isfinite(a).all() for a in (state.poses, state.affine, state.inv_depth))
