@@ -3,12 +3,12 @@
 A 10k-frame sequence must not grow memory. Input: a video of TartanAir P000's 100 frames at 640x480
 played forwards then backwards (ping-pong, so the motion stays continuous) until --frames frames, MJPG, cached
 under benchmarks/out/memory/. `nfvo track` (the installed CLI, default settings, TartanAir intrinsics) runs in a
-subprocess; its resident set size (VmRSS) is read from /proc every --every seconds beside the number of poses
+subprocess, with any ``--set`` settings; its resident set size (VmRSS) is read from /proc every --every seconds beside the number of poses
 written so far (lines of OUT.partial). Prints RSS at checkpoints, the peak, the ratio of the final RSS to the RSS
 at the first checkpoint, the run's frames/s, and how the trajectory's scale wanders along the run (step lengths
-against P000's ground truth in the video's order, per block of 250 poses).
+against P000's ground truth in the video's order, per block of --block poses, 250 by default).
 
-    .venv/bin/python benchmarks/track_memory.py [--frames 10000] [--every 2]
+    .venv/bin/python benchmarks/track_memory.py [--frames 10000] [--every 2] [--block 250] [--set scale=direct]
 """
 
 from __future__ import annotations
@@ -58,9 +58,9 @@ def pingpong(count: int, frames: int) -> np.ndarray:
     return np.array([cycle[i % len(cycle)] for i in range(frames)])
 
 
-def scale_along_run(traj: Path, frames: int) -> list[tuple[int, float]]:
+def scale_along_run(traj: Path, frames: int, block: int = SCALE_BLOCK) -> list[tuple[int, float]]:
     """(first pose of the block, median estimated / true step length over the block's moving pairs, divided by
-    the first block's) per block of SCALE_BLOCK poses: how the trajectory's scale wanders over a long run. The
+    the first block's) per block of ``block`` poses: how the trajectory's scale wanders over a long run. The
     truth is P000's ground-truth positions in the video's order (step lengths need no frame convention)."""
     from nfvo.io.trajectory import read_trajectory
 
@@ -71,10 +71,10 @@ def scale_along_run(traj: Path, frames: int) -> list[tuple[int, float]]:
     ratio = np.linalg.norm(np.diff(est, axis=0), axis=1) / np.maximum(true_step, 1e-12)
     moving = true_step > 0.01  # metres: P000's slowest pairs (~3 mm) mostly turn
     blocks = []
-    for start in range(0, len(ratio), SCALE_BLOCK):
-        sel = moving[start:start + SCALE_BLOCK]
+    for start in range(0, len(ratio), block):
+        sel = moving[start:start + block]
         if sel.any():
-            blocks.append((start, float(np.median(ratio[start:start + SCALE_BLOCK][sel]))))
+            blocks.append((start, float(np.median(ratio[start:start + block][sel]))))
     return [(b, r / blocks[0][1]) for b, r in blocks]
 
 
@@ -100,12 +100,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--every", type=float, default=2.0, help="seconds between readings")
+    ap.add_argument("--block", type=int, default=SCALE_BLOCK, help="poses per block of the scale table")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="a setting of nfvo track (repeatable), e.g. scale=direct")
     a = ap.parse_args()
     video = make_video(a.frames)
     out = OUT / "traj.txt"
     partial = out.with_name(out.name + ".partial")
     nfvo = Path(sys.executable).with_name("nfvo")
-    cmd = [str(nfvo), "track", str(video), "--out", str(out), *TARTANAIR, "--json"]
+    cmd = [str(nfvo), "track", str(video), "--out", str(out), *TARTANAIR, "--json", "--force",
+           *(x for kv in a.sets for x in ("--set", kv))]
     t0 = time.perf_counter()
     summary_file = OUT / "track_summary.json"  # a file, not a pipe: the summary of a long run outgrows a pipe's buffer
     readings = []  # (seconds, poses written, RSS MB)
@@ -122,7 +126,8 @@ def main() -> int:
         raise SystemExit(f"nfvo track failed with exit {proc.returncode}: {' '.join(cmd)}")
     summary = json.loads(stdout)
     r = np.array(readings)
-    print(f"nfvo track on {video.name} ({a.frames} frames 640x480, default settings): "
+    settings = ", ".join(a.sets) or "default settings"
+    print(f"nfvo track on {video.name} ({a.frames} frames 640x480, {settings}): "
           f"{summary['fps']:.1f} frames/s over the run, wall {summary['wall_s']:.0f} s")
     print("| poses written | RSS MB |")
     print("|---|---|")
@@ -135,7 +140,7 @@ def main() -> int:
             print(f"| {int(r[i, 1])} | {r[i, 2]:.0f} |")
     print(f"peak RSS {r[:, 2].max():.0f} MB; last reading {r[-1, 2]:.0f} MB at {int(r[-1, 1])} poses; "
           f"last / first checkpoint = {r[-1, 2] / first:.3f}")
-    scale = scale_along_run(out, a.frames)
+    scale = scale_along_run(out, a.frames, a.block)
     print("\nscale along the run (median estimated / true step, over the first block's):")
     print(" ".join(f"{b}: {r:.2f}" for b, r in scale))
     (OUT / "track_memory.json").write_text(json.dumps({"readings": readings, "summary": summary, "scale": scale}, default=float))

@@ -1,0 +1,126 @@
+"""How the trajectory's scale holds over a long rendered stop-and-go drive: the median estimated / true step of
+every block of 100 frames, over the first block's, for the default window and for ``scale=direct``.
+
+The drive is rendered once (``nfvo synth``'s driving profile with the stop-and-go speed profile, cached under
+benchmarks/out/suite/) on a seed no default was chosen on. Each method tracks it in this process with the
+suite's TrackConfig overrides; the table gives each block's ratio, the range of the ratios, the Sim(3) ATE and the
+frames/s of the run; the plot (``--plot``, default docs/long_scale.png) draws the block ratios against the frame.
+A block's ratio counts its moving pairs only (true step above ``MOVING_M``): a stop has no step to measure.
+
+    .venv/bin/python benchmarks/long_scale.py [--frames 2000] [--size 320x240] [--seed 202]
+        [--methods window,direct] [--plot docs/long_scale.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _suite import OUT, SUITE, render
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = 100  # frames per block
+MOVING_M = 0.05  # metres: a pair moving less than this (a stop, the start from rest) has no step to compare
+BAND = (0.8, 1.25)  # the band the block ratios must stay in (relative to the first block)
+METHODS = {"window": {}, "direct": {"scale": "direct"}}
+
+
+def block_ratios(est: np.ndarray, gt: np.ndarray) -> list[tuple[int, float]]:
+    """(first frame of the block, median estimated / true step over its moving pairs, over the first block's)
+    per block of BLOCK frames, of camera-to-world poses est and gt (N, 4, 4), in any units and frames: step
+    lengths need no alignment."""
+    n = min(len(est), len(gt))
+    e = np.linalg.norm(np.diff(est[:n, :3, 3], axis=0), axis=1)
+    t = np.linalg.norm(np.diff(gt[:n, :3, 3], axis=0), axis=1)
+    moving = t > MOVING_M
+    out = []
+    for start in range(0, n - 1, BLOCK):
+        sel = moving[start:start + BLOCK]
+        if sel.sum() > 5:
+            out.append((start, float(np.median(e[start:start + BLOCK][sel] / t[start:start + BLOCK][sel]))))
+    return [(b, r / out[0][1]) for b, r in out] if out else []
+
+
+def run(seq, sets: dict, out: Path) -> dict:
+    from nfvo.io.trajectory import from_poses, read_trajectory
+    from nfvo.metrics.evaluate import EvalOptions, evaluate
+    from nfvo.pipeline.config import TrackConfig
+    from nfvo.pipeline.track import track
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    track(seq, out, TrackConfig(**sets))
+    wall = time.perf_counter() - t0
+    poses = read_trajectory(out, "tum").poses
+    res = evaluate(from_poses(seq.timestamps[:len(poses)], poses), seq.ground_truth, EvalOptions())
+    blocks = block_ratios(poses, seq.ground_truth.poses)
+    ratios = [r for _, r in blocks]
+    return {"blocks": blocks, "min": min(ratios), "max": max(ratios), "ate": res.ate.rmse,
+            "fps": len(poses) / wall, "frames": len(poses)}
+
+
+def plot(results: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
+    for name, r in results.items():
+        b = np.array(r["blocks"])
+        ax.plot(b[:, 0] + BLOCK / 2, b[:, 1], marker="o", label=f"{name} (ATE {r['ate']:.2f} m)")
+    ax.axhspan(*BAND, color="0.9", zorder=0, label="x0.8-1.25 of the first block")
+    ax.set_yscale("log")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("block step / first block's")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    fig.savefig(tmp)
+    tmp.rename(path)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--seed", type=int, default=202)
+    ap.add_argument("--methods", default="window,direct")
+    ap.add_argument("--plot", default=str(ROOT / "docs" / "long_scale.png"))
+    a = ap.parse_args()
+    from nfvo.io.sequences import open_sequence
+
+    size = tuple(int(x) for x in a.size.split("x"))
+    args = {"profile": "driving", "frames": a.frames, "size": size, "seed": a.seed, "speed_profile": "stop-and-go"}
+    path = SUITE / f"long_driving_seed{a.seed}_stop-and-go_{a.frames}f_{a.size}"
+    if not path.is_dir():
+        render(path, args)
+    seq = open_sequence(path)
+    results = {}
+    for name in a.methods.split(","):
+        results[name] = run(seq, METHODS[name], OUT / "long_scale" / f"{path.name}_{name}.txt")
+        r = results[name]
+        print(f"{name}: block ratios {r['min']:.3f}-{r['max']:.3f} of the first, ATE {r['ate']:.3f} m, "
+              f"{r['fps']:.2f} frames/s", file=sys.stderr, flush=True)
+    command = "benchmarks/long_scale.py " + " ".join(sys.argv[1:])
+    print(f"`{command}` ({a.frames} frames {a.size}, seed {a.seed}; a block is {BLOCK} frames)\n")
+    print("| method | block step / first block's (min-max) | in x0.8-1.25 | ATE m | frames/s |")
+    print("|---|---|---|---|---|")
+    for name, r in results.items():
+        inside = all(BAND[0] <= x <= BAND[1] for _, x in r["blocks"])
+        print(f"| {name} | {r['min']:.3f}-{r['max']:.3f} | {'yes' if inside else 'no'} | {r['ate']:.3f} | "
+              f"{r['fps']:.2f} |")
+    print("\nper block:", json.dumps({k: [round(x, 3) for _, x in r["blocks"]] for k, r in results.items()}))
+    (OUT / "long_scale.json").write_text(json.dumps({"command": command, "results": results}, indent=1))
+    plot(results, Path(a.plot), f"{a.frames}-frame rendered stop-and-go drive, seed {a.seed}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
