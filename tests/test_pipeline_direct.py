@@ -61,7 +61,7 @@ def test_the_scale_survives_a_stop(stop_and_go):
     stood = np.flatnonzero(gt < 0.005)
     before, after = slice(stood[0] - 12, stood[0] - 2), slice(stood[-1] + 12, stood[-1] + 22)
     ratio = est / np.maximum(gt, 1e-9)
-    # measured: 1.010 (1.227 before, 1.240 after); standing, the alignment jitters by up to 0.034 of a moving step
+    # measured: 0.998 (1.226 before, 1.223 after); standing, the alignment jitters by up to 0.034 of a moving step
     assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.05)
     assert est[stood].max() < 0.05 * np.median(est[gt > 0.2])
 
@@ -86,3 +86,22 @@ def test_a_standing_camera_and_a_blank_frame_give_finite_flagged_poses(tmp_path)
     poses = _poses(open_sequence(write_frames(tmp_path / "blank", frames), **EXAMPLE_CALIB), TrackConfig(**FAST))
     assert len(poses) == 8 and np.isfinite([p.T_wc for p in poses]).all()
     assert poses[4].window["scale_reset"]  # nothing to align the blank frame by: the frontend's motion, flagged
+
+
+def test_a_turn_on_the_spot_gives_the_frontends_rotation_and_no_translation(tmp_path):
+    """A camera that only turns: nothing has parallax, so no keyframe is made; every pose takes the frontend's
+    rotation with no translation, flagged scale_reset (measured: 0.19 deg worst pair error, DIS fast)."""
+    from nfvo.geometry.lie import rotation_angle
+    from nfvo.synth.layouts import synthesize
+
+    synthesize(tmp_path / "turn", "tartanair", profile="handheld", speed=0.0, rot_rate=3.0, frames=20,
+               size=(320, 240), seed=11)
+    seq = open_sequence(tmp_path / "turn")
+    poses = _poses(seq, TrackConfig(**FAST))
+    T, gt = np.array([p.T_wc for p in poses]), seq.ground_truth.poses
+    assert len(poses) == len(seq) and np.isfinite(T).all()
+    err = rotation_angle(relative_poses(T)[:, :3, :3] @ np.swapaxes(relative_poses(gt)[:, :3, :3], 1, 2))
+    assert np.degrees(err).max() < 0.5  # of 3 deg per frame
+    np.testing.assert_allclose(T[:, :3, 3], 0.0, atol=1e-12)
+    assert not any(p.window.get("keyframe") for p in poses)  # the first frame carries no flags
+    assert all(p.window["scale_reset"] for p in poses[1:])

@@ -13,10 +13,13 @@ prior that keeps the scale it carried.
 Gauge: the first keyframe's pose, and the length of the first keyframe step as the first alignment measured it
 (its points' depths are triangulated from the first pair's flow at the frontend's first step: PoseNet's with
 ``posenet``, else 1); after the first marginalisation the prior holds it. Where the alignment fails (textureless,
-blur, nothing in view) the frame takes the frontend's motion at the previous step and is flagged
-``scale_reset``; a failed window solve keeps the aligned poses.
+blur, nothing in view, a view that no longer matches the keyframe) the frame takes the frontend's motion at the
+previous step and is flagged ``scale_reset``; where the keyframe is the cause (:data:`LOST_REASONS`) the frame
+becomes the next keyframe. A failed window solve keeps the aligned poses. A keyframe whose points reach no depth
+(a turn on the spot onto new ground) starts them at the window's typical depth.
 
-Poses are final at once (no lag): a keyframe's later refinement moves the frames after it, not those written.
+A frame's pose is written once its keyframe has left the window (its final pose), a lag of :data:`KEYFRAMES`
+keyframes.
 """
 
 from __future__ import annotations
@@ -49,9 +52,10 @@ KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's 
 # fraction of the latest keyframe's points in view below which a frame becomes a keyframe: above the alignment's
 # own minimum (half its residuals in view), so that a forward drive gets its keyframe before alignment fails
 MIN_IN_VIEW = 0.7
-# a frame whose alignment RMS has grown this many times the first frame's aligned to the same keyframe becomes a
-# keyframe (DSO's rule): the view has changed (occlusion, perspective, lighting) before its parallax shows it
-KEYFRAME_RMS_GROWTH = 2.0
+# alignment failures after which the frame becomes a keyframe at its predicted pose (with "too few points ..."):
+# the keyframe hosts nothing, or its view has changed too much to match (a braking drive; aligning the next frames
+# to it again fails again, at the old step)
+LOST_REASONS = ("no points", "residual too large")
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
 FLOW_STRIDE = 4  # px: the grid of the pair's flow triangulated for points the window's do not reach
@@ -126,7 +130,6 @@ class DirectBackend:
         self.prior: Prior | None = None
         self.gauge_step: float | None = None  # the first keyframe step's length, until a prior holds it
         self.T, self.moving_step, self.a_last = T, None, np.zeros(2)
-        self.first_rms: float | None = None  # the RMS of the first frame aligned to the latest keyframe
         self.T_out = T  # the last pose handed out
         self.pending: list[_Pending] = []  # frames whose pose waits for their keyframe's final one
         self.final: dict[int, np.ndarray] = {}  # final T_wc of keyframes that left, by frame index
@@ -152,14 +155,10 @@ class DirectBackend:
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
-        # the keyframe is out of view, or hosts nothing: a new one starts afresh from the guess
-        lost = not res.success and (res.reason == "no points" or res.reason.startswith("too few points"))
-        if res.success and self.first_rms is None:
-            self.first_rms = float(res.rms)
-        grown = res.success and res.rms > KEYFRAME_RMS_GROWTH * self.first_rms
-        if lost or (res.success and (grown or self._needs_keyframe(kf, T1))):
+        # the keyframe is out of view, hosts nothing or no longer matches: a new one starts afresh from the guess
+        lost = not res.success and (res.reason in LOST_REASONS or res.reason.startswith("too few points"))
+        if lost or (res.success and self._needs_keyframe(kf, T1)):
             T1, a1, solved = self._add_keyframe(pair.index1, evidence, target, T1, a1)
-            self.first_rms = None
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
         self.T, self.a_last = T1, a1
@@ -334,7 +333,6 @@ class DirectBackend:
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
                 "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,
-                "first_rms": self.first_rms,
                 "a_last": self.a_last.tolist(), "T_out": self.T_out.tolist(),
                 "pending": [{"pair": q.pair.to_state(), "keyframe": q.keyframe, "T_kf": q.T_kf.tolist(),
                              "info": q.info} for q in self.pending],
@@ -354,7 +352,6 @@ class DirectBackend:
         self.prior = None if q is None else Prior(tuple(q["frames"]), np.array(q["H"]), np.array(q["g"]),
                                                   np.array(q["poses0"]), np.array(q["affine0"]))
         self.gauge_step, self.moving_step = state["gauge_step"], state["moving_step"]
-        self.first_rms = state["first_rms"]
         self.T, self.a_last = np.array(state["T"], np.float64), np.array(state["a_last"], np.float64)
         self.T_out = np.array(state["T_out"], np.float64)
         self.pending = [_Pending(PairResult.from_state(q["pair"]), q["keyframe"], np.array(q["T_kf"], np.float64),
