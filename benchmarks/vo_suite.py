@@ -9,8 +9,9 @@ stop-and-go drive.
 Methods: nfvo default (``TrackConfig()``, so the table follows the default), each start (``init`` posenet,
 essential, search, constant-velocity, the rest default), nfvo with ground-truth step lengths (``scale="gt"``: the
 bound the window's scale is measured against), the default with every solved pair's rotation and direction from
-the ground truth and its step from the window (``gt-motion``, a diagnostic: the window's own scale error), and
-the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating the previous motion, as
+the ground truth and its step from the window (``gt-motion``, a diagnostic: the window's own scale error), the
+direct keyframe window (``direct``: ``scale="direct"``) and unit steps (``unit-steps``: ``scale="none"``, the
+frontend alone, the cost the direct window is measured against), and the OpenCV peers (KLT, ORB; unit steps, a failed pair repeating the previous motion, as
 benchmarks/vo_accuracy.run_opencv). ``--set FIELD=VALUE`` overrides TrackConfig fields in every nfvo row (for
 tuning) and ``--label`` names such a run.
 
@@ -66,6 +67,8 @@ METHODS = {
     "search": ("nfvo init=search", {"init": "search"}),
     "constant-velocity": ("nfvo init=constant-velocity", {"init": "constant-velocity"}),
     "gt-scale": ("nfvo scale=gt", {"scale": "gt"}),
+    "direct": ("nfvo scale=direct", {"scale": "direct"}),
+    "unit-steps": ("nfvo scale=none", {"scale": "none"}),
     "gt-motion": ("nfvo motion=gt (window steps)", {}),
     "klt": ("OpenCV KLT (unit steps)", None),
     "orb": ("OpenCV ORB (unit steps)", None),

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import EXAMPLE
-from nfvo.geometry.camera import Camera
+from nfvo.geometry.camera import Camera, working_camera
 from nfvo.geometry.lie import relative_poses, rotation_angle
 from nfvo.geometry.motion import (
     discrete_from_velocity,
@@ -28,7 +28,6 @@ from nfvo.pipeline.frontend import (
     refine_sample,
     select_in_trust_region,
     solve_layer,
-    working_camera,
 )
 from nfvo.pipeline.output import TUM_HEADER, pose_line
 from nfvo.pipeline.track import track

@@ -69,3 +69,11 @@ class Camera:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
+    """The camera of the frames shrunk to fit in max_width x max_height (aspect kept), or ``camera`` if they fit."""
+    s = min(max_width / camera.width, max_height / camera.height)
+    if s >= 1:
+        return camera
+    return camera.resized(max(1, int(round(camera.width * s))), max(1, int(round(camera.height * s))))

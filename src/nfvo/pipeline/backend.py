@@ -72,12 +72,13 @@ class ChainBackend:
         self.T = np.array(state["T"], np.float64)
 
 
-def make_backend(config: TrackConfig, work_camera):
-    """The backend for ``config.scale``: the window for ``window``, else per-pair chaining."""
+def make_backend(config: TrackConfig, camera, work_camera):
+    """The backend for ``config.scale`` (``camera``: the input frames', ``work_camera``: the frontend's working
+    size): the window for ``window``, the direct window for ``direct``, else per-pair chaining."""
     if config.scale == "window":
         return WindowBackend(config, work_camera)
     if config.scale == "direct":
         from nfvo.pipeline.direct import DirectBackend  # imports the direct solver only where it is used
 
-        return DirectBackend(config, work_camera)
+        return DirectBackend(config, camera, work_camera)
     return ChainBackend()

@@ -29,6 +29,7 @@ import dataclasses
 
 import numpy as np
 
+from nfvo.geometry.camera import working_camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.pair import FramePose, PairResult
@@ -47,7 +48,11 @@ from nfvo.pose.direct import (
 from nfvo.pose.direct.residuals import host_rays
 
 KEYFRAMES = 5  # keyframes solved together
-POINT_BLOCK = 12  # px of the working size: one point per block at most (~500 on 320x240)
+# the window's images fit in this box (DSO's size), at least the frontend's working size: P000's per-pair direction
+# is 12.1 deg at 320x240 and 7.5 at 640x480; KITTI at its full 1241x376 drifts +16.9 %/100 frames, +3.5 at 640x194.
+# The pixel lengths below are the frontend's working pixels.
+WINDOW_SIZE = (640, 480)
+POINT_BLOCK = 12  # px: one point per block at most (~500 on 320x240)
 KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's points that makes a keyframe
 # fraction of the latest keyframe's points in view below which a frame becomes a keyframe: above the alignment's
 # own minimum (half its residuals in view), so that a forward drive gets its keyframe before alignment fails
@@ -63,7 +68,7 @@ FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences mus
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
-LEVELS = 3
+LEVELS = 3  # pyramid levels of the alignment at the frontend's working size (one more per doubling)
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
 # leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
@@ -118,9 +123,27 @@ class DirectBackend:
 
     lag = KEYFRAMES  # a pose waits for its keyframe to leave the window (checkpoints: at most every few seconds)
 
-    def __init__(self, config, work_camera):
-        self.config, self.camera = config, work_camera
+    def __init__(self, config, camera, work_camera):
+        self.config, self.work = config, work_camera
+        self.camera = working_camera(camera, *WINDOW_SIZE)
+        if self.camera.width < work_camera.width:
+            self.camera = work_camera
+        self.px = self.camera.width / work_camera.width  # window pixels per working pixel
+        self.levels = LEVELS + int(round(np.log2(self.px)))
+        self.block = max(1, int(round(POINT_BLOCK * self.px)))
         self._reset(np.eye(4))
+
+    def _image(self, gray: np.ndarray) -> np.ndarray:
+        """A frame (input size) at the window's size."""
+        if gray.shape == (self.camera.height, self.camera.width):
+            return gray
+        import cv2
+
+        return cv2.resize(gray, (self.camera.width, self.camera.height), interpolation=cv2.INTER_AREA)
+
+    def _to_window(self, uv: np.ndarray) -> np.ndarray:
+        """Working-size pixels (N, 2) as the window's pixels."""
+        return self.camera.to_pixels(self.work.to_calibrated(uv))
 
     def _reset(self, T: np.ndarray) -> None:
         self.keyframes: list[_Keyframe] = []
@@ -140,14 +163,14 @@ class DirectBackend:
         return FramePose(index, timestamp, self.T.copy(), None, {})
 
     def push(self, pair, evidence) -> list[FramePose]:
-        """The pose of the pair's second frame, from its working-size images (``evidence.gray0``/``gray1``)."""
+        """The pose of the pair's second frame, from its images (``evidence.image0``/``image1``)."""
         if not self.keyframes and not self._first_keyframe(pair, evidence):
             return [self._turn_only(pair)]
         step = self.moving_step if self.moving_step is not None else pair.scale
         if pair.policy in ("static", "pure-rotation"):
             step = 0.0
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
-        target = build_pyramid(evidence.gray1, self.camera, LEVELS)
+        target = build_pyramid(self._image(evidence.image1), self.camera, self.levels)
         kf = len(self.keyframes) - 1
         own = self.points.host == kf
         res = align_frame(self.keyframes[kf].pyramid, self.points.uv[own], self.points.inv_depth[own],
@@ -199,19 +222,24 @@ class DirectBackend:
     def _first_keyframe(self, pair, evidence) -> bool:
         """The pair's first frame as the first keyframe, its points' depths triangulated from the pair's flow at
         the frontend's step; False (no keyframe) where fewer than MIN_HOSTED points have the parallax."""
-        uv = select_points(evidence.gray0, block=POINT_BLOCK)
+        gray = self._image(evidence.image0)
+        uv = select_points(gray, block=self.block)
         rho = np.full(len(uv), np.nan)
         flow = evidence.nf.flow
         if flow is not None and len(uv) and pair.scale > 0 and np.linalg.norm(pair.V) > 0:
             T_rel = discrete_from_velocity(pair.scale * pair.V, pair.Omega)[0]
-            at = flow[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64)
-            rho = triangulate(uv, at, T_rel, self.camera)
+            # each point's working pixel and its flow, as the window's pixels
+            uw = np.clip(np.rint(self.work.to_pixels(self.camera.to_calibrated(uv))).astype(int), 0,
+                         [self.work.width - 1, self.work.height - 1])
+            start = self._to_window(uw.astype(np.float64))
+            end = self._to_window(uw + flow[uw[:, 1], uw[:, 0]].astype(np.float64))
+            rho = triangulate(start, end - start, T_rel, self.camera, MIN_PARALLAX_PX * self.px)
             if np.isfinite(rho).sum() < MIN_HOSTED:  # a slow camera: the points it does move, for the window to refine
-                rho = triangulate(uv, at, T_rel, self.camera, SLOW_PARALLAX_PX)
+                rho = triangulate(start, end - start, T_rel, self.camera, SLOW_PARALLAX_PX * self.px)
         keep = np.isfinite(rho)
         if keep.sum() < MIN_HOSTED or pair.policy != "solved":
             return False
-        self.keyframes = [_Keyframe(pair.index0, build_pyramid(evidence.gray0, self.camera, LEVELS))]
+        self.keyframes = [_Keyframe(pair.index0, build_pyramid(gray, self.camera, self.levels))]
         self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
         return True
@@ -236,7 +264,7 @@ class DirectBackend:
             uv_m[:, 1] < self.camera.height)
         if inside.sum() < MIN_IN_VIEW * own.sum():
             return True
-        return float(np.median(np.linalg.norm(uv_m - uv_t, axis=1))) > KEYFRAME_PARALLAX
+        return float(np.median(np.linalg.norm(uv_m - uv_t, axis=1))) > KEYFRAME_PARALLAX * self.px
 
     def _start_depths(self, uv: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
         """Inverse depths (N,) in the new keyframe at pixels uv (N, 2): the median of the nearest window points
@@ -253,7 +281,7 @@ class DirectBackend:
         seen = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
         dist, idx = cKDTree(seen).query(uv, k=NEIGHBOURS)
         rho = 1.0 / X[ahead, 2]
-        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX, np.median(rho[idx], axis=1), np.nan)
+        return np.where(dist.max(1) <= MAX_NEIGHBOUR_PX * self.px, np.median(rho[idx], axis=1), np.nan)
 
     def _flow_depths(self, uv: np.ndarray, evidence, T1: np.ndarray) -> np.ndarray:
         """Inverse depths (N,) in the new keyframe at pixels uv (N, 2) from the pair that ends there: its flow's
@@ -264,28 +292,28 @@ class DirectBackend:
         flow = evidence.nf.flow
         if flow is None or len(uv) == 0:
             return np.full(len(uv), np.nan)
-        grid = self.camera.pixel_grid()[::FLOW_STRIDE, ::FLOW_STRIDE].reshape(-1, 2).astype(np.float64)
+        grid = self.work.pixel_grid()[::FLOW_STRIDE, ::FLOW_STRIDE].reshape(-1, 2).astype(np.float64)
         f = flow[::FLOW_STRIDE, ::FLOW_STRIDE].reshape(-1, 2).astype(np.float64)
         ok = np.isfinite(f).all(1)
         grid, f = grid[ok], f[ok]
         T_rel = inverse(self.T) @ T1
-        rho0 = triangulate(grid, f, T_rel, self.camera)
+        rho0 = triangulate(grid, f, T_rel, self.work)
         ok = np.isfinite(rho0)
         if ok.sum() < NEIGHBOURS:
             return np.full(len(uv), np.nan)
-        X0 = host_rays(self.camera, grid[ok]) / rho0[ok, None]
+        X0 = host_rays(self.work, grid[ok]) / rho0[ok, None]
         Z1 = ((X0 - T_rel[:3, 3]) @ T_rel[:3, :3])[:, 2]
         ahead = Z1 > 0
         if ahead.sum() < NEIGHBOURS:
             return np.full(len(uv), np.nan)
-        dist, idx = cKDTree((grid[ok] + f[ok])[ahead]).query(uv, k=NEIGHBOURS)
-        return np.where(dist.max(1) <= FLOW_LANDING_PX, np.median(1.0 / Z1[ahead][idx], axis=1), np.nan)
+        dist, idx = cKDTree(self._to_window((grid[ok] + f[ok])[ahead])).query(uv, k=NEIGHBOURS)
+        return np.where(dist.max(1) <= FLOW_LANDING_PX * self.px, np.median(1.0 / Z1[ahead][idx], axis=1), np.nan)
 
     def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
         """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
         returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
         else the flow of the pair that ends here."""
-        uv = select_points(evidence.gray1, block=POINT_BLOCK)
+        uv = select_points(self._image(evidence.image1), block=self.block)
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
@@ -342,7 +370,7 @@ class DirectBackend:
         self.keyframes = []
         for f in state["keyframes"]:
             gray = _decode(f["gray"])
-            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, LEVELS)))
+            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, self.levels)))
         self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
         self.affine = np.array(state["affine"], np.float64).reshape(-1, 2)
         p = state["points"]

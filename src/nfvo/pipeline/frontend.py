@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from nfvo.errors import InputError, NfvoError
-from nfvo.geometry.camera import Camera
+from nfvo.geometry.camera import Camera, working_camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity, velocity_from_discrete
 from nfvo.pipeline.backend import step_length
@@ -56,19 +56,11 @@ class Evidence:
     patches: np.ndarray
     prior: tuple | None
     essential: tuple | None
-    gray0: np.ndarray
-    gray1: np.ndarray
+    image0: np.ndarray  # the pair's grey frames at the input size (the direct window takes its own size of them)
+    image1: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------- steps
-def working_camera(camera: Camera, max_width: int, max_height: int) -> Camera:
-    """The camera of the frames shrunk to fit in max_width x max_height (aspect kept), or ``camera`` if they fit."""
-    s = min(max_width / camera.width, max_height / camera.height)
-    if s >= 1:
-        return camera
-    return camera.resized(max(1, int(round(camera.width * s))), max(1, int(round(camera.height * s))))
-
-
 def choose_starts(cfg: TrackConfig, sample, essential, prior, prev):
     """The layer's starts for one pair and the trust region's reference: (Start or None, Reference or None).
 
@@ -419,7 +411,7 @@ class Frontend:
         prior = None if self.posenet is None else self.posenet.predict(nf, self.work)
         essential = essential_evidence(cfg, nf, self.work.K, seed)
         clock.lap("evidence")
-        return Evidence(nf, sample, fine, patches, prior, essential, *grays)
+        return Evidence(nf, sample, fine, patches, prior, essential, f0.gray, f1.gray)
 
     def timed_evidence(self, f0, f1):
         """(Evidence, per-stage milliseconds) of the pair, for a prefetching thread."""

@@ -77,7 +77,7 @@ class PoseStream:
                  state: StreamState | None = None):
         self.seq, self.config = seq, config
         self.frontend = frontend if frontend is not None else Frontend(seq.camera, config)
-        self.backend = make_backend(config, self.frontend.work)
+        self.backend = make_backend(config, self.frontend.camera, self.frontend.work)
         self.last_index = -1
         if state is not None:
             self.last_index = state.last_index
