@@ -40,12 +40,20 @@ class AlignResult(Outcome):
     affine: np.ndarray
 
 
-def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobians: bool, active=None):
-    """(energy, rss, n_valid, n_rows, H (8, 8), g (8,), active rows (n, K)) of the keyframe's points in the
-    new frame; only ``active`` rows count (None: decided here, see the window's ``_evaluate``)."""
+def _terms(keyframe, target, level, T_wc, affine, jacobians: bool = True):
+    """The :class:`PairTerms` of the keyframe's points in the new frame at (T_wc, affine)."""
     xbar, host_I, host_ok, inv_depth, T_wk, affine_k = keyframe[level]
-    terms = pair_terms(target.cameras[level], target.levels[level], xbar, host_I, host_ok, inv_depth, T_wk,
-                       T_wc, affine_k, affine, jacobians)
+    return pair_terms(target.cameras[level], target.levels[level], xbar, host_I, host_ok, inv_depth, T_wk,
+                      T_wc, affine_k, affine, jacobians)
+
+
+def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobians: bool, active=None,
+              terms=None):
+    """(energy, rss, n_valid, n_rows, H (8, 8), g (8,), active rows (n, K)) of the keyframe's points in the
+    new frame; only ``active`` rows count (None: decided here, see the window's ``_evaluate``). ``terms`` (from
+    :func:`_terms` at (T_wc, affine), with Jacobians where ``jacobians``) saves sampling them again."""
+    if terms is None:
+        terms = _terms(keyframe, target, level, T_wc, affine, jacobians)
     if active is None:
         active = active_rows([terms], opts.outlier_factor, opts.outlier_floor)[0]
     valid = terms.valid & active
@@ -104,7 +112,8 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
 
 
 def _lm(key, target, level, T, a, opts: AlignOptions):
-    """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps)."""
+    """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps). A trial is sampled with its Jacobians,
+    so that an accepted one is linearised without sampling again."""
     energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
     damping, accepted = opts.damping, 0
     for _ in range(opts.max_iterations):
@@ -115,7 +124,8 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             damping *= 10.0
             continue
         T_new, a_new = retract(T, step[:6])[0], a + step[6:]
-        trial = _evaluate(key, target, level, T_new, a_new, opts, False, active)[0]
+        terms = _terms(key, target, level, T_new, a_new)
+        trial = _evaluate(key, target, level, T_new, a_new, opts, False, active, terms)[0]
         if not np.isfinite(trial) or trial >= energy:
             damping *= 4.0
             if damping > 1e8:
@@ -123,7 +133,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             continue
         decrease = (energy - trial) / max(energy, 1e-300)
         T, a, accepted, damping = T_new, a_new, accepted + 1, max(damping / 3.0, 1e-10)
-        energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
+        energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True, None, terms)
         if decrease < opts.tolerance:
             break
     return T, a, accepted
