@@ -68,7 +68,7 @@ FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences mus
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
-LEVELS = 3  # pyramid levels of the alignment at the frontend's working size (one more per doubling)
+LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's direction 7.5 -> 7.9 deg)
 # the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
 # leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
@@ -129,7 +129,6 @@ class DirectBackend:
         if self.camera.width < work_camera.width:
             self.camera = work_camera
         self.px = self.camera.width / work_camera.width  # window pixels per working pixel
-        self.levels = LEVELS + int(round(np.log2(self.px)))
         self.block = max(1, int(round(POINT_BLOCK * self.px)))
         self._reset(np.eye(4))
 
@@ -170,7 +169,7 @@ class DirectBackend:
         if pair.policy in ("static", "pure-rotation"):
             step = 0.0
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
-        target = build_pyramid(self._image(evidence.image1), self.camera, self.levels)
+        target = build_pyramid(self._image(evidence.image1), self.camera, LEVELS)
         kf = len(self.keyframes) - 1
         own = self.points.host == kf
         res = align_frame(self.keyframes[kf].pyramid, self.points.uv[own], self.points.inv_depth[own],
@@ -239,7 +238,7 @@ class DirectBackend:
         keep = np.isfinite(rho)
         if keep.sum() < MIN_HOSTED or pair.policy != "solved":
             return False
-        self.keyframes = [_Keyframe(pair.index0, build_pyramid(gray, self.camera, self.levels))]
+        self.keyframes = [_Keyframe(pair.index0, build_pyramid(gray, self.camera, LEVELS))]
         self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
         return True
@@ -370,7 +369,7 @@ class DirectBackend:
         self.keyframes = []
         for f in state["keyframes"]:
             gray = _decode(f["gray"])
-            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, self.levels)))
+            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, LEVELS)))
         self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
         self.affine = np.array(state["affine"], np.float64).reshape(-1, 2)
         p = state["points"]
