@@ -69,8 +69,9 @@ MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational fl
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
 LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's direction 7.5 -> 7.9 deg)
-# the window's solve: 10 LM iterations a level; a final RMS up to 20 grey levels still counts (KITTI's frames
-# leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
+# the window's solve: level 0 only, at most 6 LM iterations, as DSO's backend (three levels of 10 drifted KITTI's
+# scale +22.7 %/100 frames, this +3.5, in half the time); a final RMS up to 20 grey levels still counts (KITTI's
+# frames leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
 
 
