@@ -307,10 +307,38 @@ def print_tables(results: dict, pool: dict) -> None:
         print(f"| {name} | {fmt(v.get('dir', float('nan')))} | {fmt(v.get('rot', float('nan')))} | "
               f"{fmt(v.get('ate', float('nan')))} | {fmt(gt) if has_t else '- (no translation)'} | "
               f"{fmt(motion) if has_t else '-'} | {drift_cell(e['nfvo']) if has_t else '-'} |")
+    if any("direct" in e["methods"] for e in seqs.values()):
+        direct_table(seqs, pool)
     for name, e in seqs.items():
         d = e["methods"].get("nfvo")
         if d and "stage_ms" in d:
             print(stage_line(name, d))
+
+
+def direct_table(seqs: dict, pool: dict) -> None:
+    """The direct window's row against the better peer, against scale=gt, and its cost: frames/s over the
+    unit-steps row's (the frontend alone) of the same run."""
+    print("\n| sequence | direct dir / rot / ATE | / better peer | ATE direct / scale=gt | drift %/100 frames, noise % "
+          "| frames/s direct / unit steps |")
+    print("|---|---|---|---|---|---|")
+    worst = {fig: [] for fig in FIGURES}
+    for name, e in seqs.items():
+        m = e["methods"]
+        if "direct" not in m:
+            continue
+        d, has_t = m["direct"], "ate" in e["scored"]
+        v = ratios(d, pool.get(name, {}), e["scored"])
+        for fig in FIGURES:
+            if np.isfinite(v.get(fig, np.nan)):
+                worst[fig].append((v[fig], name))
+        gt = d["ate"] / m["gt-scale"]["ate"] if has_t and "gt-scale" in m else float("nan")
+        cost = d["fps"] / m["unit-steps"]["fps"] if "unit-steps" in m else float("nan")
+        print(f"| {name} | {fmt(d['dir_med'])} / {fmt(d['rot_med'], 3)} / {fmt(d['ate'], 4)} | "
+              f"{' / '.join(fmt(v.get(f, float('nan'))) for f in FIGURES)} | {fmt(gt) if has_t else '-'} | "
+              f"{drift_cell(d) if has_t else '-'} | {fmt(d['fps'], 2)} / {fmt(m.get('unit-steps', {}).get('fps', float('nan')), 2)} = "
+              f"{fmt(cost)} |")
+    print("| **worst ratio** | | " + " / ".join(f"**{fmt(max(w)[0])}** ({max(w)[1]})" if w else "-"
+                                           for w in worst.values()) + " | | | |")
 
 
 def drift_cell(row: dict) -> str:
