@@ -210,7 +210,10 @@ def _start_and_signal(seq: Path, out: Path, sig: int) -> subprocess.CompletedPro
     wait for it."""
     cmd = [sys.executable, "-m", "nfvo", "track", str(seq), "--out", str(out), *FAST, "--set", "prefetch=false"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    # SIGINT at its default in the child: a test run from a background job inherits it ignored, and then Python
+    # installs no KeyboardInterrupt handler and the run ignores the Ctrl-C
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     state, partial = (out.with_name(out.name + suffix) for suffix in (".partial.state.json", ".partial"))
     deadline = time.monotonic() + 60
     while proc.poll() is None and time.monotonic() < deadline:
