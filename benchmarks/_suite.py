@@ -149,6 +149,21 @@ def stage_line(name: str, row: dict) -> str:
     return f"\n{name}: nfvo default ms/pair: {stages}; policies {row['policies']}; starts {row['inits']}"
 
 
+def step_blocks(est: np.ndarray, truth: np.ndarray, block: int, moving_m: float,
+                min_pairs: int = 1) -> list[tuple[int, float]]:
+    """(first pair of the block, median estimated / true step over its moving pairs, over the first block's) per
+    block of ``block`` pairs, of camera positions est and truth (N, 3) of the same frames, in any units and frames
+    (step lengths need no alignment); a pair moves when its true step exceeds ``moving_m``, and a block needs at
+    least ``min_pairs`` moving pairs."""
+    n = min(len(est), len(truth))
+    e = np.linalg.norm(np.diff(est[:n], axis=0), axis=1)
+    t = np.linalg.norm(np.diff(truth[:n], axis=0), axis=1)
+    ratio, moving = e / np.maximum(t, 1e-12), t > moving_m
+    blocks = [(b, float(np.median(ratio[b:b + block][moving[b:b + block]]))) for b in range(0, n - 1, block)
+              if moving[b:b + block].sum() >= min_pairs]
+    return [(b, r / blocks[0][1]) for b, r in blocks] if blocks else []
+
+
 def fmt(x: float, digits: int = 2) -> str:
     if x is None or not np.isfinite(x):
         return "-" if x is None or np.isnan(x) else "inf"

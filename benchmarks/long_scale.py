@@ -21,29 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from _suite import OUT, SUITE, render
+from _suite import OUT, SUITE, render, step_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = 100  # frames per block
 MOVING_M = 0.05  # metres: a pair moving less than this (a stop, the start from rest) has no step to compare
 BAND = (0.8, 1.25)  # the band the block ratios must stay in (relative to the first block)
 METHODS = {"window": {}, "direct": {"scale": "direct"}}
-
-
-def block_ratios(est: np.ndarray, gt: np.ndarray) -> list[tuple[int, float]]:
-    """(first frame of the block, median estimated / true step over its moving pairs, over the first block's)
-    per block of BLOCK frames, of camera-to-world poses est and gt (N, 4, 4), in any units and frames: step
-    lengths need no alignment."""
-    n = min(len(est), len(gt))
-    e = np.linalg.norm(np.diff(est[:n, :3, 3], axis=0), axis=1)
-    t = np.linalg.norm(np.diff(gt[:n, :3, 3], axis=0), axis=1)
-    moving = t > MOVING_M
-    out = []
-    for start in range(0, n - 1, BLOCK):
-        sel = moving[start:start + BLOCK]
-        if sel.sum() > 5:
-            out.append((start, float(np.median(e[start:start + BLOCK][sel] / t[start:start + BLOCK][sel]))))
-    return [(b, r / out[0][1]) for b, r in out] if out else []
 
 
 def run(seq, sets: dict, out: Path) -> dict:
@@ -58,7 +42,7 @@ def run(seq, sets: dict, out: Path) -> dict:
     wall = time.perf_counter() - t0
     poses = read_trajectory(out, "tum").poses
     res = evaluate(from_poses(seq.timestamps[:len(poses)], poses), seq.ground_truth, EvalOptions())
-    blocks = block_ratios(poses, seq.ground_truth.poses)
+    blocks = step_blocks(poses[:, :3, 3], seq.ground_truth.poses[:, :3, 3], BLOCK, MOVING_M, min_pairs=6)
     ratios = [r for _, r in blocks]
     return {"blocks": blocks, "min": min(ratios), "max": max(ratios), "ate": res.ate.rmse,
             "fps": len(poses) / wall, "frames": len(poses)}

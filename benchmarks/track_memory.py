@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _suite import DATA
+from _suite import DATA, step_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 P000 = DATA / "tartanair" / "P000"
@@ -67,15 +67,7 @@ def scale_along_run(traj: Path, frames: int, block: int = SCALE_BLOCK) -> list[t
     positions = np.loadtxt(P000 / "pose_left.txt")[:, :3]
     truth = positions[pingpong(len(positions), frames)]
     est = read_trajectory(traj, "tum").poses[:, :3, 3]
-    true_step = np.linalg.norm(np.diff(truth, axis=0), axis=1)[: len(est) - 1]
-    ratio = np.linalg.norm(np.diff(est, axis=0), axis=1) / np.maximum(true_step, 1e-12)
-    moving = true_step > 0.01  # metres: P000's slowest pairs (~3 mm) mostly turn
-    blocks = []
-    for start in range(0, len(ratio), block):
-        sel = moving[start:start + block]
-        if sel.any():
-            blocks.append((start, float(np.median(ratio[start:start + block][sel]))))
-    return [(b, r / blocks[0][1]) for b, r in blocks]
+    return step_blocks(est, truth, block, 0.01)  # metres: P000's slowest pairs (~3 mm) mostly turn
 
 
 def rss_mb(pid: int) -> float | None:

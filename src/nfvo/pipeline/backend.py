@@ -57,7 +57,7 @@ class ChainBackend:
 
     def push(self, pair, evidence=None) -> list[FramePose]:
         """The poses made final by one more pair (here: the pair's end frame). evidence: the frontend's
-        :class:`~nfvo.pipeline.frontend.Evidence` of the pair (its flow, pixels and working-size frames)."""
+        :class:`~nfvo.pipeline.frontend.Evidence` of the pair (its flow, pixels and frames)."""
         self.T = self.T @ pair.T_rel
         return [FramePose(pair.index1, pair.t1, self.T.copy(), pair)]
 

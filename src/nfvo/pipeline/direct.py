@@ -116,7 +116,7 @@ class _Pending:
 @dataclasses.dataclass
 class _Keyframe:
     index: int  # the frame's position in the sequence
-    pyramid: object  # its working-size images (level 0's intensity is the frame itself)
+    pyramid: object  # its images at the window's size (level 0's intensity is the frame itself)
 
 
 class DirectBackend:
@@ -310,10 +310,10 @@ class DirectBackend:
         return np.where(dist.max(1) <= FLOW_LANDING_PX * self.px, np.median(1.0 / Z1[ahead][idx], axis=1), np.nan)
 
     def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
-        """Host points in the new keyframe, solve the window, marginalise the oldest keyframe past KEYFRAMES;
+        """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest keyframe past KEYFRAMES;
         returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
         else the flow of the pair that ends here."""
-        uv = select_points(self._image(evidence.image1), block=self.block)
+        uv = select_points(pyramid.levels[0][..., 0], block=self.block)  # level 0: the frame at the window's size
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():

@@ -48,7 +48,7 @@ class Evidence:
     """What one pair's flow gives before any memory of earlier pairs: the NormalFlow (working size), the
     layer's pixels, the refinement's pixels and their patch labels, PoseNet's (V, Omega) or None, and the
     essential start (V, Omega) or None (camera frame at i; V unit, Omega rad/frame), and the pair's two frames as
-    (H, W) float32 grey levels at the working size."""
+    (H, W) float32 grey levels at the input size."""
 
     nf: object
     sample: object
@@ -56,7 +56,7 @@ class Evidence:
     patches: np.ndarray
     prior: tuple | None
     essential: tuple | None
-    image0: np.ndarray  # the pair's grey frames at the input size (the direct window takes its own size of them)
+    image0: np.ndarray  # the direct window takes its own size of them
     image1: np.ndarray
 
 
