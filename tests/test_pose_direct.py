@@ -127,8 +127,8 @@ def test_jacobians_match_finite_differences(slope):
                  - residuals(retract(T_h, -d[:6])[0], T_t, a_h - d[6:], a_t, rho)) / (2 * eps)
         num_t = (residuals(T_h, retract(T_t, d[:6])[0], a_h, a_t + d[6:], rho)
                  - residuals(T_h, retract(T_t, -d[:6])[0], a_h, a_t - d[6:], rho)) / (2 * eps)
-        np.testing.assert_allclose(terms.J_host[..., i], num_h, atol=1e-4 * np.abs(num_h).max())
-        np.testing.assert_allclose(terms.J_target[..., i], num_t, atol=1e-4 * np.abs(num_t).max())
+        np.testing.assert_allclose(terms.J_host[i], num_h, atol=1e-4 * np.abs(num_h).max())
+        np.testing.assert_allclose(terms.J_target[i], num_t, atol=1e-4 * np.abs(num_t).max())
     num_rho = (residuals(T_h, T_t, a_h, a_t, rho + eps) - residuals(T_h, T_t, a_h, a_t, rho - eps)) / (2 * eps)
     np.testing.assert_allclose(terms.J_rho, num_rho, atol=1e-4 * np.abs(num_rho).max())
 

@@ -34,6 +34,7 @@ from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
+    AlignOptions,
     DirectOptions,
     DirectWindow,
     Gauge,
@@ -73,6 +74,7 @@ LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's d
 # scale +22.7 %/100 frames, this +3.5, in half the time); a final RMS up to 20 grey levels still counts (KITTI's
 # frames leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
+ALIGN = AlignOptions(levels=LEVELS)  # a frame's alignment to the latest keyframe
 
 
 def _encode(a: np.ndarray) -> dict:
@@ -174,7 +176,7 @@ class DirectBackend:
         kf = len(self.keyframes) - 1
         own = self.points.host == kf
         res = align_frame(self.keyframes[kf].pyramid, self.points.uv[own], self.points.inv_depth[own],
-                          self.poses[kf], self.affine[kf], target, predicted, self.a_last)
+                          self.poses[kf], self.affine[kf], target, predicted, self.a_last, ALIGN)
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
@@ -313,7 +315,7 @@ class DirectBackend:
         """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest keyframe past KEYFRAMES;
         returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
         else the flow of the pair that ends here."""
-        uv = select_points(pyramid.levels[0][..., 0], block=self.block)  # level 0: the frame at the window's size
+        uv = select_points(pyramid.levels[0][0], block=self.block)  # level 0: the frame at the window's size
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
@@ -357,7 +359,7 @@ class DirectBackend:
         prior = None if self.prior is None else {
             "frames": list(self.prior.frames), "H": self.prior.H.tolist(), "g": self.prior.g.tolist(),
             "poses0": self.prior.poses0.tolist(), "affine0": self.prior.affine0.tolist()}
-        return {"keyframes": [{"index": f.index, "gray": _encode(f.pyramid.levels[0][..., 0])} for f in self.keyframes],
+        return {"keyframes": [{"index": f.index, "gray": _encode(f.pyramid.levels[0][0])} for f in self.keyframes],
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
                 "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,

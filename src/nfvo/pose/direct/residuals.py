@@ -56,7 +56,8 @@ def host_rays(camera: Camera, uv: np.ndarray) -> np.ndarray:
 
 def warp(xbar: np.ndarray, inv_depth: np.ndarray, T_th: np.ndarray) -> np.ndarray:
     """Scaled target-frame points P = R_th xbar + rho t_th (n, K, 3) of host rays xbar (n, K, 3), rho (n,)."""
-    return xbar @ T_th[:3, :3].T + inv_depth[:, None, None] * T_th[:3, 3]
+    rotated = (xbar.reshape(-1, 3) @ T_th[:3, :3].T).reshape(xbar.shape)
+    return rotated + inv_depth[:, None, None] * T_th[:3, 3]
 
 
 def project(camera: Camera, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,27 +109,45 @@ class PairTerms:
         r: (n, K) residuals, grey levels (zero where invalid).
         valid: (n, K) the warped pixel lies inside the target (and the host sample was valid).
         grad_sq: (n, K) |grad I_t|^2 at the warped pixel, (grey levels/px)^2.
-        J_host, J_target: (n, K, 8) dr/d(v, w, a, b) of the host's and the target's state block (None
-            without Jacobians).
+        J: (16, n, K) dr/d of the host's state block (v, w, a, b), then the target's (None without
+            Jacobians); zero where invalid.
         J_rho: (n, K) dr/d rho, grey levels x metres.
     """
 
     r: np.ndarray
     valid: np.ndarray
     grad_sq: np.ndarray
-    J_host: np.ndarray | None = None
-    J_target: np.ndarray | None = None
+    J: np.ndarray | None = None
     J_rho: np.ndarray | None = None
 
+    @property
+    def J_host(self) -> np.ndarray:
+        """(8, n, K) dr/d(v, w, a, b) of the host."""
+        return self.J[:FRAME_DOF]
 
-def pair_terms(camera: Camera, target3: np.ndarray, xbar: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
+    @property
+    def J_target(self) -> np.ndarray:
+        """(8, n, K) dr/d(v, w, a, b) of the target."""
+        return self.J[FRAME_DOF:]
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of T (4, 4) on (v, w): Ad(T) (v, w) = (R v + t x R w, R w)."""
+    R, t = T[:3, :3], T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3], A[:3, 3:], A[3:, 3:] = R, tx @ R, R
+    return A
+
+
+def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
                inv_depth: np.ndarray, T_wh: np.ndarray, T_wt: np.ndarray, aff_h: np.ndarray, aff_t: np.ndarray,
                jacobians: bool = True) -> PairTerms:
     """Residuals (and Jacobians) of one host-target pair at one pyramid level.
 
     Args:
         camera: intrinsics of the level.
-        target3: (H, W, 3) the target's level image (intensity, d/du, d/dv), see :class:`Pyramid`.
+        target: (3, H, W) the target's level planes (intensity, d/du, d/dv), see :class:`Pyramid`.
         xbar: (n, K, 3) host pattern rays (calibrated homogeneous, level intrinsics).
         host_I: (n, K) host intensities at the pattern, grey levels; host_ok (n, K) where they are valid.
         inv_depth: (n,) inverse depths in the host frame, 1/metres.
@@ -138,28 +157,34 @@ def pair_terms(camera: Camera, target3: np.ndarray, xbar: np.ndarray, host_I: np
     T_th = inverse(T_wt) @ T_wh
     P = warp(xbar, inv_depth, T_th)
     u, v, ok = project(camera, P)
-    It, inside = sample(target3, u, v)
+    It, inside = sample(target, u, v)
     valid = ok & inside & host_ok
     scale = np.exp(np.clip(aff_t[0] - aff_h[0], -MAX_LOG_GAIN, MAX_LOG_GAIN))
     centred = host_I - aff_h[1]
-    r = np.where(valid, It[..., 0] - scale * centred - aff_t[1], 0.0)
-    grad_sq = It[..., 1] ** 2 + It[..., 2] ** 2
+    r = np.where(valid, It[0] - scale * centred - aff_t[1], 0.0)
+    grad_sq = It[1] ** 2 + It[2] ** 2
     if not jacobians:
         return PairTerms(r, valid, grad_sq)
+    P0, P1 = P[..., 0], P[..., 1]
     z = np.where(ok, P[..., 2], 1.0)
-    gu, gv = It[..., 1] * camera.fx / z, It[..., 2] * camera.fy / z
-    # dr/dP = (g_u fx/P2, g_v fy/P2, -(g_u fx P0 + g_v fy P1)/P2^2)
-    Jp = np.stack([gu, gv, -(gu * P[..., 0] + gv * P[..., 1]) / z], axis=-1)
-    Jp[~valid] = 0.0
-    rho = inv_depth[:, None, None]
-    a_row = Jp @ T_th[:3, :3]  # Jp^T R_th
-    J_host = np.concatenate([rho * a_row, np.cross(xbar, a_row),
-                             (scale * centred)[..., None], np.full(r.shape + (1,), scale)], axis=-1)
-    J_target = np.concatenate([-rho * Jp, np.cross(Jp, P),
-                               -(scale * centred)[..., None], -np.ones(r.shape + (1,))], axis=-1)
-    J_host[~valid] = 0.0
-    J_target[~valid] = 0.0
-    return PairTerms(r, valid, grad_sq, J_host, J_target, Jp @ T_th[:3, 3])
+    # dr/dP = (j0, j1, j2) = (g_u fx/P2, g_v fy/P2, -(g_u fx P0 + g_v fy P1)/P2^2), zero where invalid
+    j0 = np.where(valid, It[1] * camera.fx / z, 0.0)
+    j1 = np.where(valid, It[2] * camera.fy / z, 0.0)
+    j2 = -(j0 * P0 + j1 * P1) / z
+    rho = inv_depth[:, None]
+    J = np.empty((2 * FRAME_DOF,) + r.shape)  # the host's block 0-7, the target's 8-15
+    # the target's right perturbation moves P by -rho v + P x w, so dr/dw = dr/dP x P
+    J[8], J[9], J[10] = -rho * j0, -rho * j1, -rho * j2
+    J[11] = j1 * z - j2 * P1
+    J[12] = j2 * P0 - j0 * z
+    J[13] = j0 * P1 - j1 * P0
+    J[14] = np.where(valid, -scale * centred, 0.0)
+    J[15] = np.where(valid, -1.0, 0.0)
+    # the host's perturbation xi_h moves P as the target's -Ad(T_th) xi_h would
+    J[:6] = (-_adjoint(T_th).T @ J[8:14].reshape(6, -1)).reshape((6,) + r.shape)
+    J[6], J[7] = -J[14], -scale * J[15]
+    t = T_th[:3, 3]
+    return PairTerms(r, valid, grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
 
 
 def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber: float,
@@ -200,4 +225,4 @@ def host_pattern(pyramid: Pyramid, level: int, uv: np.ndarray) -> tuple[np.ndarr
     """
     at = np.asarray(uv, np.float64)[:, None, :] * 0.5**level + PATTERN[None]
     values, ok = sample(pyramid.levels[level], at[..., 0], at[..., 1])
-    return host_rays(pyramid.cameras[level], at), values[..., 0], ok
+    return host_rays(pyramid.cameras[level], at), values[0], ok

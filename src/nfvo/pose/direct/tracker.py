@@ -60,9 +60,9 @@ def _evaluate(keyframe, target, level, T_wc, affine, opts: AlignOptions, jacobia
     w, cost = robust_weights(terms.r, terms.grad_sq, valid, opts.huber, opts.grad_scale)
     H = g = None
     if jacobians:
-        J = terms.J_target.reshape(-1, FRAME_DOF)
-        WJ = J * w.reshape(-1, 1)
-        H, g = WJ.T @ J, WJ.T @ terms.r.ravel()
+        J = terms.J_target.reshape(FRAME_DOF, -1)
+        WJ = J * w.ravel()
+        H, g = WJ @ J.T, WJ @ terms.r.ravel()
     return float(cost[active].sum()), float((terms.r[valid] ** 2).sum()), int(valid.sum()), terms.r.size, H, g, active
 
 

@@ -153,13 +153,16 @@ class _Eval:
 
 
 def _hosts(window: DirectWindow, level: int, only: int | None = None) -> list:
-    """Per host frame with points: (frame, point indices, rays, intensities, ok) at ``level``."""
+    """Per host frame with points: (frame, point indices (a slice where they are a run), rays, intensities, ok)
+    at ``level``."""
     out = []
     for h in range(len(window)):
         if only is not None and h != only:
             continue
         idx = np.flatnonzero(window.points.host == h)
         if len(idx):
+            if idx[-1] - idx[0] == len(idx) - 1:  # the usual case, a run: a slice makes views, not copies
+                idx = slice(int(idx[0]), int(idx[-1]) + 1)
             out.append((h, idx, *host_pattern(window.pyramids[h], level, window.points.uv[idx])))
     return out
 
@@ -204,6 +207,7 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
     H_cp, H_pp, g_p = np.zeros((F * FRAME_DOF, N)), np.zeros(N), np.zeros(N)
     rss, n_valid, n_rows = 0.0, 0, 0
     for h, t, idx, terms in pairs:
+        K = terms.r.shape[1]
         valid = terms.valid & active[h, t]
         w, cost = robust_weights(terms.r, terms.grad_sq, valid, opts.huber, opts.grad_scale)
         energy += float(cost[active[h, t]].sum())
@@ -213,11 +217,12 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
         if not jacobians:
             continue
         cols = np.r_[h * FRAME_DOF:(h + 1) * FRAME_DOF, t * FRAME_DOF:(t + 1) * FRAME_DOF]
-        J = np.concatenate([terms.J_host, terms.J_target], axis=-1)
-        WJ = J * w[..., None]
-        H_cc[np.ix_(cols, cols)] += WJ.reshape(-1, 2 * FRAME_DOF).T @ J.reshape(-1, 2 * FRAME_DOF)
-        g_c[cols] += WJ.reshape(-1, 2 * FRAME_DOF).T @ terms.r.ravel()
-        H_cp[np.ix_(cols, idx)] += np.einsum("nki,nk->in", WJ, terms.J_rho)
+        WJ = terms.J * w
+        H_cc[np.ix_(cols, cols)] += WJ.reshape(2 * FRAME_DOF, -1) @ terms.J.reshape(2 * FRAME_DOF, -1).T
+        g_c[cols] += WJ.reshape(2 * FRAME_DOF, -1) @ terms.r.ravel()
+        coupling = ((WJ * terms.J_rho).reshape(-1, K) @ np.ones(K)).reshape(2 * FRAME_DOF, -1)  # sum over K
+        H_cp[h * FRAME_DOF:(h + 1) * FRAME_DOF, idx] += coupling[:FRAME_DOF]
+        H_cp[t * FRAME_DOF:(t + 1) * FRAME_DOF, idx] += coupling[FRAME_DOF:]
         H_pp[idx] += (w * terms.J_rho**2).sum(1)
         g_p[idx] += (w * terms.J_rho * terms.r).sum(1)
     eq = NormalEquations(H_cc, g_c, H_cp, H_pp, g_p) if jacobians else None
