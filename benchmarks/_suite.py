@@ -94,6 +94,27 @@ def render(path: Path, args: dict) -> None:
     synthesize(path, "tartanair", **args)  # atomic: a killed render leaves nothing to be mistaken for a cache
 
 
+JITTER_GREY = 0.01  # grey levels: a hundredth of the images' quantisation step
+
+
+def jitter_frames(seed: int) -> None:
+    """Perturb every frame read from now on by Gaussian noise of JITTER_GREY grey levels, from ``seed`` and the
+    frame's index (so the prefetch threads' order does not matter). The same footage to any camera, but not to a
+    solver whose path is sensitive to rounding: runs with a few seeds give the noise band of every figure."""
+    from nfvo.io.sequences import Frame, Sequence
+
+    finish = Sequence._finish
+
+    def jittered(self, i, path, img, depth=True):
+        frame = finish(self, i, path, img, depth)
+        if not isinstance(frame, Frame):
+            return frame
+        noise = np.random.default_rng([seed, i]).normal(0.0, JITTER_GREY, frame.gray.shape)
+        return dataclasses.replace(frame, gray=(frame.gray + noise).astype(np.float32))
+
+    Sequence._finish = jittered
+
+
 def gt_stats(seq) -> dict:
     """Per-frame motion of the ground truth: what the sequence asks of a method."""
     from nfvo.geometry.lie import relative_poses, rotation_angle

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -51,6 +52,7 @@ from _suite import (
     SUITE,
     fmt,
     gt_stats,
+    jitter_frames,
     machine_state,
     parse_sets,
     path_length,
@@ -164,12 +166,21 @@ def main() -> None:
     p.add_argument("--label", default=None, help="name of this run; writes benchmarks/out/vo_suite_LABEL.json")
     p.add_argument("--frames", type=int, default=100, help="frames of each rendered sequence")
     p.add_argument("--size", default="640x480", help="size of the rendered sequences")
+    p.add_argument("--jitter", type=int, default=None, metavar="SEED",
+                   help="perturb every frame by 0.01 grey levels of noise from SEED: run a few seeds for the figures' "
+                        "noise band (the direct window's path is sensitive to rounding)")
     p.add_argument("--loso", nargs="+", metavar="FILE", help="leave-one-sequence-out check of candidate runs")
+    p.add_argument("--band", nargs="+", metavar="FILE",
+                   help="noise bands: runs of one label with and without --jitter grouped (LABEL, LABEL_jSEED), "
+                        "each figure's median and range per sequence, and the worst ratio of the medians")
     p.add_argument("--loso-figure", default="all", choices=("all", *FIGURES),
                    help="the ratio the candidates are chosen on (all: the worst of the three)")
     a = p.parse_args()
     if a.loso:
         loso(a.loso, a.loso_figure)
+        return
+    if a.band:
+        band(a.band)
         return
     keys = list(METHODS) if a.methods == "all" else [k.strip() for k in a.methods.split(",")]
     unknown = [k for k in keys if k not in METHODS]
@@ -179,6 +190,8 @@ def main() -> None:
         keys.remove("nfvo")
         keys.insert(0, "nfvo")
     sets = parse_sets(a.sets, tuple(a.configs))
+    if a.jitter is not None:
+        jitter_frames(a.jitter)
     w, h = (int(v) for v in a.size.lower().split("x"))
 
     import cv2
@@ -189,7 +202,7 @@ def main() -> None:
     out_json = OUT / (f"vo_suite_{a.label}.json" if a.label else "vo_suite.json")
     from nfvo.pipeline.config import TrackConfig
 
-    results = {"label": a.label or "default", "command": " ".join(sys.argv), "sets": sets,
+    results = {"label": a.label or "default", "command": " ".join(sys.argv), "sets": sets, "jitter": a.jitter,
                "default_config": dataclasses.asdict(TrackConfig()), "start": machine_state(), "sequences": {}}
     t0 = time.perf_counter()
     for sq in suite(a.frames, (w, h)):
@@ -392,6 +405,38 @@ def loso(files: list[str], figure: str) -> None:
               f"{fmt(table[choice][n])} | {best} ({fmt(table[best][n])}) |")
     chosen = min(table, key=lambda c: key(c, names))
     print(f"\nchosen on all sequences: {chosen} (worst ratio {fmt(worst[chosen])}; ties broken by the next worst)")
+
+
+def band(files: list[str]) -> None:
+    """Per candidate (the runs of one label, jittered or not): each nfvo figure's median [min-max] over its runs,
+    and the worst ratio of the medians to the better peer. A difference between candidates inside these ranges
+    is rounding, not a choice."""
+    groups: dict = {}
+    for f in files:
+        run = json.loads(Path(f).read_text())
+        groups.setdefault(re.sub(r"_j\d+$", "", run["label"]), []).append(run)
+    pool = peer_pool([r for g in groups.values() for r in g])
+    for label, runs in groups.items():
+        print(f"\n## {label}: median [range] of {len(runs)} runs (jitter seeds "
+              f"{', '.join(str(r.get('jitter')) for r in runs)})\n")
+        print("| sequence | dir ° | rot °/frame | ATE m | drift %/100 frames | frames/s |")
+        print("|---|---|---|---|---|---|")
+        worst: dict = {}
+        for name, e in runs[0]["sequences"].items():
+            rows = [r["sequences"][name]["methods"]["nfvo"] for r in runs if name in r["sequences"]]
+            cells = []
+            for key, digits in (("dir_med", 2), ("rot_med", 3), ("ate", 4), ("scale_drift", 1), ("fps", 2)):
+                v = np.array([r.get(key) for r in rows], float)
+                v = v[np.isfinite(v)]
+                cells.append(f"{fmt(float(np.median(v)), digits)} [{fmt(v.min(), digits)}–{fmt(v.max(), digits)}]"
+                             if len(v) else "-")
+            med = {k: float(np.median([r[k] for r in rows])) if all(r[k] is not None for r in rows) else np.nan
+                   for k in FIGURE_KEYS.values()}
+            for fig, ratio in ratios(med, pool.get(name, {}), e["scored"]).items():
+                if np.isfinite(ratio) and ratio > worst.get(fig, (-1, ""))[0]:
+                    worst[fig] = (ratio, name)
+            print(f"| {name} | " + " | ".join(cells) + " |")
+        print("\nworst ratio of the medians: " + ", ".join(f"{f} {fmt(r)} ({n})" for f, (r, n) in worst.items()))
 
 
 if __name__ == "__main__":
