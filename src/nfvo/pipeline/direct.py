@@ -74,9 +74,9 @@ LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's d
 # scale +22.7 %/100 frames, this +3.5, in half the time); a final RMS up to 20 grey levels still counts (KITTI's
 # frames leave 9-13 at 1 m per frame: 8 failed every solve there, 20 none)
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
-# a frame's alignment to the latest keyframe; it stops at a relative energy decrease of 1e-4 (1e-7 took 40 % more
-# samplings on KITTI for figures inside the suite's noise band)
-ALIGN = AlignOptions(levels=LEVELS, tolerance=1e-4)
+# a frame's alignment to the latest keyframe (stopping at a relative energy decrease of 1e-4 instead of 1e-7 saved
+# 40 % of its samplings on KITTI, but a standing camera then jittered by 0.09 of a moving step)
+ALIGN = AlignOptions(levels=LEVELS)
 
 
 def _encode(a: np.ndarray) -> dict:
