@@ -193,3 +193,23 @@ def test_so3_between_is_the_turn_in_the_first_frame():
     w = rng.normal(size=(5, 3)) * 0.3
     B = A @ Rotation.from_rotvec(w).as_matrix()
     np.testing.assert_allclose(so3_between(A, B), w, atol=1e-12)
+
+
+def test_se3_adjoint_moves_a_twist_across_a_pose():
+    """T exp(xi^) T^-1 = exp((Ad(T) xi)^) exactly, for twists xi = (v, w) (closed form through expm)."""
+    from scipy.linalg import expm
+
+    from nfvo.geometry.lie import se3_adjoint, so3_exp
+
+    def twist(xi):
+        v, w = xi[:3], xi[3:]
+        X = np.zeros((4, 4))
+        X[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+        X[:3, 3] = v
+        return X
+
+    rng = np.random.default_rng(3)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = so3_exp(rng.normal(size=3))[0], rng.normal(size=3)
+    xi = rng.normal(size=6)
+    np.testing.assert_allclose(T @ expm(twist(xi)) @ np.linalg.inv(T), expm(twist(se3_adjoint(T) @ xi)), atol=1e-10)

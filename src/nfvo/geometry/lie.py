@@ -60,6 +60,16 @@ def relative_poses(T_wc: np.ndarray, delta: int = 1) -> np.ndarray:
     return np.matmul(inverse(T_wc[:-delta]), T_wc[delta:])
 
 
+def se3_adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a pose T (4, 4) on twists ordered (v, w): Ad(T) (v, w) = (R v + t x R w, R w), so that
+    T exp(xi) = exp(Ad(T) xi) T."""
+    R, t = T[:3, :3], T[:3, 3]
+    t_x = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3], A[:3, 3:], A[3:, 3:] = R, t_x @ R, R
+    return A
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of rotation vectors (N, 3), radians."""
     from scipy.spatial.transform import Rotation

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nfvo.geometry.camera import Camera
-from nfvo.geometry.lie import inverse, so3_exp, so3_log
+from nfvo.geometry.lie import inverse, se3_adjoint, so3_exp, so3_log
 from nfvo.pose.direct.image import PATTERN, Pyramid, sample
 
 FRAME_DOF = 8  # v (3), w (3), a, b
@@ -131,15 +131,6 @@ class PairTerms:
         return self.J[FRAME_DOF:]
 
 
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    """(6, 6) adjoint of T (4, 4) on (v, w): Ad(T) (v, w) = (R v + t x R w, R w)."""
-    R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    A = np.zeros((6, 6))
-    A[:3, :3], A[:3, 3:], A[3:, 3:] = R, tx @ R, R
-    return A
-
-
 def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
                inv_depth: np.ndarray, T_wh: np.ndarray, T_wt: np.ndarray, aff_h: np.ndarray, aff_t: np.ndarray,
                jacobians: bool = True) -> PairTerms:
@@ -181,7 +172,7 @@ def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.
     J[14] = np.where(valid, -scale * centred, 0.0)
     J[15] = np.where(valid, -1.0, 0.0)
     # the host's perturbation xi_h moves P as the target's -Ad(T_th) xi_h would
-    J[:6] = (-_adjoint(T_th).T @ J[8:14].reshape(6, -1)).reshape((6,) + r.shape)
+    J[:6] = (-se3_adjoint(T_th).T @ J[8:14].reshape(6, -1)).reshape((6,) + r.shape)
     J[6], J[7] = -J[14], -scale * J[15]
     t = T_th[:3, 3]
     return PairTerms(r, valid, grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
