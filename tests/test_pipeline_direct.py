@@ -59,10 +59,13 @@ def test_the_scale_survives_a_stop(stop_and_go):
     assert len(poses) == len(seq) and np.isfinite([p.T_wc for p in poses]).all()
     est = np.linalg.norm(relative_poses(np.array([p.T_wc for p in poses]))[:, :3, 3], axis=1)
     stood = np.flatnonzero(gt < 0.005)
-    before, after = slice(stood[0] - 12, stood[0] - 2), slice(stood[-1] + 12, stood[-1] + 22)
+    index = np.arange(len(gt))
+    # the steps of at least 0.2 m before and after the stop (braking, a step of a pixel or less is measured to
+    # +-50 %, so a median of those few is a draw)
+    before, after = (index < stood[0]) & (gt > 0.2), (index > stood[-1]) & (gt > 0.2)
     ratio = est / np.maximum(gt, 1e-9)
-    # measured: 0.998 (1.226 before, 1.223 after); standing, the alignment jitters by up to 0.034 of a moving step
-    assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.05)
+    # measured: 1.007 (1.246 before, 1.255 after); standing, the alignment jitters by up to 0.014 of a moving step
+    assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.02)
     assert est[stood].max() < 0.05 * np.median(est[gt > 0.2])
 
 

@@ -1,7 +1,7 @@
 """The direct keyframe window of ``scale=direct``: poses whose scale comes from the images themselves.
 
-Every frame is aligned photometrically to the latest keyframe's points (:func:`nfvo.pose.direct.align_frame`),
-started from the previous pose chained with the frontend's motion at the previous step length. A frame becomes a
+Every frame is aligned photometrically to the window's points in view of the latest keyframe, each in its own host
+(:func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the previous step length. A frame becomes a
 keyframe once the latest keyframe's points have moved :data:`KEYFRAME_PARALLAX` pixels in it by the translation
 alone (a turn on the spot or a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new
 keyframe hosts points on its strongest-gradient pixels (:func:`nfvo.pose.direct.select_points`), their inverse
@@ -34,6 +34,7 @@ from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
+    AlignHost,
     AlignOptions,
     DirectOptions,
     DirectWindow,
@@ -160,6 +161,7 @@ class DirectBackend:
         self.T_out = T  # the last pose handed out
         self.pending: list[_Pending] = []  # frames whose pose waits for their keyframe's final one
         self.final: dict[int, np.ndarray] = {}  # final T_wc of keyframes that left, by frame index
+        self._ref_key, self._ref = None, None
 
     # --- the backend interface ---------------------------------------------------------------------
     def start(self, index: int, timestamp: float) -> FramePose:
@@ -176,9 +178,7 @@ class DirectBackend:
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
         target = build_pyramid(self._image(evidence.image1), self.camera, LEVELS)
         kf = len(self.keyframes) - 1
-        own = self.points.host == kf
-        res = align_frame(self.keyframes[kf].pyramid, self.points.uv[own], self.points.inv_depth[own],
-                          self.poses[kf], self.affine[kf], target, predicted, self.a_last, ALIGN)
+        res = align_frame(self._reference(kf), target, predicted, self.a_last, ALIGN)
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
@@ -248,6 +248,34 @@ class DirectBackend:
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
         return True
 
+    def _points_in(self, T_wc: np.ndarray) -> np.ndarray:
+        """Every window point (N, 3) in the camera of pose T_wc (4, 4), trajectory units."""
+        rays = host_rays(self.camera, self.points.uv)
+        X_w = np.einsum("nij,nj->ni", self.poses[self.points.host, :3, :3], rays / self.points.inv_depth[:, None])
+        X_w += self.poses[self.points.host, :3, 3]
+        return (X_w - T_wc[:3, 3]) @ T_wc[:3, :3]
+
+    def _reference(self, kf: int) -> list[AlignHost]:
+        """The points a frame is aligned to: every window point in view of keyframe ``kf``, in its own host. Depths
+        that several keyframes have refined hold the alignment's scale better than the new keyframe's starts
+        alone (DSO's tracker, too, sees every window point)."""
+        if self._ref_key != self.keyframes[kf].index:  # the window changes only when a keyframe is added
+            X = self._points_in(self.poses[kf])
+            ahead = X[:, 2] > 0
+            uv = np.full((len(X), 2), -1.0)
+            uv[ahead] = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
+            seen = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= self.camera.width - 1) & (uv[:, 1] >= 0) & (
+                uv[:, 1] <= self.camera.height - 1)
+            seen |= self.points.host == kf
+            hosts = []
+            for h, f in enumerate(self.keyframes):
+                m = seen & (self.points.host == h)
+                if m.any():
+                    hosts.append(AlignHost(f.pyramid, self.points.uv[m], self.points.inv_depth[m], self.poses[h],
+                                           self.affine[h]))
+            self._ref_key, self._ref = self.keyframes[kf].index, hosts
+        return self._ref
+
     def _needs_keyframe(self, kf: int, T1: np.ndarray) -> bool:
         """Whether the latest keyframe's points have moved KEYFRAME_PARALLAX px by the translation to T1, or
         fewer than MIN_IN_VIEW of them are in view."""
@@ -275,10 +303,7 @@ class DirectBackend:
         seen from there (NaN where none is within MAX_NEIGHBOUR_PX)."""
         from scipy.spatial import cKDTree
 
-        rays = host_rays(self.camera, self.points.uv)
-        X_w = np.einsum("nij,nj->ni", self.poses[self.points.host, :3, :3], rays / self.points.inv_depth[:, None])
-        X_w += self.poses[self.points.host, :3, 3]
-        X = (X_w - T_wc[:3, 3]) @ T_wc[:3, :3]
+        X = self._points_in(T_wc)
         ahead = X[:, 2] > 0
         if ahead.sum() < NEIGHBOURS:
             return np.full(len(uv), np.nan)
@@ -371,7 +396,7 @@ class DirectBackend:
                 "final": {str(k): v.tolist() for k, v in self.final.items()}}
 
     def restore(self, state: dict) -> None:
-        self.keyframes = []
+        self.keyframes, self._ref_key = [], None
         for f in state["keyframes"]:
             gray = _decode(f["gray"])
             self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, LEVELS)))
