@@ -1,5 +1,6 @@
-"""The direct keyframe backend of ``scale=direct``: the scale carried through a stop on a rendered drive, resume
-identity, and degenerate stretches (a standing camera, a blank frame) giving finite, flagged poses."""
+"""The direct keyframe backend of ``scale=direct``: the scale carried through a stop on a rendered drive, the points a
+frame is aligned to, resume identity, and degenerate stretches (a standing camera, a blank frame) giving finite,
+flagged poses."""
 
 from __future__ import annotations
 
@@ -64,9 +65,11 @@ def test_the_scale_survives_a_stop(stop_and_go):
     # +-50 %, so a median of those few is a draw)
     before, after = (index < stood[0]) & (gt > 0.2), (index > stood[-1]) & (gt > 0.2)
     ratio = est / np.maximum(gt, 1e-9)
-    # measured: 1.007 (1.246 before, 1.255 after); standing, the alignment jitters by up to 0.014 of a moving step
+    # measured: 1.007 (1.246 before, 1.255 after)
     assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.02)
-    assert est[stood].max() < 0.05 * np.median(est[gt > 0.2])
+    # standing, the alignment jitters by up to 0.055 of a moving step (0.034 against the latest keyframe's own
+    # points alone: the older keyframes' points, seen at their projections, sample its image a little off)
+    assert est[stood].max() < 0.07 * np.median(est[gt > 0.2])
 
 
 def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
@@ -108,3 +111,34 @@ def test_a_turn_on_the_spot_gives_the_frontends_rotation_and_no_translation(tmp_
     np.testing.assert_allclose(T[:, :3, 3], 0.0, atol=1e-12)
     assert not any(p.window.get("keyframe") for p in poses)  # the first frame carries no flags
     assert all(p.window["scale_reset"] for p in poses[1:])
+
+
+def test_a_frame_is_aligned_to_every_window_point_in_view_of_the_latest_keyframe():
+    """Two keyframes with known poses (T_wc) and points: the reference of the latest holds its own points as they
+    are and the older keyframe's points that land inside its image, at the pixel and inverse depth an independent
+    projection of their world positions gives; points behind it or outside its image are left out."""
+    from types import SimpleNamespace
+
+    from nfvo.geometry.camera import Camera
+    from nfvo.geometry.motion import discrete_from_velocity
+    from nfvo.pipeline.direct import DirectBackend
+    from nfvo.pose.direct import Points
+
+    cam = Camera(320.0, 320.0, 320.0, 240.0, 640, 480)
+    backend = DirectBackend(TrackConfig(scale="direct"), cam, cam)
+    T1 = discrete_from_velocity(np.array([0.3, 0.0, 0.5]), np.array([0.0, 0.1, 0.0]))[0]
+    backend.keyframes = [SimpleNamespace(index=0), SimpleNamespace(index=4)]
+    backend.poses = np.stack([np.eye(4), T1])
+    rng = np.random.default_rng(3)
+    uv = np.concatenate([rng.uniform([0, 0], [640, 480], (40, 2)), [[5.0, 240.0]], rng.uniform(0, 400, (5, 2))])
+    Z = np.concatenate([rng.uniform(2, 8, 40), [0.3], rng.uniform(2, 8, 5)])  # the 0.3 m point ends behind T1
+    host = np.r_[np.zeros(41, int), np.ones(5, int)]
+    backend.points = Points(host, uv, 1 / Z)
+    ref_uv, ref_rho = backend._reference(1)
+    X0 = np.c_[(uv[:41] - [320, 240]) / 320, np.ones(41)] * Z[:41, None]  # host 0 is the world frame
+    X1 = (X0 - T1[:3, 3]) @ T1[:3, :3]
+    px = X1[:, :2] / X1[:, 2:] * 320 + [320, 240]
+    seen = (X1[:, 2] > 0) & (px >= 0).all(1) & (px <= [639, 479]).all(1)
+    assert 10 < seen.sum() < 40 and not seen[40]
+    np.testing.assert_allclose(ref_uv, np.concatenate([px[seen], uv[41:]]), atol=1e-9)
+    np.testing.assert_allclose(ref_rho, np.concatenate([1 / X1[seen, 2], 1 / Z[41:]]), rtol=1e-12)

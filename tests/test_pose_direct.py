@@ -11,7 +11,6 @@ import pytest
 
 from nfvo.geometry import Camera, rotation_angle, so3_exp
 from nfvo.pose.direct import (
-    AlignHost,
     DirectOptions,
     DirectWindow,
     Gauge,
@@ -261,9 +260,9 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     start = desk["poses"][new].copy()
     start[:3, 3] += [0.01, -0.008, 0.012]
     start[:3, :3] = start[:3, :3] @ so3_exp(np.radians([0.8, -0.5, 0.4]))[0]
-    host = AlignHost(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
-                     desk["poses"][key], np.zeros(2))
-    result = align_frame([host], build_pyramid(desk["images"][new] * 1.1 + 5, CAM), start)
+    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM),
+                         start)
     assert result.success, result.reason
     T = desk["poses"][new]
     assert np.linalg.norm(result.T_wc[:3, 3] - T[:3, 3]) < 1e-3  # metres, of a 0.1 m step
@@ -285,9 +284,8 @@ def test_textureless_images_fail_cleanly(desk):
     sol = solve_window(empty, Gauge(0, (1, 0.1)))
     assert not sol.success and np.isfinite(sol.poses).all()
     hosted = desk["host"] == 2
-    host = AlignHost(build_pyramid(desk["images"][2], CAM), desk["uv"][hosted], desk["rho"][hosted],
-                     desk["poses"][2], np.zeros(2))
-    result = align_frame([host], build_pyramid(flat, CAM), desk["poses"][3])
+    result = align_frame(build_pyramid(desk["images"][2], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][2], np.zeros(2), build_pyramid(flat, CAM), desk["poses"][3])
     assert not result.success and np.isfinite(result.T_wc).all() and np.isfinite(result.rms)
     np.testing.assert_array_equal(result.T_wc, desk["poses"][3])
 

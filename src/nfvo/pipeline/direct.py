@@ -1,14 +1,14 @@
 """The direct keyframe window of ``scale=direct``: poses whose scale comes from the images themselves.
 
-Every frame is aligned photometrically to the window's points in view of the latest keyframe, each in its own host
-(:func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the previous step length. A frame becomes a
-keyframe once the latest keyframe's points have moved :data:`KEYFRAME_PARALLAX` pixels in it by the translation
-alone (a turn on the spot or a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new
-keyframe hosts points on its strongest-gradient pixels (:func:`nfvo.pose.direct.select_points`), their inverse
-depths started from the window's points seen from there; then the window (at most :data:`KEYFRAMES` keyframes)
-is solved by photometric bundle adjustment (:func:`nfvo.pose.direct.solve_window`: every keyframe's 6-DoF pose and
-affine brightness, every point's inverse depth), and its oldest keyframe leaves through marginalisation into a
-prior that keeps the scale it carried.
+Every frame is aligned photometrically to the latest keyframe with every window point in view of it (DSO's tracker;
+:func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the
+previous step length. A frame becomes a keyframe once the latest keyframe's points have moved
+:data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or a stop makes none), or once
+fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
+(:func:`nfvo.pose.direct.select_points`), their inverse depths started from the window's points seen from there;
+then the window (at most :data:`KEYFRAMES` keyframes) is solved by photometric bundle adjustment
+(:func:`nfvo.pose.direct.solve_window`: every keyframe's 6-DoF pose and affine brightness, every point's inverse
+depth), and its oldest keyframe leaves through marginalisation into a prior that keeps the scale it carried.
 
 Gauge: the first keyframe's pose, and the length of the first keyframe step as the first alignment measured it
 (its points' depths are triangulated from the first pair's flow at the frontend's first step: PoseNet's with
@@ -34,7 +34,6 @@ from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
 from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
-    AlignHost,
     AlignOptions,
     DirectOptions,
     DirectWindow,
@@ -178,7 +177,9 @@ class DirectBackend:
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
         target = build_pyramid(self._image(evidence.image1), self.camera, LEVELS)
         kf = len(self.keyframes) - 1
-        res = align_frame(self._reference(kf), target, predicted, self.a_last, ALIGN)
+        uv_ref, rho_ref = self._reference(kf)
+        res = align_frame(self.keyframes[kf].pyramid, uv_ref, rho_ref, self.poses[kf], self.affine[kf], target,
+                          predicted, self.a_last, ALIGN)
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
@@ -255,25 +256,23 @@ class DirectBackend:
         X_w += self.poses[self.points.host, :3, 3]
         return (X_w - T_wc[:3, 3]) @ T_wc[:3, :3]
 
-    def _reference(self, kf: int) -> list[AlignHost]:
-        """The points a frame is aligned to: every window point in view of keyframe ``kf``, in its own host. Depths
-        that several keyframes have refined hold the alignment's scale better than the new keyframe's starts
-        alone (DSO's tracker, too, sees every window point)."""
+    def _reference(self, kf: int) -> tuple[np.ndarray, np.ndarray]:
+        """The points a frame is aligned to, as DSO's tracker: every window point seen from keyframe ``kf`` inside
+        its image, as pixels (N, 2) and inverse depths (N,) there (kf's own at their host pixels), with kf's
+        intensities. Depths that several keyframes have refined hold the alignment's scale better than the new
+        keyframe's starts alone."""
         if self._ref_key != self.keyframes[kf].index:  # the window changes only when a keyframe is added
+            own = self.points.host == kf
             X = self._points_in(self.poses[kf])
             ahead = X[:, 2] > 0
-            uv = np.full((len(X), 2), -1.0)
-            uv[ahead] = self.camera.to_pixels(X[ahead, :2] / X[ahead, 2:])
-            seen = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= self.camera.width - 1) & (uv[:, 1] >= 0) & (
+            other = ahead & ~own
+            uv = self.points.uv.copy()
+            uv[other] = self.camera.to_pixels(X[other, :2] / X[other, 2:])
+            inside = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= self.camera.width - 1) & (uv[:, 1] >= 0) & (
                 uv[:, 1] <= self.camera.height - 1)
-            seen |= self.points.host == kf
-            hosts = []
-            for h, f in enumerate(self.keyframes):
-                m = seen & (self.points.host == h)
-                if m.any():
-                    hosts.append(AlignHost(f.pyramid, self.points.uv[m], self.points.inv_depth[m], self.poses[h],
-                                           self.affine[h]))
-            self._ref_key, self._ref = self.keyframes[kf].index, hosts
+            keep = own | inside
+            rho = np.where(own, self.points.inv_depth, 1.0 / np.where(ahead, X[:, 2], 1.0))
+            self._ref_key, self._ref = self.keyframes[kf].index, (uv[keep], rho[keep])
         return self._ref
 
     def _needs_keyframe(self, kf: int, T1: np.ndarray) -> bool:

@@ -1,6 +1,6 @@
 """Direct (photometric) odometry as DSO does it: a keyframe window solved by photometric bundle adjustment with
 the point depths eliminated by the Schur complement, marginalisation of old frames into a Gaussian prior, and
-the alignment of a single frame to the window's points.
+the alignment of a single frame to a keyframe's points.
 
 Entry points: :func:`solve_window`, :func:`marginalize_frame`, :func:`align_frame`; images go in through
 :func:`build_pyramid`, points can come from :func:`select_points`.
@@ -8,7 +8,7 @@ Entry points: :func:`solve_window`, :func:`marginalize_frame`, :func:`align_fram
 
 from nfvo.pose.direct.image import PATTERN, Pyramid, build_pyramid, select_points
 from nfvo.pose.direct.residuals import PhotometricOptions
-from nfvo.pose.direct.tracker import AlignHost, AlignOptions, AlignResult, align_frame
+from nfvo.pose.direct.tracker import AlignOptions, AlignResult, align_frame
 from nfvo.pose.direct.window import (
     DirectOptions,
     DirectWindow,
@@ -22,7 +22,6 @@ from nfvo.pose.direct.window import (
 
 __all__ = [
     "PATTERN",
-    "AlignHost",
     "AlignOptions",
     "AlignResult",
     "DirectOptions",
