@@ -263,11 +263,13 @@ class DirectBackend:
         keyframe's starts alone."""
         if self._ref_key != self.keyframes[kf].index:  # the window changes only when a keyframe is added
             own = self.points.host == kf
-            X = self._points_in(self.poses[kf])
+            X = self._points_in(self.poses[kf])  # kf's own come out at their host pixels: kept as they are
             ahead = X[:, 2] > 0
             other = ahead & ~own
             uv = self.points.uv.copy()
             uv[other] = self.camera.to_pixels(X[other, :2] / X[other, 2:])
+            # where kf's image can be sampled bilinearly (pixel centres 0 .. W-1); _needs_keyframe's "in view" is
+            # the image's extent, up to W
             inside = ahead & (uv[:, 0] >= 0) & (uv[:, 0] <= self.camera.width - 1) & (uv[:, 1] >= 0) & (
                 uv[:, 1] <= self.camera.height - 1)
             keep = own | inside
