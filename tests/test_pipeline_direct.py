@@ -142,3 +142,42 @@ def test_a_frame_is_aligned_to_every_window_point_in_view_of_the_latest_keyframe
     assert 10 < seen.sum() < 40 and not seen[40]
     np.testing.assert_allclose(ref_uv, np.concatenate([px[seen], uv[41:]]), atol=1e-9)
     np.testing.assert_allclose(ref_rho, np.concatenate([1 / X1[seen, 2], 1 / Z[41:]]), rtol=1e-12)
+
+
+def test_a_new_keyframes_depths_are_measured_along_epipolar_lines_not_copied():
+    """Rendered hand-held frames with exact poses (T_wc), the window holding the first frame's points at their
+    rendered depths: the new keyframe's points that the search accepts match the new frame's rendered depth
+    (median error under 1 %; 0.26 % measured on 41 % of them), several times closer than the neighbours' median
+    that would start them otherwise (1.08 %)."""
+    from types import SimpleNamespace
+
+    from nfvo.geometry.camera import Camera
+    from nfvo.pipeline.direct import LEVELS, DirectBackend
+    from nfvo.pose.direct import Points, build_pyramid, select_points
+    from nfvo.synth.camera_paths import make_path
+    from nfvo.synth.render import render
+    from nfvo.synth.scenes import make_scene
+    from nfvo.synth.textures import make_bank
+
+    cam = Camera(240.0, 240.0, 159.5, 119.5, 320, 240)
+    bank = make_bank(3, n=8, data_dir=None)
+    path = make_path("handheld", 40, 4, speed=0.1, stretches=False)
+    scene = make_scene("desk", path.poses[:, :3, 3], np.random.default_rng(4), len(bank), path.focus)
+    T0, T1 = path.poses[10], path.poses[12]
+    views = [render(scene, bank, cam, T, psf=1.0) for T in (T0, T1)]
+    backend = DirectBackend(TrackConfig(scale="direct"), cam, cam)
+    backend.camera, backend.px = cam, 1.0  # the window at the rendered size
+    uv0 = select_points(views[0].image, block=8)
+    z0 = views[0].depth[uv0[:, 1].astype(int), uv0[:, 0].astype(int)]
+    backend.keyframes = [SimpleNamespace(index=0, pyramid=build_pyramid(views[0].image, cam, LEVELS))]
+    backend.poses, backend.affine = T0[None].copy(), np.zeros((1, 2))
+    backend.points = Points(np.zeros(int(np.isfinite(z0).sum()), int), uv0[np.isfinite(z0)], 1 / z0[np.isfinite(z0)])
+    uv1 = select_points(views[1].image, block=8)
+    truth = 1 / views[1].depth[uv1[:, 1].astype(int), uv1[:, 0].astype(int)]
+    searched = backend._searched_depths(build_pyramid(views[1].image, cam, LEVELS), uv1, T1, np.zeros(2))
+    copied = backend._start_depths(uv1, T1)
+    found = np.isfinite(searched) & np.isfinite(copied) & np.isfinite(truth)
+    assert found.mean() > 0.3
+    e_searched = np.median(np.abs(searched[found] / truth[found] - 1))
+    e_copied = np.median(np.abs(copied[found] / truth[found] - 1))
+    assert e_searched < 0.01 and e_copied > 3 * e_searched, (e_searched, e_copied)

@@ -5,8 +5,10 @@ Every frame is aligned photometrically to the latest keyframe with every window 
 previous step length. A frame becomes a keyframe once the latest keyframe's points have moved
 :data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or a stop makes none), or once
 fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
-(:func:`nfvo.pose.direct.select_points`), their inverse depths started from the window's points seen from there;
-then the window (at most :data:`KEYFRAMES` keyframes) is solved by photometric bundle adjustment
+(:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their epipolar lines in the
+window's keyframes where that is precise (DSO's immature-point search,
+:func:`nfvo.pose.direct.depth_search.search_inverse_depths`), else started from the window's points seen from
+there; then the window (at most :data:`KEYFRAMES` keyframes) is solved by photometric bundle adjustment
 (:func:`nfvo.pose.direct.solve_window`: every keyframe's 6-DoF pose and affine brightness, every point's inverse
 depth), and its oldest keyframe leaves through marginalisation into a prior that keeps the scale it carried.
 
@@ -46,6 +48,7 @@ from nfvo.pose.direct import (
     select_points,
     solve_window,
 )
+from nfvo.pose.direct.depth_search import search_inverse_depths
 from nfvo.pose.direct.residuals import host_rays
 
 KEYFRAMES = 5  # keyframes solved together
@@ -69,6 +72,11 @@ FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences mus
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
+# a new keyframe's point takes the inverse depth its epipolar search measures where the search's standard
+# deviation is at most this fraction of it (0.1 let KITTI drift +13.7 %/100 frames, 0.05 +0.2); the search
+# covers 0 .. SEARCH_RANGE times the window's 98th-percentile inverse depth
+SEARCH_MAX_REL_STD = 0.05
+SEARCH_RANGE = 2.0
 LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's direction 7.5 -> 7.9 deg)
 # the window's solve: level 0 only, at most 6 LM iterations, as DSO's backend (three levels of 10 drifted KITTI's
 # scale +22.7 %/100 frames, this +3.5, in half the time); a final RMS up to 20 grey levels still counts (KITTI's
@@ -339,15 +347,36 @@ class DirectBackend:
         dist, idx = cKDTree(self._to_window((grid[ok] + f[ok])[ahead])).query(uv, k=NEIGHBOURS)
         return np.where(dist.max(1) <= FLOW_LANDING_PX * self.px, np.median(1.0 / Z1[ahead][idx], axis=1), np.nan)
 
+    def _searched_depths(self, pyramid, uv: np.ndarray, T1: np.ndarray, a1: np.ndarray) -> np.ndarray:
+        """Inverse depths (N,) of the new keyframe's pixels uv (N, 2) at pose T1 (4, 4, T_wc) with affine a1 (2,),
+        measured along their epipolar lines in the window's keyframes (:func:`search_inverse_depths`), each from
+        the keyframe that measures it most precisely; NaN where none measures it to SEARCH_MAX_REL_STD."""
+        rho_pos = self.points.inv_depth[self.points.inv_depth > 0]
+        out, std = np.full(len(uv), np.nan), np.full(len(uv), np.inf)
+        if not len(rho_pos):
+            return out
+        rho_max = SEARCH_RANGE * float(np.percentile(rho_pos, 98))
+        for k, f in enumerate(self.keyframes):
+            s = search_inverse_depths(pyramid, uv, T1, a1, f.pyramid, self.poses[k], self.affine[k], rho_max)
+            better = s.std < std
+            out[better], std[better] = s.inv_depth[better], s.std[better]
+        out[std > SEARCH_MAX_REL_STD * out] = np.nan
+        return out
+
     def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
-        """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest keyframe past KEYFRAMES;
-        returns (T1, a1) after the solve and whether it succeeded. A point's start: the window's points near it,
-        else the flow of the pair that ends here."""
+        """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest
+        keyframe past KEYFRAMES; returns (T1, a1) after the solve and whether it succeeded. A point's start: its
+        epipolar search in the window's keyframes, else the window's points near it, else the flow of the pair
+        that ends here."""
         uv = select_points(pyramid.levels[0][0], block=self.block)  # level 0: the frame at the window's size
         rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
             rho[missing] = self._flow_depths(uv[missing], evidence, T1)
+        if len(uv):
+            measured = self._searched_depths(pyramid, uv, T1, a1)
+            found = np.isfinite(measured)
+            rho[found] = measured[found]
         keep = np.isfinite(rho) & (rho > 0)
         if not keep.any() and len(self.points.inv_depth):
             # none reached (a turn on the spot shows new ground without parallax): every point starts at the

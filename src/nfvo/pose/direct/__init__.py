@@ -3,9 +3,11 @@ the point depths eliminated by the Schur complement, marginalisation of old fram
 the alignment of a single frame to a keyframe's points.
 
 Entry points: :func:`solve_window`, :func:`marginalize_frame`, :func:`align_frame`; images go in through
-:func:`build_pyramid`, points can come from :func:`select_points`.
+:func:`build_pyramid`, points can come from :func:`select_points`, their depths from
+:func:`search_inverse_depths`.
 """
 
+from nfvo.pose.direct.depth_search import DepthSearch, SearchOptions, search_inverse_depths
 from nfvo.pose.direct.image import PATTERN, Pyramid, build_pyramid, select_points
 from nfvo.pose.direct.residuals import PhotometricOptions
 from nfvo.pose.direct.tracker import AlignOptions, AlignResult, align_frame
@@ -24,6 +26,7 @@ __all__ = [
     "PATTERN",
     "AlignOptions",
     "AlignResult",
+    "DepthSearch",
     "DirectOptions",
     "DirectWindow",
     "Gauge",
@@ -31,10 +34,12 @@ __all__ = [
     "Points",
     "Prior",
     "Pyramid",
+    "SearchOptions",
     "WindowSolution",
     "align_frame",
     "build_pyramid",
     "marginalize_frame",
+    "search_inverse_depths",
     "select_points",
     "solve_window",
 ]
