@@ -22,7 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from nfvo.pose.direct.image import BORDER, PATTERN, Pyramid, sample
-from nfvo.pose.direct.residuals import host_pattern, pair_terms, project, robust_weights, warp
+from nfvo.pose.direct.residuals import (
+    host_pattern,
+    pair_terms,
+    project,
+    robust_weights,
+    warp,
+    warped_residuals,
+)
 
 LINE_GRID = 257  # rho values per line on which its part inside the target's image is found
 
@@ -81,24 +88,24 @@ def search_inverse_depths(host: Pyramid, uv: np.ndarray, T_wh: np.ndarray, aff_h
     camera, planes = target.cameras[0], target.levels[0]
     xbar, host_I, host_ok = host_pattern(host, 0, uv)
     T_th = np.linalg.inv(T_wt) @ T_wh
-    centre = xbar[:, 4:5]  # the pattern's centre pixel (PATTERN row 4 is (0, 0))
+    rotated = warp(xbar, np.zeros(n), T_th)  # (n, K, 3): R_th xbar, the pattern at infinity
+    centre = rotated[:, 4]  # the pattern's centre pixel (PATTERN row 4 is (0, 0))
+    t_th = T_th[:3, 3]
     # each line ends at rho_max or where the point would come within a tenth of its depth at infinity of the
     # target's plane (moving towards it from behind the host: the far end lies behind the target)
-    z_inf = (centre[:, 0] @ T_th[:3, :3].T)[:, 2]
-    approach = T_th[2, 3] < 0
     top = np.full(n, float(rho_max))
-    if approach:
-        top = np.minimum(top, np.maximum(0.9 * z_inf / -T_th[2, 3], 0.0))
+    if t_th[2] < 0:
+        top = np.minimum(top, np.maximum(0.9 * centre[:, 2] / -t_th[2], 0.0))
     # the part of each line inside the target's image: its first and last inside point on a fine grid of rho
     grid = np.linspace(0.0, 1.0, LINE_GRID)
-    u, v, front = project(camera, warp(np.repeat(centre, LINE_GRID, 0), (top[:, None] * grid).ravel(), T_th))
-    inside = (front & (u >= BORDER) & (u <= camera.width - 1 - BORDER) & (v >= BORDER)
-              & (v <= camera.height - 1 - BORDER)).reshape(n, LINE_GRID)
+    u, v, front = project(camera, centre[:, None] + (top[:, None] * grid)[..., None] * t_th)
+    inside = front & (u >= BORDER) & (u <= camera.width - 1 - BORDER) & (v >= BORDER) & (
+        v <= camera.height - 1 - BORDER)
     seen = inside.any(1) & (top > 0)
     first = inside.argmax(1)
     last = LINE_GRID - 1 - inside[:, ::-1].argmax(1)
     near, far_end = top * grid[first], top * grid[last]
-    uv_line = np.stack([u, v], -1).reshape(n, LINE_GRID, 2)
+    uv_line = np.stack([u, v], -1)  # (n, LINE_GRID, 2)
     direction = uv_line[np.arange(n), last] - uv_line[np.arange(n), first]
     length = np.where(seen, np.linalg.norm(direction, axis=1), 0.0)
     M = int(np.clip(np.ceil(length.max() / opts.step_px) + 1, 2, opts.max_samples))
@@ -107,14 +114,16 @@ def search_inverse_depths(host: Pyramid, uv: np.ndarray, T_wh: np.ndarray, aff_h
     K = xbar.shape[1]
 
     def cost_of(r_each: np.ndarray, sel: np.ndarray, jacobians: bool = False):
-        """Robust costs (m,) of the selected points' patterns at inverse depths r_each (m,)."""
+        """Robust costs (m,) of the selected points' patterns at inverse depths r_each (m,), with their terms."""
         t = pair_terms(camera, planes, xbar[sel], host_I[sel], host_ok[sel], r_each, T_wh, T_wt, aff_h, aff_t,
                        jacobians)
         _, cost = robust_weights(t.r, t.grad_sq, t.valid, opts.huber, opts.grad_scale)
         return cost.sum(1), t
 
-    every = np.repeat(np.arange(n), M)
-    costs = cost_of(rho.ravel(), every)[0].reshape(n, M)
+    # every candidate's pattern at once: P = R_th xbar + rho t_th (n, M, K, 3)
+    r, valid, grad_sq = warped_residuals(camera, planes, rotated[:, None] + rho[..., None, None] * t_th,
+                                         host_I[:, None], host_ok[:, None], aff_h, aff_t)[:3]
+    costs = robust_weights(r, grad_sq, valid, opts.huber, opts.grad_scale)[1].sum(-1)
     best = costs.argmin(1)
     spacing = length / (M - 1)  # px between candidates, per point
     radius = np.ceil(opts.radius_px / np.maximum(spacing, 1e-9))

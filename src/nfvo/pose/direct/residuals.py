@@ -147,13 +147,7 @@ def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.
     """
     T_th = inverse(T_wt) @ T_wh
     P = warp(xbar, inv_depth, T_th)
-    u, v, ok = project(camera, P)
-    It, inside = sample(target, u, v)
-    valid = ok & inside & host_ok
-    scale = np.exp(np.clip(aff_t[0] - aff_h[0], -MAX_LOG_GAIN, MAX_LOG_GAIN))
-    centred = host_I - aff_h[1]
-    r = np.where(valid, It[0] - scale * centred - aff_t[1], 0.0)
-    grad_sq = It[1] ** 2 + It[2] ** 2
+    r, valid, grad_sq, It, ok, scale, centred = warped_residuals(camera, target, P, host_I, host_ok, aff_h, aff_t)
     if not jacobians:
         return PairTerms(r, valid, grad_sq)
     P0, P1 = P[..., 0], P[..., 1]
@@ -176,6 +170,24 @@ def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.
     J[6], J[7] = -J[14], -scale * J[15]
     t = T_th[:3, 3]
     return PairTerms(r, valid, grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
+
+
+def warped_residuals(camera: Camera, target: np.ndarray, P: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
+                     aff_h: np.ndarray, aff_t: np.ndarray):
+    """The residuals of host intensities host_I (grey levels; valid where host_ok) against the target's planes
+    (3, H, W) at scaled target-frame points P (..., 3) (:func:`warp`), shapes broadcasting to P's leading ones.
+
+    Returns:
+        r (zero where invalid), valid, |grad I_t|^2 at the warped pixel, the target's samples (3, ...), the
+        projection's ok, the gain exp(a_t - a_h) and the host's centred intensities host_I - b_h.
+    """
+    u, v, ok = project(camera, P)
+    It, inside = sample(target, u, v)
+    valid = ok & inside & host_ok
+    scale = np.exp(np.clip(aff_t[0] - aff_h[0], -MAX_LOG_GAIN, MAX_LOG_GAIN))
+    centred = host_I - aff_h[1]
+    r = np.where(valid, It[0] - scale * centred - aff_t[1], 0.0)
+    return r, valid, It[1] ** 2 + It[2] ** 2, It, ok, scale, centred
 
 
 def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber: float,
