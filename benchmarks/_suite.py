@@ -185,6 +185,33 @@ def step_blocks(est: np.ndarray, truth: np.ndarray, block: int, moving_m: float,
     return [(b, r / blocks[0][1]) for b, r in blocks] if blocks else []
 
 
+BAND = (0.8, 1.25)  # the band a long run's block ratios must stay in (relative to the first block)
+
+
+def plot_blocks(curves: dict, path: Path, title: str, block: int) -> None:
+    """Draw block ratios ({label: [(first pose, ratio), ...]}, as :func:`step_blocks` gives) against the frame,
+    on a log axis with :data:`BAND` shaded, into the PNG ``path`` (written to a temp file, then renamed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
+    for label, blocks in curves.items():
+        b = np.array(blocks, np.float64)
+        ax.plot(b[:, 0] + block / 2, b[:, 1], marker="o", label=label)
+    ax.axhspan(*BAND, color="0.9", zorder=0, label=f"x{BAND[0]}-{BAND[1]} of the first block")
+    ax.set_yscale("log")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("block step / first block's")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    fig.savefig(tmp)
+    tmp.rename(path)
+
+
 def fmt(x: float, digits: int = 2) -> str:
     if x is None or not np.isfinite(x):
         return "-" if x is None or np.isnan(x) else "inf"

@@ -19,14 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from _suite import OUT, SUITE, render, step_blocks
+from _suite import BAND, OUT, SUITE, plot_blocks, render, step_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = 100  # frames per block
 MOVING_M = 0.05  # metres: a pair moving less than this (a stop, the start from rest) has no step to compare
-BAND = (0.8, 1.25)  # the band the block ratios must stay in (relative to the first block)
 METHODS = {"window": {}, "direct": {"scale": "direct"}}
 
 
@@ -46,28 +43,6 @@ def run(seq, sets: dict, out: Path) -> dict:
     ratios = [r for _, r in blocks]
     return {"blocks": blocks, "min": min(ratios), "max": max(ratios), "ate": res.ate.rmse,
             "fps": len(poses) / wall, "frames": len(poses)}
-
-
-def plot(results: dict, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
-    for name, r in results.items():
-        b = np.array(r["blocks"])
-        ax.plot(b[:, 0] + BLOCK / 2, b[:, 1], marker="o", label=f"{name} (ATE {r['ate']:.2f} m)")
-    ax.axhspan(*BAND, color="0.9", zorder=0, label="x0.8-1.25 of the first block")
-    ax.set_yscale("log")
-    ax.set_xlabel("frame")
-    ax.set_ylabel("block step / first block's")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name(path.stem + ".partial" + path.suffix)
-    fig.savefig(tmp)
-    tmp.rename(path)
 
 
 def main() -> int:
@@ -102,7 +77,8 @@ def main() -> int:
               f"{r['fps']:.2f} |")
     print("\nper block:", json.dumps({k: [round(x, 3) for _, x in r["blocks"]] for k, r in results.items()}))
     (OUT / "long_scale.json").write_text(json.dumps({"command": command, "results": results}, indent=1))
-    plot(results, Path(a.plot), f"{a.frames}-frame rendered stop-and-go drive, seed {a.seed}")
+    curves = {f"{name} (ATE {r['ate']:.2f} m)": r["blocks"] for name, r in results.items()}
+    plot_blocks(curves, Path(a.plot), f"{a.frames}-frame rendered stop-and-go drive, seed {a.seed}", BLOCK)
     return 0
 
 

@@ -9,6 +9,7 @@ at the first checkpoint, the run's frames/s, and how the trajectory's scale wand
 against P000's ground truth in the video's order, per block of --block poses, 250 by default).
 
     .venv/bin/python benchmarks/track_memory.py [--frames 10000] [--every 2] [--block 250] [--set scale=direct]
+        [--plot docs/p000_video_scale.png]
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _suite import DATA, step_blocks
+from _suite import DATA, plot_blocks, step_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 P000 = DATA / "tartanair" / "P000"
@@ -95,6 +96,7 @@ def main() -> int:
     ap.add_argument("--block", type=int, default=SCALE_BLOCK, help="poses per block of the scale table")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="a setting of nfvo track (repeatable), e.g. scale=direct")
+    ap.add_argument("--plot", type=Path, help="draw the scale along the run into this PNG (e.g. docs/...png)")
     a = ap.parse_args()
     video = make_video(a.frames)
     out = OUT / "traj.txt"
@@ -135,6 +137,8 @@ def main() -> int:
     scale = scale_along_run(out, a.frames, a.block)
     print("\nscale along the run (median estimated / true step, over the first block's):")
     print(" ".join(f"{b}: {r:.2f}" for b, r in scale))
+    if a.plot:
+        plot_blocks({settings: scale}, a.plot, f"P000 ping-pong video, {a.frames} frames, {settings}", a.block)
     (OUT / "track_memory.json").write_text(json.dumps({"readings": readings, "summary": summary, "scale": scale}, default=float))
     return 0
 

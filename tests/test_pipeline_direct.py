@@ -65,11 +65,11 @@ def test_the_scale_survives_a_stop(stop_and_go):
     # +-50 %, so a median of those few is a draw)
     before, after = (index < stood[0]) & (gt > 0.2), (index > stood[-1]) & (gt > 0.2)
     ratio = est / np.maximum(gt, 1e-9)
-    # measured: 1.007 (1.246 before, 1.255 after)
+    # measured: 0.985 (1.245 before, 1.227 after; 1.007 before the new points' depths were searched)
     assert np.median(ratio[after]) / np.median(ratio[before]) == pytest.approx(1.0, abs=0.02)
-    # standing, the alignment jitters by up to 0.055 of a moving step (0.034 against the latest keyframe's own
-    # points alone: the older keyframes' points, seen at their projections, sample its image a little off)
-    assert est[stood].max() < 0.07 * np.median(est[gt > 0.2])
+    # standing, the alignment jitters by up to 0.024 of a moving step (0.055 with the new points' depths copied
+    # from their neighbours, 0.034 with those alone in the alignment)
+    assert est[stood].max() < 0.05 * np.median(est[gt > 0.2])
 
 
 def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
