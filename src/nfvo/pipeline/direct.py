@@ -369,14 +369,13 @@ class DirectBackend:
         epipolar search in the window's keyframes, else the window's points near it, else the flow of the pair
         that ends here."""
         uv = select_points(pyramid.levels[0][0], block=self.block)  # level 0: the frame at the window's size
-        rho = self._start_depths(uv, T1) if len(uv) else np.zeros(0)
+        rho = self._searched_depths(pyramid, uv, T1, a1) if len(uv) else np.zeros(0)
+        missing = ~np.isfinite(rho)
+        if missing.any():
+            rho[missing] = self._start_depths(uv[missing], T1)
         missing = ~np.isfinite(rho)
         if missing.any():
             rho[missing] = self._flow_depths(uv[missing], evidence, T1)
-        if len(uv):
-            measured = self._searched_depths(pyramid, uv, T1, a1)
-            found = np.isfinite(measured)
-            rho[found] = measured[found]
         keep = np.isfinite(rho) & (rho > 0)
         if not keep.any() and len(self.points.inv_depth):
             # none reached (a turn on the spot shows new ground without parallax): every point starts at the
