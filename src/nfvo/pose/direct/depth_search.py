@@ -23,6 +23,7 @@ import numpy as np
 
 from nfvo.pose.direct.image import BORDER, PATTERN, Pyramid, sample
 from nfvo.pose.direct.residuals import (
+    PhotometricOptions,
     host_pattern,
     pair_terms,
     project,
@@ -53,8 +54,8 @@ class SearchOptions:
     min_length_px: float = 2.0
     iterations: int = 3
     max_rms: float = 12.0
-    huber: float = 9.0
-    grad_scale: float = 50.0
+    huber: float = PhotometricOptions.huber  # the window's robust cost
+    grad_scale: float = PhotometricOptions.grad_scale
     pixel_error: float = 0.2
     noise_floor: float = 1.0
 
