@@ -11,7 +11,7 @@ follows DSO's error model of the match (see :class:`SearchOptions`), so that a c
 
 Why measure rather than copy a new point's depth from its neighbours: points are hosted on high-gradient pixels,
 which lie on depth edges, where the neighbours' depth belongs to the other side. On TartanAir P000 with the
-true motion the copied depths scattered by 10-35 % (median absolute deviation; 1-4 % searched), and frames
+true motion the copied depths scattered by 14-44 % (median absolute deviation; 1-4 % searched), and frames
 aligned against such noisy depths measure their steps short (errors in the regressor), keyframe after keyframe.
 """
 
