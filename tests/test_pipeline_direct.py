@@ -181,3 +181,23 @@ def test_a_new_keyframes_depths_are_measured_along_epipolar_lines_not_copied():
     e_searched = np.median(np.abs(searched[found] / truth[found] - 1))
     e_copied = np.median(np.abs(copied[found] / truth[found] - 1))
     assert e_searched < 0.01 and e_copied > 3 * e_searched, (e_searched, e_copied)
+
+
+@pytest.mark.parametrize("size", [(640, 480), (1241, 376)])
+def test_the_windows_pixel_lengths_do_not_depend_on_the_frontends_working_size(size):
+    """A larger working box changes the frontend only: the window's point spacing and keyframe parallax are pixel
+    lengths of the frame at the default working box, the same fraction of the frame whatever the box (the
+    window's images are those of the default box unless the frontend's are larger)."""
+    from nfvo.geometry.camera import Camera, working_camera
+    from nfvo.pipeline.direct import POINT_BLOCK, DirectBackend
+
+    cam = Camera(0.5 * size[0], 0.5 * size[0], 0.5 * size[0], 0.5 * size[1], *size)
+    reference = working_camera(cam, 640, 240)  # TrackConfig's default working box
+    default_window = working_camera(cam, 640, 480)
+    for box in ((640, 240), (640, 480), (1280, 480)):
+        work = working_camera(cam, *box)
+        backend = DirectBackend(TrackConfig(scale="direct", work_width=box[0], work_height=box[1]), cam, work)
+        window = work if work.width > default_window.width else default_window
+        assert (backend.camera.width, backend.camera.height) == (window.width, window.height)
+        assert backend.px == pytest.approx(window.width / reference.width)
+        assert backend.block == round(POINT_BLOCK * backend.px)

@@ -54,8 +54,12 @@ from nfvo.pose.direct.residuals import host_rays
 KEYFRAMES = 5  # keyframes solved together
 # the window's images fit in this box (DSO's size), at least the frontend's working size: P000's per-pair direction
 # is 12.1 deg at 320x240 and 7.5 at 640x480; KITTI at its full 1241x376 drifts +16.9 %/100 frames, +3.5 at 640x194.
-# The pixel lengths below are the frontend's working pixels.
 WINDOW_SIZE = (640, 480)
+# The pixel lengths below are pixels of the frame shrunk to fit this box (the default working size, where they were
+# chosen), whatever the frontend's working size: a larger working box improves the frontend's motions without
+# changing how densely the window samples points or how often it makes keyframes (at 640x480 in working pixels,
+# 4x the points and twice the keyframes: P000 0-99 ATE 0.023 against 0.011 m, at a third of the frame rate).
+PIXEL_BOX = (640, 240)
 POINT_BLOCK = 12  # px: one point per block at most (~500 on 320x240)
 KEYFRAME_PARALLAX = 8.0  # px: the translational shift of the latest keyframe's points that makes a keyframe
 # fraction of the latest keyframe's points in view below which a frame becomes a keyframe: above the alignment's
@@ -67,7 +71,7 @@ MIN_IN_VIEW = 0.7
 LOST_REASONS = ("no points", "residual too large")
 NEIGHBOURS = 6  # window points whose median inverse depth starts a new point's
 MAX_NEIGHBOUR_PX = 24.0  # px: no start from window points farther than this
-FLOW_STRIDE = 4  # px: the grid of the pair's flow triangulated for points the window's do not reach
+FLOW_STRIDE = 4  # working px: the grid of the pair's flow triangulated for points the window's do not reach
 FLOW_LANDING_PX = 6.0  # px: how near a new point the flow's correspondences must land
 MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational flow to get a depth (1: P000 18 deg)
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
@@ -141,7 +145,7 @@ class DirectBackend:
         self.camera = working_camera(camera, *WINDOW_SIZE)
         if self.camera.width < work_camera.width:
             self.camera = work_camera
-        self.px = self.camera.width / work_camera.width  # window pixels per working pixel
+        self.px = self.camera.width / working_camera(camera, *PIXEL_BOX).width  # window pixels per PIXEL_BOX pixel
         self.block = max(1, int(round(POINT_BLOCK * self.px)))
         self._reset(np.eye(4))
 
