@@ -61,7 +61,7 @@ def test_later_settings_win_and_files_round_trip(tmp_path):
 
 def test_every_preset_is_valid_and_named_in_the_docs():
     text = DOC.read_text()
-    assert presets() == ["paper"]
+    assert presets() == ["direct", "paper"]
     for name in presets():
         load_config([name]).validate()
         assert f"`{name}`" in text
@@ -75,7 +75,7 @@ def test_a_bad_file_says_which(tmp_path):
     bad.write_text("- keep\n")
     with pytest.raises(NfvoError, match="bad.yaml: a config file holds"):
         load_config([str(bad)])
-    with pytest.raises(NfvoError, match="no such config file or preset \\(presets: paper\\)"):
+    with pytest.raises(NfvoError, match="no such config file or preset \\(presets: direct, paper\\)"):
         load_config([str(tmp_path / "missing.yaml")])
 
 

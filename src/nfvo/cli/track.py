@@ -19,8 +19,8 @@ _DIRECT = ("scale", "posenet", "device")
 _PIPELINE = [
     click.option("--config", "config_files", multiple=True, metavar="FILE|PRESET",
                  help=f"Settings from a YAML file of `key: value` lines, or a shipped preset "
-                      f"({', '.join(presets())}; paper = the seed paper's pipeline). Repeatable; every key, its "
-                      "unit and default: docs/CONFIG.md."),
+                      f"({', '.join(presets())}; direct = --scale direct with the frontend at 640x480, paper = the "
+                      "seed paper's pipeline). Repeatable; every key, its unit and default: docs/CONFIG.md."),
     click.option("--set", "config_sets", multiple=True, metavar="KEY=VALUE",
                  help="One setting, after --config and the options below (e.g. --set flow=dis-medium, "
                       "--set work_height=480). Repeatable."),
@@ -30,7 +30,9 @@ _PIPELINE = [
                  show_default=True,
                  help="Step lengths: window = measured against each other through patch depths shared by the "
                       "last frames (the unit is the first step: PoseNet's with --posenet, else 1); gt = the "
-                      "ground truth's (evaluation protocol: needs ground truth); none = unit steps."),
+                      "ground truth's (evaluation protocol: needs ground truth); none = unit steps; direct = every "
+                      "pose from the images themselves, a photometric keyframe window (experimental, slower; "
+                      "--config direct also runs the frontend at 640x480)."),
     click.option("--posenet/--no-posenet", default=_D.posenet, show_default=True,
                  help="Load PoseNet: one more start of the layer, and its first step sets the trajectory's unit "
                       "(roughly metres where PoseNet is right; without it the unit is the first step)."),
