@@ -112,6 +112,8 @@ class PairTerms:
         J: (16, n, K) dr/d of the host's state block (v, w, a, b), then the target's (None without
             Jacobians); zero where invalid.
         J_rho: (n, K) dr/d rho, grey levels x metres.
+        linearisation: without Jacobians, what :func:`with_jacobians` builds them from (the warp and the
+            target's samples), so that a trial step is sampled once whether or not it is accepted.
     """
 
     r: np.ndarray
@@ -119,6 +121,7 @@ class PairTerms:
     grad_sq: np.ndarray
     J: np.ndarray | None = None
     J_rho: np.ndarray | None = None
+    linearisation: tuple | None = None
 
     @property
     def J_host(self) -> np.ndarray:
@@ -148,8 +151,14 @@ def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.
     T_th = inverse(T_wt) @ T_wh
     P = warp(xbar, inv_depth, T_th)
     r, valid, grad_sq, It, ok, scale, centred = warped_residuals(camera, target, P, host_I, host_ok, aff_h, aff_t)
-    if not jacobians:
-        return PairTerms(r, valid, grad_sq)
+    terms = PairTerms(r, valid, grad_sq, linearisation=(camera, T_th, P, It, ok, scale, centred, inv_depth))
+    return with_jacobians(terms) if jacobians else terms
+
+
+def with_jacobians(terms: PairTerms) -> PairTerms:
+    """``terms`` (from :func:`pair_terms` without Jacobians) with their Jacobians, from the same samples."""
+    camera, T_th, P, It, ok, scale, centred, inv_depth = terms.linearisation
+    r, valid = terms.r, terms.valid
     P0, P1 = P[..., 0], P[..., 1]
     z = np.where(ok, P[..., 2], 1.0)
     # dr/dP = (j0, j1, j2) = (g_u fx/P2, g_v fy/P2, -(g_u fx P0 + g_v fy P1)/P2^2), zero where invalid
@@ -169,7 +178,7 @@ def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.
     J[:6] = (-se3_adjoint(T_th).T @ J[8:14].reshape(6, -1)).reshape((6,) + r.shape)
     J[6], J[7] = -J[14], -scale * J[15]
     t = T_th[:3, 3]
-    return PairTerms(r, valid, grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
+    return PairTerms(r, valid, terms.grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
 
 
 def warped_residuals(camera: Camera, target: np.ndarray, P: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,

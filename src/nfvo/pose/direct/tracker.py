@@ -19,6 +19,7 @@ from nfvo.pose.direct.residuals import (
     pair_terms,
     retract,
     robust_weights,
+    with_jacobians,
 )
 
 
@@ -112,8 +113,8 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
 
 
 def _lm(key, target, level, T, a, opts: AlignOptions):
-    """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps). A trial is sampled with its Jacobians,
-    so that an accepted one is linearised without sampling again."""
+    """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps). A trial is sampled once: an accepted
+    one is linearised from the same samples."""
     energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
     damping, accepted = opts.damping, 0
     for _ in range(opts.max_iterations):
@@ -124,7 +125,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             damping *= 10.0
             continue
         T_new, a_new = retract(T, step[:6])[0], a + step[6:]
-        terms = _terms(key, target, level, T_new, a_new)
+        terms = _terms(key, target, level, T_new, a_new, jacobians=False)
         trial = _evaluate(key, target, level, T_new, a_new, opts, False, active, terms)[0]
         if not np.isfinite(trial) or trial >= energy:
             damping *= 4.0
@@ -133,7 +134,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
             continue
         decrease = (energy - trial) / max(energy, 1e-300)
         T, a, accepted, damping = T_new, a_new, accepted + 1, max(damping / 3.0, 1e-10)
-        energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True, None, terms)
+        energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True, None, with_jacobians(terms))
         if decrease < opts.tolerance:
             break
     return T, a, accepted

@@ -28,6 +28,7 @@ from nfvo.pose.direct.residuals import (
     pair_terms,
     retract,
     robust_weights,
+    with_jacobians,
 )
 
 SCALE_STIFFNESS = 1e6  # a held step length enters a prior this much stiffer than the prior's own information
@@ -261,8 +262,8 @@ def _apply(state: _State, dc: np.ndarray, dp: np.ndarray, gauge: Gauge) -> _Stat
 def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, prior: Prior | None,
               opts: DirectOptions) -> tuple[_State, int, _Eval]:
     """Levenberg-Marquardt on one pyramid level; the state, the accepted steps, and its evaluation (normal
-    equations and fresh active rows). A trial is sampled with its Jacobians, so that an accepted one is
-    linearised without sampling again."""
+    equations and fresh active rows). A trial is sampled once: an accepted one is linearised from the same
+    samples."""
     hosts = _hosts(window, level)
     current = _evaluate(window, hosts, state, level, opts, prior, True)
     damping, accepted = opts.damping, 0
@@ -276,7 +277,7 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
             damping *= 10.0
             continue
         trial_state = _apply(state, B @ dc, dp, gauge)
-        pairs = _pairs(window, hosts, trial_state, level, True)
+        pairs = _pairs(window, hosts, trial_state, level, False)
         trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active, pairs)
         if not np.isfinite(trial.energy) or trial.energy >= current.energy:
             damping *= 4.0
@@ -285,6 +286,7 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
             continue
         decrease = (current.energy - trial.energy) / max(current.energy, 1e-300)
         state, accepted, damping = trial_state, accepted + 1, max(damping / 3.0, 1e-10)
+        pairs = [(h, t, idx, with_jacobians(terms)) for h, t, idx, terms in pairs]
         current = _evaluate(window, hosts, state, level, opts, prior, True, None, pairs)
         if decrease < opts.tolerance:
             break
