@@ -22,7 +22,7 @@ from nfvo.pose.direct import (
     solve_window,
 )
 from nfvo.pose.direct.linalg import NormalEquations, marginalize, schur_solve
-from nfvo.pose.direct.residuals import host_pattern, pair_terms, retract
+from nfvo.pose.direct.residuals import host_pattern, pair_terms, retract, with_jacobians
 from nfvo.synth.camera_paths import make_path
 from nfvo.synth.render import render
 from nfvo.synth.scenes import make_scene
@@ -131,6 +131,10 @@ def test_jacobians_match_finite_differences(slope):
         np.testing.assert_allclose(terms.J_target[i], num_t, atol=1e-4 * np.abs(num_t).max())
     num_rho = (residuals(T_h, T_t, a_h, a_t, rho + eps) - residuals(T_h, T_t, a_h, a_t, rho - eps)) / (2 * eps)
     np.testing.assert_allclose(terms.J_rho, num_rho, atol=1e-4 * np.abs(num_rho).max())
+    # a trial sampled without Jacobians and linearised once accepted: the same numbers, bit for bit
+    later = with_jacobians(pair_terms(cam, target.levels[0], xbar, I, ok, rho, T_h, T_t, a_h, a_t, False))
+    for a, b in ((terms.r, later.r), (terms.J, later.J), (terms.J_rho, later.J_rho)):
+        assert np.array_equal(a, b)
 
 
 # ------------------------------------------------------------------------------------------ rendered window
