@@ -216,12 +216,14 @@ def test_the_windows_pixel_lengths_do_not_depend_on_the_frontends_working_size(s
     lengths of the frame at the default working box, the same fraction of the frame whatever the box (the
     window's images are those of the default box unless the frontend's are larger)."""
     from nfvo.geometry.camera import Camera, working_camera
-    from nfvo.pipeline.direct import POINT_BLOCK, DirectBackend
+    from nfvo.pipeline.direct import PIXEL_BOX, POINT_BLOCK, WINDOW_SIZE, DirectBackend
 
+    default = TrackConfig()
+    assert PIXEL_BOX == (default.work_width, default.work_height)  # where the pixel lengths were chosen
     cam = Camera(0.5 * size[0], 0.5 * size[0], 0.5 * size[0], 0.5 * size[1], *size)
-    reference = working_camera(cam, 640, 240)  # TrackConfig's default working box
-    default_window = working_camera(cam, 640, 480)
-    for box in ((640, 240), (640, 480), (1280, 480)):
+    reference = working_camera(cam, *PIXEL_BOX)
+    default_window = working_camera(cam, *WINDOW_SIZE)
+    for box in (PIXEL_BOX, (640, 480), (1280, 480)):
         work = working_camera(cam, *box)
         backend = DirectBackend(TrackConfig(scale="direct", work_width=box[0], work_height=box[1]), cam, work)
         window = work if work.width > default_window.width else default_window
