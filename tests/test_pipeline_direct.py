@@ -97,6 +97,53 @@ def test_the_scale_survives_a_stop(stop_and_go, monkeypatch):
     assert np.median(standing) < 0.05
 
 
+def test_a_new_keyframes_searched_depths_match_the_depth_maps(stop_and_go, monkeypatch):
+    """The depths a new keyframe's points take from the epipolar search against the rendered depth maps, at the
+    window's scale (the median over the window's older points seen from the new keyframe): few wrong ones. The
+    longest baseline's match alone, unconfirmed by another keyframe, was wrong for a fifth of them, and from the
+    braking on for nearly all (too near, up to 15 times)."""
+    import nfvo.pipeline.direct as direct
+
+    seq = open_sequence(stop_and_go, stop=60)
+    add, searched = direct.DirectBackend._add_keyframe, direct.DirectBackend._searched_depths
+    frame, ratios, keyframe = [], [], []
+
+    def true_inv_depth(backend, uv):
+        depth = seq[frame[-1]].depth
+        s = depth.shape[1] / backend.camera.width
+        u = np.clip(np.rint((uv[:, 0] + 0.5) * s - 0.5).astype(int), 0, depth.shape[1] - 1)
+        v = np.clip(np.rint((uv[:, 1] + 0.5) * s - 0.5).astype(int), 0, depth.shape[0] - 1)
+        return 1.0 / depth[v, u]
+
+    def adding(self, index, *args):
+        frame.append(index)
+        return add(self, index, *args)
+
+    def recorded(self, pyramid, uv, T1, a1):
+        rho = searched(self, pyramid, uv, T1, a1)
+        X = self._points_in(T1)
+        X = X[X[:, 2] > 0]
+        seen = self.camera.to_pixels(X[:, :2] / X[:, 2:])
+        inside = (seen >= 0).all(1) & (seen[:, 0] < self.camera.width - 1) & (seen[:, 1] < self.camera.height - 1)
+        scale = np.median(1.0 / X[inside, 2] / true_inv_depth(self, seen[inside]))
+        ok = np.isfinite(rho)
+        ratios.extend(rho[ok] / true_inv_depth(self, uv[ok]) / scale)
+        keyframe.extend([frame[-1]] * int(ok.sum()))
+        return rho
+
+    monkeypatch.setattr(direct.DirectBackend, "_add_keyframe", adding)
+    monkeypatch.setattr(direct.DirectBackend, "_searched_depths", recorded)
+    _poses(seq, TrackConfig(flow="groundtruth", scale="direct"))
+    ratios, keyframe = np.array(ratios), np.array(keyframe)
+    assert len(ratios) > 500
+    # one scale per keyframe: its pose's (at braking the alignment's pose puts the searched depths 0.76-0.85 of
+    # the window's); the wrong matches stand out from it
+    medians = {k: np.median(ratios[keyframe == k]) for k in np.unique(keyframe)}
+    assert 0.67 < min(medians.values()) and max(medians.values()) < 1.5  # unconfirmed: up to 15
+    own = ratios / np.array([medians[k] for k in keyframe])
+    assert (np.abs(np.log(own)) > 0.2).mean() < 0.06  # 0.027; unconfirmed: 0.21
+
+
 def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
     from nfvo.pipeline import track as track_module
 

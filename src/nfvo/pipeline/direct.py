@@ -81,6 +81,9 @@ SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points
 # covers 0 .. SEARCH_RANGE times the window's 98th-percentile inverse depth
 SEARCH_MAX_REL_STD = 0.05
 SEARCH_RANGE = 2.0
+# ... and another keyframe's search must agree with it to this many standard deviations: the longest baseline's
+# match alone was a wrong one, too near, for most of the searched points of a long drive
+SEARCH_AGREE = 3.0
 LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's direction 7.5 -> 7.9 deg)
 # the window's solve: level 0 only, at most 6 LM iterations, as DSO's backend (three levels of 10 drifted KITTI's
 # scale +22.7 %/100 frames, this +3.5, in half the time); a final RMS up to 20 grey levels still counts (KITTI's
@@ -354,18 +357,25 @@ class DirectBackend:
     def _searched_depths(self, pyramid, uv: np.ndarray, T1: np.ndarray, a1: np.ndarray) -> np.ndarray:
         """Inverse depths (N,) of the new keyframe's pixels uv (N, 2) at pose T1 (4, 4, T_wc) with affine a1 (2,),
         measured along their epipolar lines in the window's keyframes (:func:`search_inverse_depths`), each from
-        the keyframe that measures it most precisely; NaN where none measures it to SEARCH_MAX_REL_STD."""
+        the keyframe that measures it most precisely; NaN where none measures it to SEARCH_MAX_REL_STD or, with
+        two keyframes or more in the window, where no other keyframe's search agrees with it to SEARCH_AGREE
+        standard deviations."""
         rho_pos = self.points.inv_depth[self.points.inv_depth > 0]
-        out, std = np.full(len(uv), np.nan), np.full(len(uv), np.inf)
         if not len(rho_pos):
-            return out
+            return np.full(len(uv), np.nan)
         rho_max = SEARCH_RANGE * float(np.percentile(rho_pos, 98))
-        for k, f in enumerate(self.keyframes):
-            s = search_inverse_depths(pyramid, uv, T1, a1, f.pyramid, self.poses[k], self.affine[k], rho_max)
-            better = s.std < std
-            out[better], std[better] = s.inv_depth[better], s.std[better]
-        out[std > SEARCH_MAX_REL_STD * out] = np.nan
-        return out
+        found = [search_inverse_depths(pyramid, uv, T1, a1, f.pyramid, self.poses[k], self.affine[k], rho_max)
+                 for k, f in enumerate(self.keyframes)]
+        rho = np.array([s.inv_depth for s in found])  # (keyframes, N)
+        std = np.array([s.std for s in found])
+        best = std.argmin(0)
+        cols = np.arange(len(uv))
+        out, out_std = rho[best, cols], std[best, cols]
+        if len(found) > 1:
+            others = np.arange(len(found))[:, None] != best[None]
+            agree = others & (np.abs(rho - out) <= SEARCH_AGREE * np.hypot(std, out_std))
+            out = np.where(agree.any(0), out, np.nan)
+        return np.where(out_std <= SEARCH_MAX_REL_STD * out, out, np.nan)
 
     def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
         """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest
