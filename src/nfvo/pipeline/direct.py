@@ -357,9 +357,9 @@ class DirectBackend:
     def _searched_depths(self, pyramid, uv: np.ndarray, T1: np.ndarray, a1: np.ndarray) -> np.ndarray:
         """Inverse depths (N,) of the new keyframe's pixels uv (N, 2) at pose T1 (4, 4, T_wc) with affine a1 (2,),
         measured along their epipolar lines in the window's keyframes (:func:`search_inverse_depths`), each from
-        the keyframe that measures it most precisely; NaN where none measures it to SEARCH_MAX_REL_STD or, with
-        two keyframes or more in the window, where no other keyframe's search agrees with it to SEARCH_AGREE
-        standard deviations."""
+        the keyframe that measures it most precisely; NaN where none measures it to SEARCH_MAX_REL_STD, and where
+        other keyframes' searches measure it but none agrees with it to SEARCH_AGREE standard deviations (a point
+        only one keyframe measures keeps that measure)."""
         rho_pos = self.points.inv_depth[self.points.inv_depth > 0]
         if not len(rho_pos):
             return np.full(len(uv), np.nan)
@@ -371,10 +371,10 @@ class DirectBackend:
         best = std.argmin(0)
         cols = np.arange(len(uv))
         out, out_std = rho[best, cols], std[best, cols]
-        if len(found) > 1:
-            others = np.arange(len(found))[:, None] != best[None]
-            agree = others & (np.abs(rho - out) <= SEARCH_AGREE * np.hypot(std, out_std))
-            out = np.where(agree.any(0), out, np.nan)
+        others = np.arange(len(found))[:, None] != best[None]
+        agree = others & (np.abs(rho - out) <= SEARCH_AGREE * np.hypot(std, out_std))
+        contradicted = (others & np.isfinite(rho)).any(0) & ~agree.any(0)
+        out = np.where(contradicted, np.nan, out)
         return np.where(out_std <= SEARCH_MAX_REL_STD * out, out, np.nan)
 
     def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
