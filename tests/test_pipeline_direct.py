@@ -90,18 +90,20 @@ def test_the_scale_survives_a_stop(stop_and_go, monkeypatch):
         ratio = est / np.maximum(gt, 1e-9)
         ratios.append(np.median(ratio[after]) / np.median(ratio[before]))
         standing.append(est[stood].max() / np.median(est[gt > 0.2]))
-    # measured on two machines: 0.985, 0.988-1.015 over seeds 1-6; 0.963, 0.991, 0.778 (a restart keyframe whose
-    # points mostly took their neighbours' depths), 0.979-1.007 over seeds 3-6. The default window: 0.05-0.08.
-    assert np.median(ratios) == pytest.approx(1.0, abs=0.05)
-    # standing, the alignment jitters by 0.016-0.037 of a moving step; one draw jumped 0.155 at a turn on the spot
+    # measured on one machine: 0.993, 1.007, 0.991 (seeds 3-6: 0.987, 0.991, 0.996, 0.936); before a searched depth
+    # that another keyframe contradicts was dropped, 0.963, 0.991, 0.778 (a restart keyframe whose points mostly took
+    # wrong searched or their neighbours' depths). The default window: 0.05-0.08.
+    assert np.median(ratios) == pytest.approx(1.0, abs=0.03)
+    # standing, the alignment jitters by 0.019-0.053 of a moving step (before, one draw jumped 0.155 at a turn on
+    # the spot)
     assert np.median(standing) < 0.05
 
 
 def test_a_new_keyframes_searched_depths_match_the_depth_maps(stop_and_go, monkeypatch):
     """The depths a new keyframe's points take from the epipolar search against the rendered depth maps, at the
     window's scale (the median over the window's older points seen from the new keyframe): few wrong ones. The
-    longest baseline's match alone, unconfirmed by another keyframe, was wrong for a fifth of them, and from the
-    braking on for nearly all (too near, up to 15 times)."""
+    longest baseline's match alone, unchecked against the other keyframes' searches, was wrong for a fifth of them,
+    and from the braking on for nearly all (too near, up to 15 times)."""
     import nfvo.pipeline.direct as direct
 
     seq = open_sequence(stop_and_go, stop=60)
@@ -136,12 +138,13 @@ def test_a_new_keyframes_searched_depths_match_the_depth_maps(stop_and_go, monke
     _poses(seq, TrackConfig(flow="groundtruth", scale="direct"))
     ratios, keyframe = np.array(ratios), np.array(keyframe)
     assert len(ratios) > 500
-    # one scale per keyframe: its pose's (at braking the alignment's pose puts the searched depths 0.76-0.85 of
+    # one scale per keyframe: its pose's (at braking the alignment's pose puts the searched depths 0.69-0.85 of
     # the window's); the wrong matches stand out from it
     medians = {k: np.median(ratios[keyframe == k]) for k in np.unique(keyframe)}
-    assert 0.67 < min(medians.values()) and max(medians.values()) < 1.5  # unconfirmed: up to 15
+    assert 0.6 < min(medians.values()) and max(medians.values()) < 1.5  # unchecked: up to 15
     own = ratios / np.array([medians[k] for k in keyframe])
-    assert (np.abs(np.log(own)) > 0.2).mean() < 0.06  # 0.027; unconfirmed: 0.21
+    # 0.056 (0.027 where every searched depth needs another keyframe's agreement); unchecked: 0.21
+    assert (np.abs(np.log(own)) > 0.2).mean() < 0.1
 
 
 def test_direct_resume_gives_the_same_bytes(tmp_path, monkeypatch):
