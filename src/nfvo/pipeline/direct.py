@@ -77,12 +77,14 @@ MIN_PARALLAX_PX = 3.0  # px: a first-pair pixel needs this much translational fl
 MIN_HOSTED = 100  # points the first keyframe needs; with fewer (a standing camera) the camera only turns
 SLOW_PARALLAX_PX = 1.0  # px: the first keyframe's parallax where too few points have MIN_PARALLAX_PX
 # a new keyframe's point takes the inverse depth its epipolar search measures where the search's standard
-# deviation is at most this fraction of it (0.1 let KITTI drift +13.7 %/100 frames, 0.05 +0.2); the search
-# covers 0 .. SEARCH_RANGE times the window's 98th-percentile inverse depth
+# deviation is at most this fraction of it (chosen on KITTI before the check below: 0.1 drifted +13.7 %/100
+# frames, 0.05 +0.2; with the check 0.05, 0.1 and 0.2 all drift +12-17); the search covers 0 .. SEARCH_RANGE
+# times the window's 98th-percentile inverse depth
 SEARCH_MAX_REL_STD = 0.05
 SEARCH_RANGE = 2.0
-# ... and another keyframe's search must agree with it to this many standard deviations: the longest baseline's
-# match alone was a wrong one, too near, for most of the searched points of a long drive
+# ... and is dropped where other keyframes' searches measure the point too but none agrees with it to this many
+# standard deviations (on P000 with its depth maps 87 % of such contradicted depths were off by over 20 %, 3 % of
+# the confirmed ones; unchecked, a long drive's searched depths were mostly too near, up to 26 times)
 SEARCH_AGREE = 3.0
 LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's direction 7.5 -> 7.9 deg)
 # the window's solve: level 0 only, at most 6 LM iterations, as DSO's backend (three levels of 10 drifted KITTI's
