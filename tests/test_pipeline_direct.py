@@ -111,11 +111,11 @@ def test_a_new_keyframes_searched_depths_match_the_depth_maps(stop_and_go, monke
     frame, ratios, keyframe = [], [], []
 
     def true_inv_depth(backend, uv):
+        """The depth map's inverse depth at the window's pixels uv (N, 2), through the frames' own camera."""
         depth = seq[frame[-1]].depth
-        s = depth.shape[1] / backend.camera.width
-        u = np.clip(np.rint((uv[:, 0] + 0.5) * s - 0.5).astype(int), 0, depth.shape[1] - 1)
-        v = np.clip(np.rint((uv[:, 1] + 0.5) * s - 0.5).astype(int), 0, depth.shape[0] - 1)
-        return 1.0 / depth[v, u]
+        at = np.rint(seq.camera.to_pixels(backend.camera.to_calibrated(uv))).astype(int)
+        at = np.clip(at, 0, [depth.shape[1] - 1, depth.shape[0] - 1])
+        return 1.0 / depth[at[:, 1], at[:, 0]]
 
     def adding(self, index, *args):
         frame.append(index)
