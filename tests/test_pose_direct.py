@@ -277,6 +277,29 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
 
 
+def test_no_point_is_hosted_next_to_a_clipped_pixel():
+    """A clipped region (a sky at 255) removes the points within SATURATION_RADIUS of it and no others."""
+    from nfvo.pose.direct.image import SATURATED, SATURATION_RADIUS
+
+    img = np.random.default_rng(5).uniform(20.0, 230.0, (120, 160))
+    clipped = img.copy()
+    clipped[:40, 60:110] = 255.0
+    before = select_points(img, block=8, relative=0.0)  # threshold min_gradient alone: the same on both images
+    after = select_points(clipped, block=8, relative=0.0)
+    reach = SATURATION_RADIUS
+    near = (before[:, 1] < 40 + reach + 8) & (before[:, 0] > 60 - reach - 8) & (before[:, 0] < 110 + reach + 8)
+    far = {tuple(p) for p in before[~near]}
+    assert far <= {tuple(p) for p in after}  # untouched away from the region
+    u, v = after[:, 0], after[:, 1]
+    gap = np.maximum(np.maximum(60 - u, u - 109), v - 39)  # Chebyshev distance to the clipped block
+    assert (gap > reach).all() and len(after) < len(before)
+    assert ((clipped >= SATURATED)[v.astype(int), u.astype(int)] == 0).all()
+    # the same region just below the clipping level keeps every point the texture gives it
+    dim = img.copy()
+    dim[:40, 60:110] = SATURATED - 1.0
+    assert len(select_points(dim, block=8, relative=0.0)) > len(after)
+
+
 # ------------------------------------------------------------------------------------------ degenerate inputs
 
 

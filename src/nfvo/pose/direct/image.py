@@ -20,6 +20,12 @@ from nfvo.geometry.camera import Camera
 # DSO's 8-pixel residual pattern, (du, dv) pixels of the level it is used on: a sparse diamond of radius 2
 PATTERN = np.array([[0, -2], [-1, -1], [1, -1], [-2, 0], [0, 0], [2, 0], [-1, 1], [0, 2]], np.float64)
 BORDER = 3.0  # pixels: a sample needs its bilinear cell and the gradient's central differences inside the image
+# A clipped pixel does not follow the affine brightness model (an exposure change leaves it at the top of the
+# range): no point is hosted within SATURATION_RADIUS pixels (the pattern's reach and its bilinear cell) of a pixel
+# at SATURATED grey levels or above. On KITTI's sky-lit frames: ATE 0.166 -> 0.121 m, drift +13.7 -> +10.5 %/100
+# frames (medians of seven draws; decisions.md).
+SATURATED = 250.0
+SATURATION_RADIUS = 3
 
 
 @dataclass(frozen=True)
@@ -87,7 +93,8 @@ def select_points(gray: np.ndarray, block: int = 8, min_gradient: float = 8.0,
     """High-gradient pixels, at most one per ``block`` x ``block`` cell (DSO's pixel selector, one level).
 
     A cell keeps its strongest pixel when |grad I| (central differences, grey levels/px) exceeds both
-    ``min_gradient`` and ``relative`` times the median of the whole image (the texture's own level).
+    ``min_gradient`` and ``relative`` times the median of the whole image (the texture's own level) and no pixel
+    within :data:`SATURATION_RADIUS` of it is clipped (at :data:`SATURATED` grey levels or above).
 
     Returns:
         (N, 2) float64 integer pixel centres (u, v), at least ``BORDER + 2`` pixels inside the image (the
@@ -106,4 +113,12 @@ def select_points(gray: np.ndarray, block: int = 8, min_gradient: float = 8.0,
     keep = np.take_along_axis(cells, best[..., None], -1)[..., 0] > threshold
     rows, cols = np.nonzero(keep)
     k = best[rows, cols]
-    return np.stack([cols * block + k % block, rows * block + k // block], axis=1).astype(np.float64)
+    uv = np.stack([cols * block + k % block, rows * block + k // block], axis=1)
+    clipped = img >= SATURATED
+    if clipped.any():
+        import cv2
+
+        reach = np.ones((2 * SATURATION_RADIUS + 1,) * 2, np.uint8)
+        near = cv2.dilate(clipped.astype(np.uint8), reach)
+        uv = uv[near[uv[:, 1], uv[:, 0]] == 0]
+    return uv.astype(np.float64)
