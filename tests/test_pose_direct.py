@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.linalg import LinAlgError
 
 from nfvo.geometry import Camera, rotation_angle, so3_exp
 from nfvo.pose.direct import (
@@ -277,6 +278,37 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
 
 
+@pytest.mark.parametrize("gain, refused", [(0.45, False), (0.25, True)])
+def test_align_frame_refuses_a_gain_beyond_its_bound(desk, gain, refused):
+    """A frame 0.45 times as bright as the keyframe aligns; one 0.25 times (log gain -1.39, past the bound of
+    1.2) converges too, but the alignment refuses it and hands back the start."""
+    key, new = 2, 3
+    hosted = desk["host"] == key
+    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][key], np.zeros(2), build_pyramid(desk["images"][new] * gain + 5, CAM),
+                         desk["poses"][new])
+    assert result.success is not refused
+    assert result.reason == ("brightness change too large" if refused else "")
+    if refused:
+        np.testing.assert_array_equal(result.T_wc, desk["poses"][new])
+    else:
+        assert result.affine[0] == pytest.approx(np.log(gain), abs=0.05)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_radiance_undoes_the_composed_affine_brightness(seed):
+    """An image recorded with brightness ``inner`` against one recorded with ``outer`` against the radiance L:
+    undoing their composition gives L back, and undoing ``outer`` alone gives exp(a_i) L + b_i."""
+    from nfvo.pose.direct.residuals import compose_affine, radiance
+
+    rng = np.random.default_rng(seed)
+    L = rng.uniform(0.0, 255.0, (6, 7))
+    outer, inner = rng.normal([0.0, 0.0], [0.5, 20.0], (2, 2))
+    image = np.exp(outer[0]) * (np.exp(inner[0]) * L + inner[1]) + outer[1]
+    np.testing.assert_allclose(radiance(image, compose_affine(outer, inner)), L, atol=1e-9)
+    np.testing.assert_allclose(radiance(image, outer), np.exp(inner[0]) * L + inner[1], atol=1e-9)
+
+
 def test_no_point_is_hosted_next_to_a_clipped_pixel():
     """A clipped region (a sky at 255) removes the points within SATURATION_RADIUS of it and no others."""
     from nfvo.pose.direct.image import SATURATED, SATURATION_RADIUS
@@ -315,6 +347,25 @@ def test_textureless_images_fail_cleanly(desk):
                          desk["poses"][2], np.zeros(2), build_pyramid(flat, CAM), desk["poses"][3])
     assert not result.success and np.isfinite(result.T_wc).all() and np.isfinite(result.rms)
     np.testing.assert_array_equal(result.T_wc, desk["poses"][3])
+
+
+def test_non_finite_images_fail_cleanly(desk):
+    """A target with NaN intensities: the window solve and the alignment end as failures, not exceptions."""
+    poses, rho = _perturbed_start(desk)
+    images = [im.astype(np.float64) for im in desk["images"]]
+    images[3][40:80, 50:120] = np.nan
+    sol = solve_window(_window(desk, images, poses, rho), Gauge(0, (1, float(_steps(desk["poses"])[0]))))
+    assert not sol.success and np.isfinite(sol.poses).all()
+    hosted = desk["host"] == 2
+    result = align_frame(build_pyramid(desk["images"][2], CAM), desk["uv"][hosted], desk["rho"][hosted],
+                         desk["poses"][2], np.zeros(2), build_pyramid(images[3], CAM), desk["poses"][3])
+    assert not result.success and np.isfinite(result.T_wc).all()
+
+
+def test_schur_solve_refuses_non_finite_equations():
+    eq = NormalEquations(np.eye(2), np.array([np.nan, 0.0]), np.zeros((2, 1)), np.ones(1), np.zeros(1))
+    with pytest.raises(LinAlgError):
+        schur_solve(eq)
 
 
 def test_zero_baseline_fails_cleanly(desk):

@@ -40,13 +40,15 @@ def schur_solve(eq: NormalEquations, damping: float = 0.0) -> tuple[np.ndarray, 
     Returns:
         (dc (C,), dp (N,)).
     Raises:
-        scipy.linalg.LinAlgError: the damped reduced camera system is not positive definite.
+        scipy.linalg.LinAlgError: the damped reduced camera system is not positive definite, or not finite.
     """
     D = eq.H_pp * (1.0 + damping) + damping * ABS_DAMPING
     H = eq.H_cc + np.diag(damping * (np.diag(eq.H_cc) + ABS_DAMPING))
     HcpDinv = eq.H_cp / D
     S = H - HcpDinv @ eq.H_cp.T
     rhs = -(eq.g_c - HcpDinv @ eq.g_p)
+    if not (np.isfinite(S).all() and np.isfinite(rhs).all()):
+        raise LinAlgError("non-finite normal equations")
     dc = cho_solve(cho_factor(0.5 * (S + S.T)), rhs)
     dp = -(eq.g_p + eq.H_cp.T @ dc) / D
     return dc, dp
