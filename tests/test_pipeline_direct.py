@@ -221,16 +221,10 @@ def test_a_frame_is_aligned_to_every_window_point_in_view_of_the_latest_keyframe
     np.testing.assert_allclose(ref_rho, np.concatenate([1 / X1[seen, 2], 1 / Z[41:]]), rtol=1e-12)
 
 
-def test_a_new_keyframes_depths_are_measured_along_epipolar_lines_not_copied():
-    """Rendered hand-held frames with exact poses (T_wc), the window holding the first frame's points at their
-    rendered depths: the new keyframe's points that the search accepts match the new frame's rendered depth
-    (median error under 1 %; 0.26 % measured on 41 % of them), several times closer than the neighbours' median
-    that would start them otherwise (1.08 %)."""
-    from types import SimpleNamespace
-
+def _desk_pair():
+    """Two rendered hand-held frames over a desk, 2 frames apart (~0.2 m), at 320x240: the camera, their
+    camera-to-world poses T0, T1 (metres) and their views (image, depth)."""
     from nfvo.geometry.camera import Camera
-    from nfvo.pipeline.direct import LEVELS, DirectBackend
-    from nfvo.pose.direct import Points, build_pyramid, select_points
     from nfvo.synth.camera_paths import make_path
     from nfvo.synth.render import render
     from nfvo.synth.scenes import make_scene
@@ -241,7 +235,20 @@ def test_a_new_keyframes_depths_are_measured_along_epipolar_lines_not_copied():
     path = make_path("handheld", 40, 4, speed=0.1, stretches=False)
     scene = make_scene("desk", path.poses[:, :3, 3], np.random.default_rng(4), len(bank), path.focus)
     T0, T1 = path.poses[10], path.poses[12]
-    views = [render(scene, bank, cam, T, psf=1.0) for T in (T0, T1)]
+    return cam, T0, T1, [render(scene, bank, cam, T, psf=1.0) for T in (T0, T1)]
+
+
+def test_a_new_keyframes_depths_are_measured_along_epipolar_lines_not_copied():
+    """Rendered hand-held frames with exact poses (T_wc), the window holding the first frame's points at their
+    rendered depths: the new keyframe's points that the search accepts match the new frame's rendered depth
+    (median error under 1 %; 0.26 % measured on 41 % of them), several times closer than the neighbours' median
+    that would start them otherwise (1.08 %)."""
+    from types import SimpleNamespace
+
+    from nfvo.pipeline.direct import LEVELS, DirectBackend
+    from nfvo.pose.direct import Points, build_pyramid, select_points
+
+    cam, T0, T1, views = _desk_pair()
     backend = DirectBackend(TrackConfig(scale="direct"), cam, cam)
     backend.camera, backend.px = cam, 1.0  # the window at the rendered size
     uv0 = select_points(views[0].image, block=8)
@@ -288,20 +295,10 @@ def test_a_new_keyframe_keeps_its_radiance_and_hands_back_its_recorded_brightnes
     window's solve, and the (a, b) it hands back for the next frame's start is the recorded one composed back."""
     from types import SimpleNamespace
 
-    from nfvo.geometry.camera import Camera
     from nfvo.pipeline.direct import LEVELS, DirectBackend
     from nfvo.pose.direct import Points, build_pyramid, select_points
-    from nfvo.synth.camera_paths import make_path
-    from nfvo.synth.render import render
-    from nfvo.synth.scenes import make_scene
-    from nfvo.synth.textures import make_bank
 
-    cam = Camera(240.0, 240.0, 159.5, 119.5, 320, 240)
-    bank = make_bank(3, n=8, data_dir=None)
-    path = make_path("handheld", 40, 4, speed=0.1, stretches=False)
-    scene = make_scene("desk", path.poses[:, :3, 3], np.random.default_rng(4), len(bank), path.focus)
-    T0, T1 = path.poses[10], path.poses[12]
-    views = [render(scene, bank, cam, T, psf=1.0) for T in (T0, T1)]
+    cam, T0, T1, views = _desk_pair()
     backend = DirectBackend(TrackConfig(scale="direct"), cam, cam)
     backend.camera, backend.px = cam, 1.0  # the window at the rendered size
     uv0 = select_points(views[0].image, block=8)
