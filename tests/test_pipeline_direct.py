@@ -288,35 +288,3 @@ def test_the_windows_pixel_lengths_do_not_depend_on_the_frontends_working_size(s
         assert backend.px == pytest.approx(window.width / reference.width)
         assert backend.block == round(POINT_BLOCK * backend.px)
 
-
-def test_a_new_keyframe_keeps_its_radiance_and_hands_back_its_recorded_brightness():
-    """A frame recorded at 0.7 times the brightness plus 12 grey levels becomes a keyframe: it keeps the image with
-    that affine brightness undone (the rendered radiance), its own (a, b) starts at 0 and stays near it through the
-    window's solve, and the (a, b) it hands back for the next frame's start is the recorded one composed back."""
-    from types import SimpleNamespace
-
-    from nfvo.pipeline.direct import LEVELS, DirectBackend
-    from nfvo.pose.direct import Points, build_pyramid, select_points
-
-    cam, T0, T1, views = _desk_pair()
-    backend = DirectBackend(TrackConfig(scale="direct"), cam, cam)
-    backend.camera, backend.px = cam, 1.0  # the window at the rendered size
-    uv0 = select_points(views[0].image, block=8)
-    z0 = views[0].depth[uv0[:, 1].astype(int), uv0[:, 0].astype(int)]
-    seen = np.isfinite(z0)
-    backend.keyframes = [SimpleNamespace(index=0, pyramid=build_pyramid(views[0].image, cam, LEVELS))]
-    backend.poses, backend.affine = T0[None].copy(), np.zeros((1, 2))
-    backend.points = Points(np.zeros(int(seen.sum()), int), uv0[seen], 1 / z0[seen])
-    gain, offset = 0.7, 12.0
-    recorded = (views[1].image.astype(np.float64) * gain + offset).astype(np.float32)
-    evidence = SimpleNamespace(nf=SimpleNamespace(flow=None))
-    T, a, solved = backend._add_keyframe(12, evidence, recorded, T1, np.array([np.log(gain), offset]))
-    assert solved
-    np.testing.assert_allclose(backend.keyframes[1].pyramid.levels[0][0], views[1].image, atol=1e-3)
-    # the renderer's own contrast drifts by ~1 %/frame (texture level of detail): loose bounds on (a, b)
-    assert abs(backend.affine[1, 0]) < 0.05 and abs(backend.affine[1, 1]) < 3.0
-    assert a[0] == pytest.approx(np.log(gain) + backend.affine[1, 0], abs=1e-12)
-    level = float(np.mean(views[1].image))
-    assert np.exp(a[0]) * level + a[1] == pytest.approx(gain * level + offset, abs=1.5)
-    hosted = backend.points.uv[backend.points.host == 1]
-    assert len(hosted) and {tuple(p) for p in hosted} <= {tuple(p) for p in select_points(views[1].image, block=backend.block)}

@@ -295,20 +295,6 @@ def test_align_frame_refuses_a_gain_beyond_its_bound(desk, gain, refused):
         assert result.affine[0] == pytest.approx(np.log(gain), abs=0.05)
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_radiance_undoes_the_composed_affine_brightness(seed):
-    """An image recorded with brightness ``inner`` against one recorded with ``outer`` against the radiance L:
-    undoing their composition gives L back, and undoing ``outer`` alone gives exp(a_i) L + b_i."""
-    from nfvo.pose.direct.residuals import compose_affine, radiance
-
-    rng = np.random.default_rng(seed)
-    L = rng.uniform(0.0, 255.0, (6, 7))
-    outer, inner = rng.normal([0.0, 0.0], [0.5, 20.0], (2, 2))
-    image = np.exp(outer[0]) * (np.exp(inner[0]) * L + inner[1]) + outer[1]
-    np.testing.assert_allclose(radiance(image, compose_affine(outer, inner)), L, atol=1e-9)
-    np.testing.assert_allclose(radiance(image, outer), np.exp(inner[0]) * L + inner[1], atol=1e-9)
-
-
 def test_no_point_is_hosted_next_to_a_clipped_pixel():
     """A clipped region (a sky at 255) removes the points within SATURATION_RADIUS of it and no others."""
     from nfvo.pose.direct.image import SATURATED, SATURATION_RADIUS

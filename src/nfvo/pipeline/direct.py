@@ -4,9 +4,7 @@ Every frame is aligned photometrically to the latest keyframe with every window 
 :func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the
 previous step length. A frame becomes a keyframe once the latest keyframe's points have moved
 :data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or a stop makes none), or once
-fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe keeps its image with the affine brightness its
-alignment measured undone (its radiance, in the first keyframe's brightness; its own (a, b) then start at 0), and
-hosts points on its strongest-gradient pixels
+fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
 (:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their epipolar lines in the
 window's keyframes where that is precise (DSO's immature-point search,
 :func:`nfvo.pose.direct.depth_search.search_inverse_depths`), else started from the window's points seen from
@@ -51,7 +49,7 @@ from nfvo.pose.direct import (
     solve_window,
 )
 from nfvo.pose.direct.depth_search import search_inverse_depths
-from nfvo.pose.direct.residuals import compose_affine, host_rays, radiance
+from nfvo.pose.direct.residuals import host_rays
 
 KEYFRAMES = 5  # keyframes solved together
 # the window's images fit in this box (DSO's size), at least the frontend's working size: P000's per-pair direction
@@ -139,7 +137,7 @@ class _Pending:
 @dataclasses.dataclass
 class _Keyframe:
     index: int  # the frame's position in the sequence
-    pyramid: object  # its images at the window's size (level 0's intensity is the frame's radiance)
+    pyramid: object  # its images at the window's size (level 0's intensity is the frame itself)
 
 
 class DirectBackend:
@@ -194,8 +192,7 @@ class DirectBackend:
         if pair.policy in ("static", "pure-rotation"):
             step = 0.0
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
-        gray = self._image(evidence.image1)
-        target = build_pyramid(gray, self.camera, LEVELS)
+        target = build_pyramid(self._image(evidence.image1), self.camera, LEVELS)
         kf = len(self.keyframes) - 1
         uv_ref, rho_ref = self._reference(kf)
         res = align_frame(self.keyframes[kf].pyramid, uv_ref, rho_ref, self.poses[kf], self.affine[kf], target,
@@ -206,7 +203,7 @@ class DirectBackend:
         # the keyframe is out of view, hosts nothing or no longer matches: a new one starts afresh from the guess
         lost = not res.success and (res.reason in LOST_REASONS or res.reason.startswith("too few points"))
         if lost or (res.success and self._needs_keyframe(kf, T1)):
-            T1, a1, solved = self._add_keyframe(pair.index1, evidence, gray, T1, a1)
+            T1, a1, solved = self._add_keyframe(pair.index1, evidence, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
         self.T, self.a_last = T1, a1
@@ -382,15 +379,12 @@ class DirectBackend:
         out = np.where(contradicted, np.nan, out)
         return np.where(out_std <= SEARCH_MAX_REL_STD * out, out, np.nan)
 
-    def _add_keyframe(self, index: int, evidence, gray: np.ndarray, T1: np.ndarray, a1: np.ndarray):
-        """Host points in the new keyframe (``gray``: the frame at the window's size, aligned at pose T1 with
-        affine brightness a1), solve the window, marginalise the oldest keyframe past KEYFRAMES; returns (T1, a1)
-        after the solve and whether it succeeded. The keyframe keeps its image with a1 undone (its radiance), its
-        own (a, b) starting at 0. A point's start: its epipolar search in the window's keyframes, else the
-        window's points near it, else the flow of the pair that ends here."""
-        pyramid = build_pyramid(radiance(gray, a1).astype(np.float32), self.camera, LEVELS)
-        recorded, a1 = a1, np.zeros(2)
-        uv = select_points(pyramid.levels[0][0], block=self.block, recorded=gray)
+    def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
+        """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest
+        keyframe past KEYFRAMES; returns (T1, a1) after the solve and whether it succeeded. A point's start: its
+        epipolar search in the window's keyframes, else the window's points near it, else the flow of the pair
+        that ends here."""
+        uv = select_points(pyramid.levels[0][0], block=self.block)  # level 0: the frame at the window's size
         rho = self._searched_depths(pyramid, uv, T1, a1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
@@ -426,7 +420,7 @@ class DirectBackend:
             self.keyframes.pop(0)
             self.poses, self.affine, self.points = window.poses, window.affine, window.points
             self.gauge_step = None
-        return self.poses[-1].copy(), compose_affine(recorded, self.affine[-1]), bool(sol.success)
+        return self.poses[-1].copy(), self.affine[-1].copy(), bool(sol.success)
 
     def _gauge(self) -> Gauge:
         return Gauge(0, None if self.gauge_step is None else (1, self.gauge_step))

@@ -89,13 +89,12 @@ def sample(planes: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray
 
 
 def select_points(gray: np.ndarray, block: int = 8, min_gradient: float = 8.0,
-                  relative: float = 1.5, recorded: np.ndarray | None = None) -> np.ndarray:
+                  relative: float = 1.5) -> np.ndarray:
     """High-gradient pixels, at most one per ``block`` x ``block`` cell (DSO's pixel selector, one level).
 
     A cell keeps its strongest pixel when |grad I| (central differences, grey levels/px) exceeds both
     ``min_gradient`` and ``relative`` times the median of the whole image (the texture's own level) and no pixel
-    within :data:`SATURATION_RADIUS` of it is clipped (at :data:`SATURATED` grey levels or above) in ``recorded``
-    (gray's shape; default: gray itself), the image as the camera gave it where gray has been rescaled.
+    within :data:`SATURATION_RADIUS` of it is clipped (at :data:`SATURATED` grey levels or above).
 
     Returns:
         (N, 2) float64 integer pixel centres (u, v), at least ``BORDER + 2`` pixels inside the image (the
@@ -115,7 +114,7 @@ def select_points(gray: np.ndarray, block: int = 8, min_gradient: float = 8.0,
     rows, cols = np.nonzero(keep)
     k = best[rows, cols]
     uv = np.stack([cols * block + k % block, rows * block + k // block], axis=1)
-    clipped = (img if recorded is None else np.asarray(recorded)) >= SATURATED
+    clipped = img >= SATURATED
     if clipped.any():
         import cv2
 

@@ -181,18 +181,6 @@ def with_jacobians(terms: PairTerms) -> PairTerms:
     return PairTerms(r, valid, terms.grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
 
 
-def radiance(image: np.ndarray, affine: np.ndarray) -> np.ndarray:
-    """The common radiance L (image's shape, grey levels) of an image recorded with affine brightness
-    ``affine`` (a, b): the image is exp(a) L + b, so L = (I - b) exp(-a)."""
-    return (np.asarray(image, np.float64) - affine[1]) * np.exp(-affine[0])
-
-
-def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """(2,) the (a, b) of an image against the radiance L where ``inner`` (a, b) is its brightness against an
-    image whose own is ``outer`` against L: exp(a_o) (exp(a_i) L + b_i) + b_o."""
-    return np.array([outer[0] + inner[0], outer[1] + np.exp(outer[0]) * inner[1]])
-
-
 def warped_residuals(camera: Camera, target: np.ndarray, P: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
                      aff_h: np.ndarray, aff_t: np.ndarray):
     """The residuals of host intensities host_I (grey levels; valid where host_ok) against the target's planes
