@@ -28,7 +28,7 @@ class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
     an RMS of at most 15 grey levels, and a gain within exp(+-1.2) of the start's (DSO's tracker bound): on a
     textureless view the gain and the offset trade against each other without bound, and no exposure change
-    from one frame to the next comes near it (at most exp(0.21) from the start on the suite with the preset)."""
+    from one frame to the next comes near it (at most exp(0.73) from the start on the suite with the preset)."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
