@@ -278,23 +278,6 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
 
 
-@pytest.mark.parametrize("gain, refused", [(0.45, False), (0.25, True)])
-def test_align_frame_refuses_a_gain_beyond_its_bound(desk, gain, refused):
-    """A frame 0.45 times as bright as the keyframe aligns; one 0.25 times (log gain -1.39, past the bound of
-    1.2) converges too, but the alignment refuses it and hands back the start."""
-    key, new = 2, 3
-    hosted = desk["host"] == key
-    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
-                         desk["poses"][key], np.zeros(2), build_pyramid(desk["images"][new] * gain + 5, CAM),
-                         desk["poses"][new])
-    assert result.success is not refused
-    assert result.reason == ("brightness change too large" if refused else "")
-    if refused:
-        np.testing.assert_array_equal(result.T_wc, desk["poses"][new])
-    else:
-        assert result.affine[0] == pytest.approx(np.log(gain), abs=0.05)
-
-
 def test_no_point_is_hosted_next_to_a_clipped_pixel():
     """A clipped region (a sky at 255) removes the points within SATURATION_RADIUS of it and no others."""
     from nfvo.pose.direct.image import SATURATED, SATURATION_RADIUS

@@ -26,13 +26,10 @@ from nfvo.pose.direct.residuals import (
 @dataclass(frozen=True)
 class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
-    an RMS of at most 15 grey levels, and a gain within exp(+-1.2) of the start's (DSO's tracker bound): on a
-    textureless view the gain and the offset trade against each other without bound, and no exposure change
-    from one frame to the next comes near it (at most exp(0.73) from the start on the suite with the preset)."""
+    an RMS of at most 15 grey levels."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
-    max_log_gain: float = 1.2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,8 +105,6 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
         reason = "pose not observed (no texture)"
     elif rms > opts.max_rms:
         reason = "residual too large"
-    elif abs(a[0] - a_start[0]) > opts.max_log_gain:
-        reason = "brightness change too large"
     if reason:
         return AlignResult(T_wc=T_start, affine=a_start, rms=rms, valid_fraction=valid_fraction,
                            iterations=tuple(iterations), success=False, reason=reason)
