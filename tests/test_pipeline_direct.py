@@ -287,4 +287,3 @@ def test_the_windows_pixel_lengths_do_not_depend_on_the_frontends_working_size(s
         assert (backend.camera.width, backend.camera.height) == (window.width, window.height)
         assert backend.px == pytest.approx(window.width / reference.width)
         assert backend.block == round(POINT_BLOCK * backend.px)
-
