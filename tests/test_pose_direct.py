@@ -12,6 +12,7 @@ from scipy.linalg import LinAlgError
 
 from nfvo.geometry import Camera, rotation_angle, so3_exp
 from nfvo.pose.direct import (
+    AlignOptions,
     DirectOptions,
     DirectWindow,
     Gauge,
@@ -276,6 +277,38 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     level = float(np.mean(desk["images"][key]))
     assert np.exp(result.affine[0]) * level + result.affine[1] == pytest.approx(1.1 * level + 5, abs=1.0)
     assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
+
+
+@pytest.mark.parametrize("shift", [0.5, 1.5])
+def test_a_sub_pixel_shift_of_real_texture_is_aligned_without_the_interpolations_bias(shift):
+    """Keyframe and frame made alike from a real frame at twice the size (2x2 averages), the frame's taken
+    ``shift`` pixels over, points on a fronto-parallel plane so that the true warp is that shift everywhere:
+    aligned from 0.2 px off, the shift comes back to 0.025 px. Unsmoothed, the bilinear samples of the frame lose
+    contrast against the keyframe's pixel-centred ones and the fit leaves +0.043 px (+0.012 with the pyramids'
+    smoothing), its gain exp(-0.020)."""
+    import cv2
+
+    from conftest import shared_path
+
+    big = cv2.imread(str(shared_path("tartanair", "P000", "image_left", "000050_left.png")), cv2.IMREAD_GRAYSCALE)
+    big = big.astype(np.float32)
+    H, W = big.shape[0] // 2 - 2, big.shape[1] // 2 - 2
+    dx = int(2 * shift)
+
+    def halved(offset):
+        return cv2.resize(big[:2 * H, offset:offset + 2 * W], (W, H), interpolation=cv2.INTER_AREA)
+
+    cam = Camera(0.6 * W, 0.6 * W, (W - 1) / 2, (H - 1) / 2, W, H)
+    key = halved(0)
+    uv = select_points(key, block=8)
+    truth = np.eye(4)
+    truth[0, 3] = shift / cam.fx  # inverse depth 1: the scene moves shift px to the left
+    start = truth.copy()
+    start[0, 3] += 0.2 / cam.fx
+    result = align_frame(build_pyramid(key, cam), uv, np.ones(len(uv)), np.eye(4), np.zeros(2),
+                         build_pyramid(halved(dx), cam), start, np.zeros(2), AlignOptions(levels=1))
+    assert result.success, result.reason
+    assert abs(result.T_wc[0, 3] - truth[0, 3]) * cam.fx < 0.025
 
 
 def test_no_point_is_hosted_next_to_a_clipped_pixel():

@@ -137,7 +137,8 @@ class _Pending:
 @dataclasses.dataclass
 class _Keyframe:
     index: int  # the frame's position in the sequence
-    pyramid: object  # its images at the window's size (level 0's intensity is the frame itself)
+    gray: np.ndarray  # the frame at the window's size, as recorded
+    pyramid: object  # its images (level 0: the frame smoothed, build_pyramid)
 
 
 class DirectBackend:
@@ -192,7 +193,8 @@ class DirectBackend:
         if pair.policy in ("static", "pure-rotation"):
             step = 0.0
         predicted = self.T @ discrete_from_velocity(step * pair.V, pair.Omega)[0]
-        target = build_pyramid(self._image(evidence.image1), self.camera, LEVELS)
+        gray = self._image(evidence.image1)
+        target = build_pyramid(gray, self.camera, LEVELS)
         kf = len(self.keyframes) - 1
         uv_ref, rho_ref = self._reference(kf)
         res = align_frame(self.keyframes[kf].pyramid, uv_ref, rho_ref, self.poses[kf], self.affine[kf], target,
@@ -203,7 +205,7 @@ class DirectBackend:
         # the keyframe is out of view, hosts nothing or no longer matches: a new one starts afresh from the guess
         lost = not res.success and (res.reason in LOST_REASONS or res.reason.startswith("too few points"))
         if lost or (res.success and self._needs_keyframe(kf, T1)):
-            T1, a1, solved = self._add_keyframe(pair.index1, evidence, target, T1, a1)
+            T1, a1, solved = self._add_keyframe(pair.index1, evidence, gray, target, T1, a1)
             info.update(keyframe=True, solved=solved)
         moved = float(np.linalg.norm(T1[:3, 3] - self.T[:3, 3]))
         self.T, self.a_last = T1, a1
@@ -261,7 +263,7 @@ class DirectBackend:
         keep = np.isfinite(rho)
         if keep.sum() < MIN_HOSTED or pair.policy != "solved":
             return False
-        self.keyframes = [_Keyframe(pair.index0, build_pyramid(gray, self.camera, LEVELS))]
+        self.keyframes = [_Keyframe(pair.index0, gray, build_pyramid(gray, self.camera, LEVELS))]
         self.poses, self.affine = self.T[None].copy(), np.zeros((1, 2))
         self.points = Points(np.zeros(int(keep.sum()), np.int64), uv[keep], rho[keep])
         return True
@@ -379,12 +381,12 @@ class DirectBackend:
         out = np.where(contradicted, np.nan, out)
         return np.where(out_std <= SEARCH_MAX_REL_STD * out, out, np.nan)
 
-    def _add_keyframe(self, index: int, evidence, pyramid, T1: np.ndarray, a1: np.ndarray):
-        """Host points in the new keyframe (``pyramid``: its images), solve the window, marginalise the oldest
-        keyframe past KEYFRAMES; returns (T1, a1) after the solve and whether it succeeded. A point's start: its
-        epipolar search in the window's keyframes, else the window's points near it, else the flow of the pair
-        that ends here."""
-        uv = select_points(pyramid.levels[0][0], block=self.block)  # level 0: the frame at the window's size
+    def _add_keyframe(self, index: int, evidence, gray: np.ndarray, pyramid, T1: np.ndarray, a1: np.ndarray):
+        """Host points in the new keyframe (``gray``: the frame at the window's size, where the points are chosen;
+        ``pyramid``: its images), solve the window, marginalise the oldest keyframe past KEYFRAMES; returns (T1,
+        a1) after the solve and whether it succeeded. A point's start: its epipolar search in the window's
+        keyframes, else the window's points near it, else the flow of the pair that ends here."""
+        uv = select_points(gray, block=self.block)
         rho = self._searched_depths(pyramid, uv, T1, a1) if len(uv) else np.zeros(0)
         missing = ~np.isfinite(rho)
         if missing.any():
@@ -399,7 +401,7 @@ class DirectBackend:
             rho = np.where(keep, rho, np.median(self.points.inv_depth))
             keep = np.isfinite(rho) & (rho > 0)
         k = len(self.keyframes)
-        self.keyframes.append(_Keyframe(index, pyramid))
+        self.keyframes.append(_Keyframe(index, gray, pyramid))
         self.poses = np.concatenate([self.poses, T1[None]])
         self.affine = np.concatenate([self.affine, a1[None]])
         self.points = Points(np.concatenate([self.points.host, np.full(int(keep.sum()), k)]),
@@ -431,7 +433,7 @@ class DirectBackend:
         prior = None if self.prior is None else {
             "frames": list(self.prior.frames), "H": self.prior.H.tolist(), "g": self.prior.g.tolist(),
             "poses0": self.prior.poses0.tolist(), "affine0": self.prior.affine0.tolist()}
-        return {"keyframes": [{"index": f.index, "gray": _encode(f.pyramid.levels[0][0])} for f in self.keyframes],
+        return {"keyframes": [{"index": f.index, "gray": _encode(f.gray)} for f in self.keyframes],
                 "poses": self.poses.tolist(), "affine": self.affine.tolist(),
                 "points": {"host": p.host.tolist(), "uv": p.uv.tolist(), "inv_depth": p.inv_depth.tolist()},
                 "prior": prior, "gauge_step": self.gauge_step, "T": self.T.tolist(), "moving_step": self.moving_step,
@@ -444,7 +446,7 @@ class DirectBackend:
         self.keyframes, self._ref_key = [], None
         for f in state["keyframes"]:
             gray = _decode(f["gray"])
-            self.keyframes.append(_Keyframe(f["index"], build_pyramid(gray, self.camera, LEVELS)))
+            self.keyframes.append(_Keyframe(f["index"], gray, build_pyramid(gray, self.camera, LEVELS)))
         self.poses = np.array(state["poses"], np.float64).reshape(-1, 4, 4)
         self.affine = np.array(state["affine"], np.float64).reshape(-1, 2)
         p = state["points"]

@@ -26,6 +26,12 @@ BORDER = 3.0  # pixels: a sample needs its bilinear cell and the gradient's cent
 # frames (medians of seven draws; decisions.md).
 SATURATED = 250.0
 SATURATION_RADIUS = 3
+# px: the Gaussian every pyramid's level 0 is smoothed by. A point's pattern is sampled at whole pixels of its host
+# and bilinearly between pixels of its target, which averages the target's texture down by an amount that depends
+# on the sub-pixel position: an alignment then fits a gain below the truth and a shift off it (half a pixel on P000's
+# rendered texture: gain exp(-0.020), shift +0.043 px; smoothed by 0.5 px, exp(-0.018) and +0.012 px), and the
+# window's per-pair direction and rotation carry that error (decisions.md).
+SMOOTHING = 0.5
 
 
 @dataclass(frozen=True)
@@ -52,12 +58,14 @@ def level_camera(camera: Camera, level: int, width: int, height: int) -> Camera:
 
 
 def build_pyramid(gray: np.ndarray, camera: Camera, n_levels: int = 3) -> Pyramid:
-    """The pyramid of a grey image (H, W), grey levels 0-255, of a camera with those intrinsics."""
+    """The pyramid of a grey image (H, W), grey levels 0-255, of a camera with those intrinsics: level 0 is the
+    image smoothed by a Gaussian of :data:`SMOOTHING` px."""
     import cv2
 
     img = np.ascontiguousarray(gray, np.float32)
     if img.shape != (camera.height, camera.width):
         raise ValueError(f"image {img.shape} does not match the camera's {camera.height}x{camera.width}")
+    img = cv2.GaussianBlur(img, (0, 0), SMOOTHING)
     levels, cameras = [], []
     for lv in range(n_levels):
         if lv:
