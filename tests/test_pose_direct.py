@@ -23,6 +23,7 @@ from nfvo.pose.direct import (
     select_points,
     solve_window,
 )
+from nfvo.pose.direct.image import BORDER, sample
 from nfvo.pose.direct.linalg import NormalEquations, marginalize, schur_solve
 from nfvo.pose.direct.residuals import host_pattern, pair_terms, retract, with_jacobians
 from nfvo.synth.camera_paths import make_path
@@ -102,11 +103,13 @@ def _check_recovered(sol, desk):
 @pytest.mark.parametrize("slope", [(2.0, 0.7), (-0.6, 1.8)])
 def test_jacobians_match_finite_differences(slope):
     """On a linear ramp, bilinear sampling and central-difference gradients are exact, so the analytic
-    Jacobians of every state must equal central finite differences of the residuals."""
+    Jacobians of every state must equal central finite differences of the residuals (sampled from float64 planes:
+    the pyramid's float32 would round them to ~1e-5 grey levels, above a difference of 1e-6)."""
     cam = Camera(80.0, 80.0, 47.5, 35.5, 96, 72)
     v, u = np.mgrid[0:72, 0:96].astype(np.float64)
     host = build_pyramid(128 + 40 * np.sin(0.21 * u + 0.13 * v), cam, 1)
     target = build_pyramid(60 + slope[0] * u + slope[1] * v, cam, 1)
+    target = dataclasses.replace(target, levels=tuple(level.astype(np.float64) for level in target.levels))
     rng = np.random.default_rng(0)
     uv = np.stack([rng.uniform(20, 76, 12), rng.uniform(20, 52, 12)], 1)
     xbar, I, ok = host_pattern(host, 0, uv)
@@ -382,3 +385,23 @@ def test_zero_baseline_fails_cleanly(desk):
     assert not sol.success and sol.reason
     for value in (sol.poses, sol.affine, sol.inv_depth, sol.rms):
         assert np.isfinite(value).all()
+
+
+def test_sampling_float32_planes_matches_a_float64_bilinear_gather():
+    """``sample`` on the pyramid's float32 planes against bilinear interpolation written out in float64, to the
+    float32 rounding of values and positions; positions within BORDER of the edge are invalid and zero."""
+    rng = np.random.default_rng(3)
+    planes = (rng.random((3, 40, 60)) * 255).astype(np.float32)
+    u, v = rng.uniform(-2, 62, (50, 8)), rng.uniform(-2, 42, (50, 8))
+    values, valid = sample(planes, u, v)
+    inside = (u >= BORDER) & (u <= 59 - BORDER) & (v >= BORDER) & (v <= 39 - BORDER)
+    assert np.array_equal(valid, inside) and values.dtype == np.float64
+    assert np.all(values[:, ~valid] == 0)
+    u0, v0 = np.floor(u[valid]).astype(int), np.floor(v[valid]).astype(int)
+    fu, fv = u[valid] - u0, v[valid] - v0
+    p = planes.astype(np.float64)
+    exact = (p[:, v0, u0] * (1 - fu) * (1 - fv) + p[:, v0, u0 + 1] * fu * (1 - fv)
+             + p[:, v0 + 1, u0] * (1 - fu) * fv + p[:, v0 + 1, u0 + 1] * fu * fv)
+    # float32 positions are good to ~2e-6 px here, and a plane changes at most 255 per px
+    np.testing.assert_allclose(values[:, valid], exact, atol=2e-3)
+    assert np.abs(values[:, valid] - exact).max() > 0  # rounded, not exact: the test sees the float32 path

@@ -2,7 +2,8 @@
 a gradient-based point selector.
 
 Sampling is the solver's inner loop (every residual of every LM trial): it runs through torch's ``grid_sample``
-on float64 planes, the same bilinear interpolation as a numpy gather to 1e-11 and about 5x faster.
+on float32 planes, about 5x faster than a numpy gather and 1.5-2x faster than on float64 planes (the positions'
+float32 rounding, 2e-5 px at 640 px, moves a sample by 1e-3 grey levels at a gradient of 50 per px).
 
 A pyramid level l halves level l-1 with ``cv2.pyrDown`` (5x5 Gaussian, then every other pixel from pixel 0), so
 level-l pixel (u, v) sits at level-0 pixel 2^l (u, v): its intrinsics are fx/2^l, fy/2^l, cx/2^l, cy/2^l (not
@@ -39,7 +40,7 @@ class Pyramid:
     """Coarse-to-fine images of one frame.
 
     Attributes:
-        levels: per level l, (3, H_l, W_l) float64 planes: intensity in grey levels 0-255, then d/du and d/dv
+        levels: per level l, (3, H_l, W_l) float32 planes: intensity in grey levels 0-255, then d/du and d/dv
             in grey levels per level-l pixel (central differences).
         cameras: per level, the pinhole intrinsics of that level's pixels.
     """
@@ -70,13 +71,14 @@ def build_pyramid(gray: np.ndarray, camera: Camera, n_levels: int = 3) -> Pyrami
     for lv in range(n_levels):
         if lv:
             img = cv2.pyrDown(img)
-        levels.append(np.stack([img, np.gradient(img, axis=1), np.gradient(img, axis=0)]).astype(np.float64))
+        levels.append(np.stack([img, np.gradient(img, axis=1), np.gradient(img, axis=0)]))
         cameras.append(level_camera(camera, lv, img.shape[1], img.shape[0]))
     return Pyramid(tuple(levels), tuple(cameras))
 
 
 def sample(planes: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples of (C, H, W) float64 planes at pixels (u, v) of any shape S.
+    """Bilinear samples of (C, H, W) planes (float32 as :func:`build_pyramid` makes them, or float64) at pixels
+    (u, v) of any shape S, computed in the planes' precision.
 
     Returns:
         values (C, *S) float64 (zero where invalid) and valid (*S,) bool: finite positions at least
@@ -86,13 +88,15 @@ def sample(planes: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray
 
     C, H, W = planes.shape
     valid = (u >= BORDER) & (u <= W - 1 - BORDER) & (v >= BORDER) & (v <= H - 1 - BORDER)
-    grid = np.empty(u.shape + (2,))  # grid_sample's coordinates: -1 and 1 at the outer pixels' centres
-    grid[..., 0] = np.where(valid, u, BORDER) * (2.0 / (W - 1)) - 1.0
-    grid[..., 1] = np.where(valid, v, BORDER) * (2.0 / (H - 1)) - 1.0
+    grid = np.empty(u.shape + (2,), planes.dtype)  # grid_sample's coordinates: -1 and 1 at the outer pixels' centres
+    for axis, x, size in ((0, u, W), (1, v, H)):
+        x = np.where(valid, x, BORDER)
+        x *= 2.0 / (size - 1)
+        np.subtract(x, 1.0, out=grid[..., axis], casting="same_kind")
     out = torch.nn.functional.grid_sample(torch.from_numpy(planes)[None], torch.from_numpy(grid.reshape(1, 1, -1, 2)),
                                           mode="bilinear", align_corners=True)
-    values = out[0, :, 0].numpy().reshape((C,) + u.shape)
-    values[:, ~valid] = 0.0
+    values = out[0, :, 0].numpy().astype(np.float64).reshape((C,) + u.shape)
+    values *= valid
     return values, valid
 
 

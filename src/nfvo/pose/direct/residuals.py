@@ -30,6 +30,18 @@ MIN_SCALED_DEPTH = 1e-6  # P2 = rho Z_t: a warped point this close to (or behind
 MAX_LOG_GAIN = 10.0
 
 
+# A rejected Levenberg-Marquardt step is retried at 4x the damping. While the damping is far below the curvature it
+# hardly changes the step (KITTI's alignments: 7-8 retries from 1e-5 to 1e-1 of the diagonal, the same step each
+# time), and a step within this fraction of the one just rejected is rejected again without sampling it.
+SAME_STEP = 0.1
+
+
+def same_step(step: np.ndarray, rejected: np.ndarray | None) -> bool:
+    """Whether a damped step (any shape) lies within :data:`SAME_STEP` of its length from the step just rejected
+    (None: none was)."""
+    return rejected is not None and bool(np.linalg.norm(step - rejected) <= SAME_STEP * np.linalg.norm(rejected))
+
+
 def retract(T_wc: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """Poses (F, 4, 4) moved by right perturbations xi (F, 6) = (v, w): (R exp([w]x), t + R v)."""
     T = np.array(T_wc, np.float64, copy=True).reshape(-1, 4, 4)
@@ -211,12 +223,17 @@ def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber:
     Returns:
         weights (w_g min(1, huber/|r|)) and costs, both of r's shape.
     """
-    w_g = grad_scale**2 / (grad_scale**2 + grad_sq)
+    w_g = grad_sq + grad_scale**2
+    np.divide(grad_scale**2, w_g, out=w_g)
     a = np.abs(r)
-    inlier = a <= huber
-    cost = np.where(inlier, 0.5 * r * r, huber * (a - 0.5 * huber)) * w_g
-    weight = np.where(inlier, 1.0, huber / np.maximum(a, huber)) * w_g
-    return np.where(valid, weight, 0.0), np.where(valid, cost, 2.5 * huber * huber)
+    m = np.minimum(a, huber)
+    cost = a - 0.5 * m  # times m: r^2 / 2 inside the threshold, huber (|r| - huber / 2) beyond
+    cost *= m
+    cost *= w_g
+    weight = huber / np.maximum(a, huber)
+    weight *= w_g
+    weight *= valid
+    return weight, np.where(valid, cost, 2.5 * huber * huber)
 
 
 def active_rows(terms: list[PairTerms], factor: float, floor: float) -> list[np.ndarray]:

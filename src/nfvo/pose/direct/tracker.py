@@ -19,6 +19,7 @@ from nfvo.pose.direct.residuals import (
     pair_terms,
     retract,
     robust_weights,
+    same_step,
     with_jacobians,
 )
 
@@ -116,7 +117,7 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
     """Levenberg-Marquardt on one level: (T_wc, affine, accepted steps). A trial is sampled once: an accepted
     one is linearised from the same samples."""
     energy, _, _, _, H, g, active = _evaluate(key, target, level, T, a, opts, True)
-    damping, accepted = opts.damping, 0
+    damping, accepted, rejected = opts.damping, 0, None
     for _ in range(opts.max_iterations):
         A = H + np.diag(damping * (np.diag(H) + 1e-6))
         if not (np.isfinite(A).all() and np.isfinite(g).all()):
@@ -126,10 +127,15 @@ def _lm(key, target, level, T, a, opts: AlignOptions):
         except LinAlgError:
             damping *= 10.0
             continue
-        T_new, a_new = retract(T, step[:6])[0], a + step[6:]
-        terms = _terms(key, target, level, T_new, a_new, jacobians=False)
-        trial = _evaluate(key, target, level, T_new, a_new, opts, False, active, terms)[0]
-        if not np.isfinite(trial) or trial >= energy:
+        if same_step(step, rejected):  # the step just sampled and rejected: rejected again, unsampled
+            accept = False
+        else:
+            T_new, a_new = retract(T, step[:6])[0], a + step[6:]
+            terms = _terms(key, target, level, T_new, a_new, jacobians=False)
+            trial = _evaluate(key, target, level, T_new, a_new, opts, False, active, terms)[0]
+            accept = bool(np.isfinite(trial) and trial < energy)
+            rejected = None if accept else step
+        if not accept:
             damping *= 4.0
             if damping > 1e8:
                 break

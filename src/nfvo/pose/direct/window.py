@@ -28,6 +28,7 @@ from nfvo.pose.direct.residuals import (
     pair_terms,
     retract,
     robust_weights,
+    same_step,
     with_jacobians,
 )
 
@@ -266,7 +267,7 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
     samples."""
     hosts = _hosts(window, level)
     current = _evaluate(window, hosts, state, level, opts, prior, True)
-    damping, accepted = opts.damping, 0
+    damping, accepted, rejected = opts.damping, 0, None
     for _ in range(opts.max_iterations):
         B = _gauge_basis(state, gauge)
         eq = current.eq
@@ -276,10 +277,16 @@ def _lm_level(window: DirectWindow, state: _State, level: int, gauge: Gauge, pri
         except LinAlgError:
             damping *= 10.0
             continue
-        trial_state = _apply(state, B @ dc, dp, gauge)
-        pairs = _pairs(window, hosts, trial_state, level, False)
-        trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active, pairs)
-        if not np.isfinite(trial.energy) or trial.energy >= current.energy:
+        step = np.concatenate([dc, dp])
+        if same_step(step, rejected):  # the step just sampled and rejected: rejected again, unsampled
+            accept = False
+        else:
+            trial_state = _apply(state, B @ dc, dp, gauge)
+            pairs = _pairs(window, hosts, trial_state, level, False)
+            trial = _evaluate(window, hosts, trial_state, level, opts, prior, False, current.active, pairs)
+            accept = bool(np.isfinite(trial.energy) and trial.energy < current.energy)
+            rejected = None if accept else step
+        if not accept:
             damping *= 4.0
             if damping > 1e8:
                 break
