@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
+from nfvo.geometry.lie import rotation_angle
 from nfvo.pose.direct.image import Pyramid
 from nfvo.pose.direct.residuals import (
     FRAME_DOF,
@@ -23,14 +24,31 @@ from nfvo.pose.direct.residuals import (
     with_jacobians,
 )
 
+# The pose is observed where its normal equations, scaled to a unit diagonal, have no eigenvalue below this: the
+# scaling keeps the trajectory's unit out of the test (TUM's rotating camera, its inverse depths at 1e4-1e6 per
+# unit, had translation blocks 1e12 times its rotation blocks; unscaled, 75 of 149 frames failed as unobserved).
+# Scaled, the suite's aligned frames have at least 0.006 (TUM), 0.016 (P000), 0.096 (KITTI).
+MIN_OBSERVED = 1e-6
+
+
+def _observed(H: np.ndarray) -> bool:
+    """Whether a (6, 6) pose block of the normal equations determines every direction of the pose."""
+    d = np.diag(H)
+    if not (np.isfinite(H).all() and d.min() > 0):
+        return False
+    s = 1.0 / np.sqrt(d)
+    return bool(np.linalg.eigvalsh(H * np.outer(s, s))[0] > MIN_OBSERVED)
+
 
 @dataclass(frozen=True)
 class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
-    an RMS of at most 15 grey levels."""
+    an RMS of at most 15 grey levels, and (where ``max_rotation_change`` is set, degrees) a rotation at most that
+    far from the start's."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
+    max_rotation_change: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,10 +120,13 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
         reason = "non-finite pose"
     elif valid_fraction < opts.min_valid_fraction:
         reason = "too few points inside the new frame"
-    elif np.linalg.eigvalsh(H[:6, :6])[0] <= 1e-12 * max(np.trace(H[:6, :6]), 1e-300):
+    elif not _observed(H[:6, :6]):
         reason = "pose not observed (no texture)"
     elif rms > opts.max_rms:
         reason = "residual too large"
+    elif opts.max_rotation_change is not None and np.degrees(
+            rotation_angle(T_start[:3, :3].T @ T[:3, :3])) > opts.max_rotation_change:
+        reason = "rotation far from the start's"
     if reason:
         return AlignResult(T_wc=T_start, affine=a_start, rms=rms, valid_fraction=valid_fraction,
                            iterations=tuple(iterations), success=False, reason=reason)
