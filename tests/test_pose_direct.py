@@ -282,6 +282,43 @@ def test_align_frame_recovers_a_perturbed_pose(desk):
     assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
 
 
+def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None = None):
+    """The alignment of frame 3 to keyframe 2's points from a start 1.2 cm and 1 deg off, with every length in
+    ``unit`` (translations times it, inverse depths over it)."""
+    key, new = 2, 3
+    hosted = desk["host"] == key
+    poses = desk["poses"].copy()
+    poses[:, :3, 3] *= unit
+    start = poses[new].copy()
+    start[:3, 3] += np.array([0.01, -0.008, 0.012]) * unit
+    start[:3, :3] = start[:3, :3] @ so3_exp(np.radians([0.8, -0.5, 0.4]))[0]
+    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted] / unit,
+                         poses[key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM), start,
+                         options=options)
+    return result, start
+
+
+def test_align_frame_does_not_depend_on_the_trajectorys_unit(desk):
+    """The same images with lengths in units 1e7 times smaller (inverse depths of 1e6-1e7, as a rotating camera's
+    window reaches): the same alignment, its translation in the new unit. An observability test on the unscaled
+    normal equations, whose translation block is then 1e14 times the rotation block, failed it."""
+    metres, _ = _perturbed_alignment(desk)
+    tiny, _ = _perturbed_alignment(desk, unit=1e-7)
+    assert metres.success and tiny.success, tiny.reason
+    np.testing.assert_allclose(tiny.T_wc[:3, 3] * 1e7, metres.T_wc[:3, 3], atol=1e-5)
+    assert np.degrees(rotation_angle(tiny.T_wc[:3, :3].T @ metres.T_wc[:3, :3])) < 1e-3
+
+
+def test_an_alignment_turning_the_start_more_than_its_bound_fails_back_to_the_start(desk):
+    """The start is 1 deg off the truth: bounded at 0.5 deg of change, the alignment that corrects it fails and
+    returns the start."""
+    free, _ = _perturbed_alignment(desk)
+    bounded, start = _perturbed_alignment(desk, options=AlignOptions(max_rotation_change=0.5))
+    assert free.success
+    assert not bounded.success and bounded.reason == "rotation far from the start's"
+    np.testing.assert_array_equal(bounded.T_wc, start)
+
+
 @pytest.mark.parametrize("shift", [0.5, 1.5])
 def test_a_sub_pixel_shift_of_real_texture_is_aligned_without_the_interpolations_bias(shift):
     """Keyframe and frame made alike from a real frame at twice the size (2x2 averages), the frame's taken
