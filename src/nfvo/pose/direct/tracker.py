@@ -44,11 +44,14 @@ def _observed(H: np.ndarray) -> bool:
 class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
     an RMS of at most 15 grey levels, and (where ``max_rotation_change`` is set, degrees) a rotation at most that
-    far from the start's."""
+    far from the start's; each level coarser than 0 aligns every ``coarse_stride``-th point of the level below it
+    (a coarse level only brings the pose into the fine level's basin, as DSO's coarse levels, which hold a quarter
+    of the points of the level below)."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
     max_rotation_change: float | None = None
+    coarse_stride: int = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,8 +110,11 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
         return AlignResult(T_wc=T_start, affine=a_start, rms=0.0, valid_fraction=0.0, iterations=(), success=False,
                            reason="no points")
     n_levels = min(opts.levels, len(keyframe), len(target))
-    key = {lv: (*host_pattern(keyframe, lv, uv), rho, np.asarray(T_wc_key, np.float64),
-                np.asarray(affine_key, np.float64)) for lv in range(n_levels)}
+    T_key, a_key = np.asarray(T_wc_key, np.float64), np.asarray(affine_key, np.float64)
+    key = {}
+    for lv in range(n_levels):
+        some = slice(None, None, opts.coarse_stride**lv)
+        key[lv] = (*host_pattern(keyframe, lv, np.asarray(uv)[some]), rho[some], T_key, a_key)
     T, a, iterations = T_start, a_start, []
     for level in reversed(range(n_levels)):
         T, a, n = _lm(key, target, level, T, a, opts)
