@@ -313,7 +313,7 @@ def test_an_alignment_turning_the_start_more_than_its_bound_fails_back_to_the_st
     """The start is 1 deg off the truth: bounded at 0.5 deg of change, the alignment that corrects it fails and
     returns the start."""
     free, _ = _perturbed_alignment(desk)
-    bounded, start = _perturbed_alignment(desk, options=AlignOptions(max_rotation_change=0.5))
+    bounded, start = _perturbed_alignment(desk, options=AlignOptions(max_rotation_correction=0.5))
     assert free.success
     assert not bounded.success and bounded.reason == "rotation far from the start's"
     np.testing.assert_array_equal(bounded.T_wc, start)

@@ -43,14 +43,14 @@ def _observed(H: np.ndarray) -> bool:
 @dataclass(frozen=True)
 class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
-    an RMS of at most 15 grey levels, and (where ``max_rotation_change`` is set, degrees) a rotation at most that
-    far from the start's; each level coarser than 0 aligns every ``coarse_stride``-th point of the level below it
+    an RMS of at most 15 grey levels, and (where ``max_rotation_correction`` is set, degrees) a rotation at most
+    that far from the start's; each level coarser than 0 aligns every ``coarse_stride``-th point of the level below it
     (a coarse level only brings the pose into the fine level's basin, as DSO's coarse levels, which hold a quarter
     of the points of the level below)."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
-    max_rotation_change: float | None = None
+    max_rotation_correction: float | None = None
     coarse_stride: int = 2
 
 
@@ -130,8 +130,8 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
         reason = "pose not observed (no texture)"
     elif rms > opts.max_rms:
         reason = "residual too large"
-    elif opts.max_rotation_change is not None and np.degrees(
-            rotation_angle(T_start[:3, :3].T @ T[:3, :3])) > opts.max_rotation_change:
+    elif opts.max_rotation_correction is not None and np.degrees(
+            rotation_angle(T_start[:3, :3].T @ T[:3, :3])) > opts.max_rotation_correction:
         reason = "rotation far from the start's"
     if reason:
         return AlignResult(T_wc=T_start, affine=a_start, rms=rms, valid_fraction=valid_fraction,

@@ -218,10 +218,14 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
         n_rows += terms.r.size
         if not jacobians:
             continue
-        cols = np.r_[h * FRAME_DOF:(h + 1) * FRAME_DOF, t * FRAME_DOF:(t + 1) * FRAME_DOF]
+        blocks = (slice(h * FRAME_DOF, (h + 1) * FRAME_DOF), slice(t * FRAME_DOF, (t + 1) * FRAME_DOF))
         WJ = terms.J * w
-        H_cc[np.ix_(cols, cols)] += WJ.reshape(2 * FRAME_DOF, -1) @ terms.J.reshape(2 * FRAME_DOF, -1).T
-        g_c[cols] += WJ.reshape(2 * FRAME_DOF, -1) @ terms.r.ravel()
+        H_pair = WJ.reshape(2 * FRAME_DOF, -1) @ terms.J.reshape(2 * FRAME_DOF, -1).T
+        g_pair = WJ.reshape(2 * FRAME_DOF, -1) @ terms.r.ravel()
+        for i, rows in enumerate(blocks):  # host then target: the pair's 16 x 16 block in four 8 x 8 parts
+            g_c[rows] += g_pair[i * FRAME_DOF:(i + 1) * FRAME_DOF]
+            for j, cols in enumerate(blocks):
+                H_cc[rows, cols] += H_pair[i * FRAME_DOF:(i + 1) * FRAME_DOF, j * FRAME_DOF:(j + 1) * FRAME_DOF]
         coupling = ((WJ * terms.J_rho).reshape(-1, K) @ np.ones(K)).reshape(2 * FRAME_DOF, -1)  # sum over K
         H_cp[h * FRAME_DOF:(h + 1) * FRAME_DOF, idx] += coupling[:FRAME_DOF]
         H_cp[t * FRAME_DOF:(t + 1) * FRAME_DOF, idx] += coupling[FRAME_DOF:]
