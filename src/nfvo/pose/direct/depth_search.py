@@ -4,8 +4,8 @@ points are traced.
 A point hosted in frame h at level-0 pixel uv moves, as its inverse depth rho goes from 0 (infinity: the
 rotation alone) to ``rho_max``, along its epipolar line in a target frame t. The search evaluates the robust
 photometric cost of the point's pattern (the window's residual, :func:`nfvo.pose.direct.residuals.pair_terms`
-with the frames' affine brightness, its gradient weights the host's) at candidates at most ``step_px`` apart
-along the line, keeps the best, requires it to stand out (every other local minimum of the cost farther than ``radius_px`` costs at least
+with the frames' affine brightness) at candidates at most ``step_px`` apart along the line, keeps the best,
+requires it to stand out (every other local minimum of the cost farther than ``radius_px`` costs at least
 ``quality`` times as much: not a repeated texture) and refines it by Gauss-Newton on rho. Its standard deviation
 follows DSO's error model of the match (see :class:`SearchOptions`), so that a caller can keep only precise ones.
 
@@ -121,14 +121,10 @@ def search_inverse_depths(host: Pyramid, uv: np.ndarray, T_wh: np.ndarray, aff_h
         _, cost = robust_weights(t.r, t.grad_sq, t.valid, opts.huber, opts.grad_scale)
         return cost.sum(1), t
 
-    # every candidate's pattern at once: P = R_th xbar + rho t_th (n, M, K, 3), the target's intensities only: the
-    # gradient weights are the host pattern's (at the match the target's gradients are the host's), as DSO's trace
-    # samples intensities alone
-    at = np.asarray(uv, np.float64)[:, None, :] + PATTERN[None]
-    grad = sample(host.levels[0], at[..., 0], at[..., 1])[0][1:]  # (2, n, K)
-    r, valid = warped_residuals(camera, planes, rotated[:, None] + rho[..., None, None] * t_th,
-                                host_I[:, None], host_ok[:, None], aff_h, aff_t, gradients=False)[:2]
-    costs = robust_weights(r, (grad[0] ** 2 + grad[1] ** 2)[:, None], valid, opts.huber, opts.grad_scale)[1].sum(-1)
+    # every candidate's pattern at once: P = R_th xbar + rho t_th (n, M, K, 3)
+    r, valid, grad_sq = warped_residuals(camera, planes, rotated[:, None] + rho[..., None, None] * t_th,
+                                         host_I[:, None], host_ok[:, None], aff_h, aff_t)[:3]
+    costs = robust_weights(r, grad_sq, valid, opts.huber, opts.grad_scale)[1].sum(-1)
     best = costs.argmin(1)
     spacing = length / (M - 1)  # px between candidates, per point
     radius = np.ceil(opts.radius_px / np.maximum(spacing, 1e-9))
@@ -160,6 +156,8 @@ def search_inverse_depths(host: Pyramid, uv: np.ndarray, T_wh: np.ndarray, aff_h
     # DSO's match error along the line: small where the pattern's gradient runs along it, large where the line
     # follows an edge (the aperture problem); the host's gradients stand in for the target's
     along = (direction / np.maximum(length, 1e-9)[:, None])[:, None, :]  # (n, 1, 2)
+    at = np.asarray(uv, np.float64)[:, None, :] + PATTERN[None]
+    grad = sample(host.levels[0], at[..., 0], at[..., 1])[0][1:]  # (2, n, K)
     a = ((grad[0] * along[..., 0] + grad[1] * along[..., 1]) ** 2).sum(1)
     b = ((grad[1] * along[..., 0] - grad[0] * along[..., 1]) ** 2).sum(1)
     error_px = opts.pixel_error * (1.0 + (a + b) / np.maximum(a, 1e-300))

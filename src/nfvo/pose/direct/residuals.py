@@ -194,22 +194,21 @@ def with_jacobians(terms: PairTerms) -> PairTerms:
 
 
 def warped_residuals(camera: Camera, target: np.ndarray, P: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
-                     aff_h: np.ndarray, aff_t: np.ndarray, gradients: bool = True):
+                     aff_h: np.ndarray, aff_t: np.ndarray):
     """The residuals of host intensities host_I (grey levels; valid where host_ok) against the target's planes
     (3, H, W) at scaled target-frame points P (..., 3) (:func:`warp`), shapes broadcasting to P's leading ones.
 
     Returns:
-        r (zero where invalid), valid, |grad I_t|^2 at the warped pixel (None without ``gradients``: only the
-        intensity plane is sampled), the target's samples (3 or 1, ...), the projection's ok, the gain
-        exp(a_t - a_h) and the host's centred intensities host_I - b_h.
+        r (zero where invalid), valid, |grad I_t|^2 at the warped pixel, the target's samples (3, ...), the
+        projection's ok, the gain exp(a_t - a_h) and the host's centred intensities host_I - b_h.
     """
     u, v, ok = project(camera, P)
-    It, inside = sample(target if gradients else target[:1], u, v)
+    It, inside = sample(target, u, v)
     valid = ok & inside & host_ok
     scale = np.exp(np.clip(aff_t[0] - aff_h[0], -MAX_LOG_GAIN, MAX_LOG_GAIN))
     centred = host_I - aff_h[1]
     r = np.where(valid, It[0] - scale * centred - aff_t[1], 0.0)
-    return r, valid, It[1] ** 2 + It[2] ** 2 if gradients else None, It, ok, scale, centred
+    return r, valid, It[1] ** 2 + It[2] ** 2, It, ok, scale, centred
 
 
 def robust_weights(r: np.ndarray, grad_sq: np.ndarray, valid: np.ndarray, huber: float,
