@@ -9,13 +9,14 @@ what the alignment's bound on the rotation change (``nfvo.pipeline.direct.MAX_RO
 failures are counted by reason.
 
     .venv/bin/python benchmarks/alignment_corrections.py [--only tum-fr1-rpy,...] [--jitter SEED]
-        [--set KEY=VALUE] [--thresholds 1,2,3] [--json benchmarks/out/alignment_corrections.json]
+        [--set KEY=VALUE] [--unbounded] [--thresholds 1,2,3] [--json benchmarks/out/alignment_corrections.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 from pathlib import Path
 
@@ -72,10 +73,16 @@ def main() -> None:
     p.add_argument("--jitter", type=int, default=None, help="perturb the frames as vo_suite.py --jitter")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a setting after --config direct")
     p.add_argument("--thresholds", default="1,2,3", help="corrections (degrees) whose frames are listed")
+    p.add_argument("--unbounded", action="store_true",
+                   help="lift the alignment's bound on the rotation correction (what the bound was chosen on)")
     p.add_argument("--json", type=Path, default=OUT / "alignment_corrections.json")
     args = p.parse_args()
     if args.jitter is not None:
         jitter_frames(args.jitter)
+    if args.unbounded:
+        import nfvo.pipeline.direct as direct
+
+        direct.ALIGN = dataclasses.replace(direct.ALIGN, max_rotation_correction=None)
     only = [s for s in args.only.split(",") if s]
     config = load_config(["direct"], args.set)
     results = {}

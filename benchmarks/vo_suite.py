@@ -416,14 +416,20 @@ def band(files: list[str]) -> None:
         run = json.loads(Path(f).read_text())
         groups.setdefault(re.sub(r"_j\d+$", "", run["label"]), []).append(run)
     pool = peer_pool([r for g in groups.values() for r in g])
+
+    def own(methods: dict) -> dict | None:  # the run's nfvo row: the default's, else the direct window's
+        return methods.get("nfvo", methods.get("direct"))
+
     for label, runs in groups.items():
+        if not any(own(e["methods"]) for r in runs for e in r["sequences"].values()):
+            continue  # a peers-only run: its rows are the pool
         print(f"\n## {label}: median [range] of {len(runs)} runs (jitter seeds "
               f"{', '.join(str(r.get('jitter')) for r in runs)})\n")
         print("| sequence | dir ° | rot °/frame | ATE m | drift %/100 frames | frames/s |")
         print("|---|---|---|---|---|---|")
         worst: dict = {}
         for name, e in runs[0]["sequences"].items():
-            rows = [r["sequences"][name]["methods"]["nfvo"] for r in runs if name in r["sequences"]]
+            rows = [own(r["sequences"][name]["methods"]) for r in runs if name in r["sequences"]]
             cells = []
             for key, digits in (("dir_med", 2), ("rot_med", 3), ("ate", 4), ("scale_drift", 1), ("fps", 2)):
                 v = np.array([r.get(key) for r in rows], float)

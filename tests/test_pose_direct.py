@@ -138,7 +138,8 @@ def test_jacobians_match_finite_differences(slope):
     np.testing.assert_allclose(terms.J_rho, num_rho, atol=1e-4 * np.abs(num_rho).max())
     # a trial sampled without Jacobians and linearised once accepted: the same numbers, bit for bit
     later = with_jacobians(pair_terms(cam, target.levels[0], xbar, I, ok, rho, T_h, T_t, a_h, a_t, False))
-    for a, b in ((terms.r, later.r), (terms.J, later.J), (terms.J_rho, later.J_rho)):
+    for a, b in ((terms.r, later.r), (terms.J_target, later.J_target), (terms.host_map, later.host_map),
+                 (terms.J_rho, later.J_rho)):
         assert np.array_equal(a, b)
 
 

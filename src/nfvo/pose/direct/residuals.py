@@ -121,8 +121,11 @@ class PairTerms:
         r: (n, K) residuals, grey levels (zero where invalid).
         valid: (n, K) the warped pixel lies inside the target (and the host sample was valid).
         grad_sq: (n, K) |grad I_t|^2 at the warped pixel, (grey levels/px)^2.
-        J: (16, n, K) dr/d of the host's state block (v, w, a, b), then the target's (None without
-            Jacobians); zero where invalid.
+        J_target: (8, n, K) dr/d of the target's state block (v, w, a, b) (None without Jacobians); zero
+            where invalid.
+        host_map: (8, 8) the host's Jacobian as a map of the target's, J_host = host_map J_target, row by row:
+            a host perturbation moves the warped point as the target's opposite, seen through the pair's adjoint,
+            and the host's (a, b) enter as the target's do, negated and scaled by the gain.
         J_rho: (n, K) dr/d rho, grey levels x metres.
         linearisation: without Jacobians, what :func:`with_jacobians` builds them from (the warp and the
             target's samples), so that a trial step is sampled once whether or not it is accepted.
@@ -131,19 +134,15 @@ class PairTerms:
     r: np.ndarray
     valid: np.ndarray
     grad_sq: np.ndarray
-    J: np.ndarray | None = None
+    J_target: np.ndarray | None = None
+    host_map: np.ndarray | None = None
     J_rho: np.ndarray | None = None
     linearisation: tuple | None = None
 
     @property
     def J_host(self) -> np.ndarray:
         """(8, n, K) dr/d(v, w, a, b) of the host."""
-        return self.J[:FRAME_DOF]
-
-    @property
-    def J_target(self) -> np.ndarray:
-        """(8, n, K) dr/d(v, w, a, b) of the target."""
-        return self.J[FRAME_DOF:]
+        return (self.host_map @ self.J_target.reshape(FRAME_DOF, -1)).reshape(self.J_target.shape)
 
 
 def pair_terms(camera: Camera, target: np.ndarray, xbar: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,
@@ -178,19 +177,20 @@ def with_jacobians(terms: PairTerms) -> PairTerms:
     j1 = np.where(valid, It[2] * camera.fy / z, 0.0)
     j2 = -(j0 * P0 + j1 * P1) / z
     rho = inv_depth[:, None]
-    J = np.empty((2 * FRAME_DOF,) + r.shape)  # the host's block 0-7, the target's 8-15
+    J = np.empty((FRAME_DOF,) + r.shape)
     # the target's right perturbation moves P by -rho v + P x w, so dr/dw = dr/dP x P
-    J[8], J[9], J[10] = -rho * j0, -rho * j1, -rho * j2
-    J[11] = j1 * z - j2 * P1
-    J[12] = j2 * P0 - j0 * z
-    J[13] = j0 * P1 - j1 * P0
-    J[14] = np.where(valid, -scale * centred, 0.0)
-    J[15] = np.where(valid, -1.0, 0.0)
-    # the host's perturbation xi_h moves P as the target's -Ad(T_th) xi_h would
-    J[:6] = (-se3_adjoint(T_th).T @ J[8:14].reshape(6, -1)).reshape((6,) + r.shape)
-    J[6], J[7] = -J[14], -scale * J[15]
+    J[0], J[1], J[2] = -rho * j0, -rho * j1, -rho * j2
+    J[3] = j1 * z - j2 * P1
+    J[4] = j2 * P0 - j0 * z
+    J[5] = j0 * P1 - j1 * P0
+    J[6] = np.where(valid, -scale * centred, 0.0)
+    J[7] = np.where(valid, -1.0, 0.0)
+    # the host's perturbation xi_h moves P as the target's -Ad(T_th) xi_h would; its (a, b): -dr/da_t, -scale dr/db_t
+    host_map = np.zeros((FRAME_DOF, FRAME_DOF))
+    host_map[:6, :6] = -se3_adjoint(T_th).T
+    host_map[6, 6], host_map[7, 7] = -1.0, -scale
     t = T_th[:3, 3]
-    return PairTerms(r, valid, terms.grad_sq, J, j0 * t[0] + j1 * t[1] + j2 * t[2])
+    return PairTerms(r, valid, terms.grad_sq, J, host_map, j0 * t[0] + j1 * t[1] + j2 * t[2])
 
 
 def warped_residuals(camera: Camera, target: np.ndarray, P: np.ndarray, host_I: np.ndarray, host_ok: np.ndarray,

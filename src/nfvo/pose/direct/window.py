@@ -218,17 +218,19 @@ def _evaluate(window: DirectWindow, hosts: list, state: _State, level: int, opts
         n_rows += terms.r.size
         if not jacobians:
             continue
+        # the pair's Jacobian is (host_map; I) J_target: its normal equations are the target block's, mapped (a
+        # quarter of the products of the 16-row Jacobian's)
         blocks = (slice(h * FRAME_DOF, (h + 1) * FRAME_DOF), slice(t * FRAME_DOF, (t + 1) * FRAME_DOF))
-        WJ = terms.J * w
-        H_pair = WJ.reshape(2 * FRAME_DOF, -1) @ terms.J.reshape(2 * FRAME_DOF, -1).T
-        g_pair = WJ.reshape(2 * FRAME_DOF, -1) @ terms.r.ravel()
-        for i, rows in enumerate(blocks):  # host then target: the pair's 16 x 16 block in four 8 x 8 parts
-            g_c[rows] += g_pair[i * FRAME_DOF:(i + 1) * FRAME_DOF]
-            for j, cols in enumerate(blocks):
-                H_cc[rows, cols] += H_pair[i * FRAME_DOF:(i + 1) * FRAME_DOF, j * FRAME_DOF:(j + 1) * FRAME_DOF]
-        coupling = ((WJ * terms.J_rho).reshape(-1, K) @ np.ones(K)).reshape(2 * FRAME_DOF, -1)  # sum over K
-        H_cp[h * FRAME_DOF:(h + 1) * FRAME_DOF, idx] += coupling[:FRAME_DOF]
-        H_cp[t * FRAME_DOF:(t + 1) * FRAME_DOF, idx] += coupling[FRAME_DOF:]
+        maps = (terms.host_map, np.eye(FRAME_DOF))
+        WJ = terms.J_target * w
+        H_t = WJ.reshape(FRAME_DOF, -1) @ terms.J_target.reshape(FRAME_DOF, -1).T
+        g_t = WJ.reshape(FRAME_DOF, -1) @ terms.r.ravel()
+        coupling_t = ((WJ * terms.J_rho).reshape(-1, K) @ np.ones(K)).reshape(FRAME_DOF, -1)  # sum over K
+        for rows, A in zip(blocks, maps, strict=True):
+            g_c[rows] += A @ g_t
+            H_cp[rows, idx] += A @ coupling_t
+            for cols, B in zip(blocks, maps, strict=True):
+                H_cc[rows, cols] += A @ H_t @ B.T
         H_pp[idx] += (w * terms.J_rho**2).sum(1)
         g_p[idx] += (w * terms.J_rho * terms.r).sum(1)
     eq = NormalEquations(H_cc, g_c, H_cp, H_pp, g_p) if jacobians else None
