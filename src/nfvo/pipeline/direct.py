@@ -93,10 +93,10 @@ LEVELS = 3  # pyramid levels of the alignment (at 640x480 a fourth cost P000's d
 SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
 # a frame's alignment to the latest keyframe (stopping at a relative energy decrease of 1e-4 instead of 1e-7 saved
 # 40 % of its samplings on KITTI, but a standing camera then jittered by 0.09 of a moving step). It fails where it
-# turns the frontend's rotation by more than MAX_ROTATION_CORRECTION degrees: over the suite the corrections that
-# brought the rotation nearer the truth reached 1.9 deg (TUM, from a frontend error of 2.3), and the two larger
-# ones, 3.6 and 6.5 deg on the hand-held render's keyframe after its turn, were wrong minima
-# (benchmarks/alignment_corrections.py)
+# turns the frontend's rotation by more than MAX_ROTATION_CORRECTION degrees: unbounded, the suite's corrections that
+# brought the rotation nearer the truth reach 2.0 deg (TUM, from a frontend error of 2.3), and those of 2.9 deg and
+# more (up to 97, on the hand-held render's new keyframes after its turn) are wrong minima that pass every other
+# test (benchmarks/alignment_corrections.py --unbounded)
 MAX_ROTATION_CORRECTION = 3.0
 ALIGN = AlignOptions(levels=LEVELS, max_rotation_correction=MAX_ROTATION_CORRECTION)
 
