@@ -264,25 +264,6 @@ def test_marginalize_refuses_a_kept_point_coupled_with_a_removed_frame():
 # ------------------------------------------------------------------------------------------ frame alignment
 
 
-def test_align_frame_recovers_a_perturbed_pose(desk):
-    key, new = 2, 3
-    hosted = desk["host"] == key
-    start = desk["poses"][new].copy()
-    start[:3, 3] += [0.01, -0.008, 0.012]
-    start[:3, :3] = start[:3, :3] @ so3_exp(np.radians([0.8, -0.5, 0.4]))[0]
-    result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted],
-                         desk["poses"][key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM),
-                         start)
-    assert result.success, result.reason
-    T = desk["poses"][new]
-    assert np.linalg.norm(result.T_wc[:3, 3] - T[:3, 3]) < 1e-3  # metres, of a 0.1 m step
-    assert np.degrees(rotation_angle(result.T_wc[:3, :3].T @ T[:3, :3])) < 0.05
-    # 1.1 I + 5, which the renderer's own contrast drift (~1 %/frame) splits between a and b
-    level = float(np.mean(desk["images"][key]))
-    assert np.exp(result.affine[0]) * level + result.affine[1] == pytest.approx(1.1 * level + 5, abs=1.0)
-    assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
-
-
 def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None = None):
     """The alignment of frame 3 to keyframe 2's points from a start 1.2 cm and 1 deg off, with every length in
     ``unit`` (translations times it, inverse depths over it)."""
@@ -297,6 +278,18 @@ def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None =
                          poses[key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM), start,
                          options=options)
     return result, start
+
+
+def test_align_frame_recovers_a_perturbed_pose(desk):
+    result, _ = _perturbed_alignment(desk)
+    assert result.success, result.reason
+    T = desk["poses"][3]
+    assert np.linalg.norm(result.T_wc[:3, 3] - T[:3, 3]) < 1e-3  # metres, of a 0.1 m step
+    assert np.degrees(rotation_angle(result.T_wc[:3, :3].T @ T[:3, :3])) < 0.05
+    # 1.1 I + 5, which the renderer's own contrast drift (~1 %/frame) splits between a and b
+    level = float(np.mean(desk["images"][2]))
+    assert np.exp(result.affine[0]) * level + result.affine[1] == pytest.approx(1.1 * level + 5, abs=1.0)
+    assert result.affine[0] == pytest.approx(np.log(1.1), abs=0.05) and result.rms < 4.0
 
 
 def test_align_frame_does_not_depend_on_the_trajectorys_unit(desk):

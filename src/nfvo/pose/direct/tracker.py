@@ -44,9 +44,9 @@ def _observed(H: np.ndarray) -> bool:
 class AlignOptions(PhotometricOptions):
     """:class:`PhotometricOptions` with the alignment's success bounds: half the residuals inside the new frame,
     an RMS of at most 15 grey levels, and (where ``max_rotation_correction`` is set, degrees) a rotation at most
-    that far from the start's; each level coarser than 0 aligns every ``coarse_stride``-th point of the level below it
-    (a coarse level only brings the pose into the fine level's basin, as DSO's coarse levels, which hold a quarter
-    of the points of the level below)."""
+    that far from the start's; each level coarser than 0 aligns every ``coarse_stride``-th point of the level
+    below it (a coarse level only brings the pose into the fine level's basin; DSO's coarse levels hold a quarter
+    of the points of the level below, these half)."""
 
     min_valid_fraction: float = 0.5
     max_rms: float = 15.0
