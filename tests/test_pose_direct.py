@@ -16,6 +16,7 @@ from nfvo.pose.direct import (
     DirectOptions,
     DirectWindow,
     Gauge,
+    MotionPrior,
     Points,
     align_frame,
     build_pyramid,
@@ -264,9 +265,9 @@ def test_marginalize_refuses_a_kept_point_coupled_with_a_removed_frame():
 # ------------------------------------------------------------------------------------------ frame alignment
 
 
-def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None = None):
+def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None = None, motion_prior=None):
     """The alignment of frame 3 to keyframe 2's points from a start 1.2 cm and 1 deg off, with every length in
-    ``unit`` (translations times it, inverse depths over it)."""
+    ``unit`` (translations times it, inverse depths over it) and a ``motion_prior`` from frame 2."""
     key, new = 2, 3
     hosted = desk["host"] == key
     poses = desk["poses"].copy()
@@ -276,7 +277,7 @@ def _perturbed_alignment(desk, unit: float = 1.0, options: AlignOptions | None =
     start[:3, :3] = start[:3, :3] @ so3_exp(np.radians([0.8, -0.5, 0.4]))[0]
     result = align_frame(build_pyramid(desk["images"][key], CAM), desk["uv"][hosted], desk["rho"][hosted] / unit,
                          poses[key], np.zeros(2), build_pyramid(desk["images"][new] * 1.1 + 5, CAM), start,
-                         options=options)
+                         options=options, motion_prior=motion_prior)
     return result, start
 
 
@@ -311,6 +312,58 @@ def test_an_alignment_turning_the_start_more_than_its_bound_fails_back_to_the_st
     assert free.success
     assert not bounded.success and bounded.reason == "rotation far from the start's"
     np.testing.assert_array_equal(bounded.T_wc, start)
+
+
+def _direction_prior(desk, off_deg: float, information: float) -> MotionPrior:
+    """A prior from frame 2 on the direction to frame 3: the true one turned by ``off_deg`` about an axis across
+    it, with ``information`` (rad^-2) on each tangent axis."""
+    T2, T3 = desk["poses"][2], desk["poses"][3]
+    t = T2[:3, :3].T @ (T3[:3, 3] - T2[:3, 3])
+    axis = np.cross(t, [0.0, 1.0, 0.0])
+    V = so3_exp(np.radians(off_deg) * axis[None] / np.linalg.norm(axis))[0] @ t / np.linalg.norm(t)
+    return MotionPrior(T2, V, information * np.eye(2))
+
+
+def test_motion_prior_gradient_matches_finite_differences():
+    rng = np.random.default_rng(3)
+    T0, T = np.eye(4), np.eye(4)
+    T0[:3, :3], T0[:3, 3] = so3_exp(rng.normal(size=3)[None] * 0.3)[0], rng.normal(size=3)
+    T[:3, :3], T[:3, 3] = T0[:3, :3] @ so3_exp(np.radians([3.0, -2.0, 4.0])[None])[0], T0[:3, 3] + [0.2, -0.1, 0.5]
+    V = np.array([0.1, 0.3, 1.0]) / np.linalg.norm([0.1, 0.3, 1.0])  # about 0.25 rad off: a non-zero residual
+    prior = MotionPrior(T0, V, np.array([[4.0, 1.0], [1.0, 2.0]]))
+    energy, H, g = prior.terms(T, 3.0)
+    h = 1e-6
+    num = [(prior.terms(retract(T, h * e)[0], 3.0)[0] - prior.terms(retract(T, -h * e)[0], 3.0)[0]) / (2 * h)
+           for e in np.eye(6)]
+    np.testing.assert_allclose(g, num, rtol=1e-6, atol=1e-9)
+    assert energy > 0 and np.allclose(H, H.T) and np.all(np.linalg.eigvalsh(H) > -1e-9)
+    assert np.allclose(g[3:], 0) and prior.terms(T0, 3.0)[0] == 0.0  # a rotation moves no direction; no step, none
+
+
+@pytest.mark.parametrize("off_deg, length_tol", [(0.0, 1e-3), (1.0, 0.02)])
+def test_a_strong_motion_prior_sets_the_direction_and_leaves_the_step_to_the_images(desk, off_deg, length_tol):
+    """A prior on or 1 deg off the true direction, far stronger than the images and let through whatever it
+    disagrees by: the aligned frame lies on the prior's line, at the images' distance from a start 12 % off it
+    (along a wrong line the images' best distance moves by 1.4 %)."""
+    prior = _direction_prior(desk, off_deg, 1e12)
+    result, _ = _perturbed_alignment(desk, options=AlignOptions(prior_gate=np.inf), motion_prior=prior)
+    assert result.success and result.fused
+    T2, T3 = desk["poses"][2], desk["poses"][3]
+    t = T2[:3, :3].T @ (result.T_wc[:3, 3] - T2[:3, 3])
+    assert np.degrees(np.arccos(min(1.0, t @ prior.V / np.linalg.norm(t)))) < 0.01
+    assert np.linalg.norm(t) == pytest.approx(np.linalg.norm(T3[:3, 3] - T2[:3, 3]), rel=length_tol)
+
+
+def test_a_motion_prior_the_images_contradict_is_left_out(desk):
+    """The desk's images fix frame 3's direction to far better than 5 deg: a prior that far off is not fused and
+    the alignment is the one without it, while the true direction's prior is fused and changes it little."""
+    alone, _ = _perturbed_alignment(desk)
+    wrong, _ = _perturbed_alignment(desk, motion_prior=_direction_prior(desk, 5.0, 1e4))
+    right, _ = _perturbed_alignment(desk, motion_prior=_direction_prior(desk, 0.0, 1e4))
+    assert alone.success and wrong.success and right.success
+    assert not wrong.fused and right.fused
+    np.testing.assert_array_equal(wrong.T_wc, alone.T_wc)
+    assert np.linalg.norm(right.T_wc[:3, 3] - desk["poses"][3][:3, 3]) < 1e-3
 
 
 @pytest.mark.parametrize("shift", [0.5, 1.5])

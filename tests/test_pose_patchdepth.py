@@ -158,6 +158,23 @@ def test_jacobian_matches_central_differences():
     np.testing.assert_allclose(J[live], num[live], rtol=1e-5, atol=1e-6 * np.abs(num).max())
 
 
+def test_information_is_the_costs_curvature_at_the_exact_motion():
+    """At the exact motion of exact flow every residual is zero, so the cost rises by e^T I e for a small step e
+    in (tangent of V, Omega): the information against the cost itself, along random steps."""
+    from nfvo.geometry.motion import tangent_basis
+    from nfvo.pose.patchdepth import PatchProblem
+
+    n, g, xy, uv, V, Om, sigma = blocky_scene(seed=2, pixels=1500)
+    prob = PatchProblem(n, g, xy, grid_patches(uv, 8), 1.0 / sigma)
+    info = prob.information(V, Om, 1.0)
+    assert info.shape == (5, 5) and np.all(np.linalg.eigvalsh(info) > 0)
+    E = tangent_basis(V)
+    for e in np.random.default_rng(0).normal(size=(5, 5)) * 1e-6:
+        Vp = V + E @ e[:2]
+        rise = prob.cost(Vp / np.linalg.norm(Vp), Om + e[2:], 1.0) - prob.cost(V, Om, 1.0)
+        assert rise == pytest.approx(e @ info @ e, rel=1e-3)
+
+
 @pytest.mark.parametrize("wrt", ["n", "sigma", "g"])
 def test_layer_gradient_matches_finite_differences_of_the_solve(wrt):
     """patch_depth_layer's implicit gradient against central differences of the whole solve, along a random

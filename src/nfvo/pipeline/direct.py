@@ -2,7 +2,8 @@
 
 Every frame is aligned photometrically to the latest keyframe with every window point in view of it (DSO's tracker;
 :func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the
-previous step length. A frame becomes a keyframe once the latest keyframe's points have moved
+previous step length, with the frontend's translation direction as a prior where the images agree with it (the
+images alone confuse a short step's sideways part with a turn). A frame becomes a keyframe once the latest keyframe's points have moved
 :data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or a stop makes none), or once
 fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
 (:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their epipolar lines in the
@@ -34,12 +35,14 @@ import numpy as np
 from nfvo.geometry.camera import working_camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
+from nfvo.pipeline.frontend import patch_information
 from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
     AlignOptions,
     DirectOptions,
     DirectWindow,
     Gauge,
+    MotionPrior,
     Points,
     Prior,
     align_frame,
@@ -98,6 +101,13 @@ SOLVE = DirectOptions(levels=1, max_iterations=6, max_rms=20.0)
 # more (up to 97, on the hand-held render's new keyframes after its turn) are wrong minima that pass every other
 # test (benchmarks/alignment_corrections.py --unbounded)
 MAX_ROTATION_CORRECTION = 3.0
+# A frame's alignment takes the frontend's refined translation direction of its pair as a prior, with the
+# refinement's information (the rotation left free) divided by this squared: on the renders whose frontend is sound
+# (drone, stop-and-go) its direction errors are 3.2-3.8 times the information's standard deviation (P000 and the
+# hand-held render 13-16 times: there the alignment's gate leaves most of the priors out). Without it, pairs of
+# slow frames (stop-and-go at 0.1-0.2 m/frame) lost their direction to the alignment's translation-rotation
+# ambiguity: 0.37 deg against the frontend's 0.16 between keyframes.
+FRONTEND_INFLATION = 3.5
 ALIGN = AlignOptions(levels=LEVELS, max_rotation_correction=MAX_ROTATION_CORRECTION)
 
 
@@ -203,7 +213,7 @@ class DirectBackend:
         kf = len(self.keyframes) - 1
         uv_ref, rho_ref = self._reference(kf)
         res = align_frame(self.keyframes[kf].pyramid, uv_ref, rho_ref, self.poses[kf], self.affine[kf], target,
-                          predicted, self.a_last, ALIGN)
+                          predicted, self.a_last, ALIGN, self._motion_prior(pair, evidence))
         T1, a1 = (res.T_wc, res.affine) if res.success else (predicted, self.a_last)
         info = {"solved": bool(res.success), "cost": float(res.rms), "scale_reset": not res.success,
                 "keyframe": False}
@@ -219,6 +229,20 @@ class DirectBackend:
         ref = len(self.keyframes) - 1
         self.pending.append(_Pending(pair, self.keyframes[ref].index, inverse(self.poses[ref]) @ T1, info))
         return self._release()
+
+    def _motion_prior(self, pair, evidence) -> MotionPrior | None:
+        """The frontend's refined direction of the pair as a prior of its alignment, its information divided by
+        FRONTEND_INFLATION squared (None where the pair was not refined or has no translation)."""
+        if not (pair.refined and pair.policy == "solved" and evidence.fine is not None):
+            return None
+        info = patch_information(evidence.fine, evidence.patches, pair.V, pair.Omega)
+        if info is None or not np.isfinite(info).all():
+            return None
+        try:
+            direction = np.linalg.inv(np.linalg.inv(info)[:2, :2])  # the rotation left free
+        except np.linalg.LinAlgError:
+            return None
+        return MotionPrior(self.T, pair.V, direction / FRONTEND_INFLATION**2)
 
     def flush(self) -> list[FramePose]:
         for k, f in enumerate(self.keyframes):

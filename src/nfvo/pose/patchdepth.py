@@ -124,6 +124,16 @@ class PatchProblem:
             return float(np.sum(np.log1p(r * r)))
         return (r * r).log1p().sum()
 
+    def information(self, V, Om, scale: float) -> np.ndarray:
+        """(5, 5) Gauss-Newton information of the robust cost at unit V (3,) and Omega (3,) (NumPy), in the
+        coordinates (p, Omega): p (2,) along the sphere's tangent basis at V (:func:`tangent_basis`), Omega
+        rad/frame; Cauchy IRLS weights, residuals in expected errors (near the minimum the cost rises by about
+        e^T information e, as if each pixel's error were independent: an upper bound of what the pixels tell)."""
+        r = self.residuals(V, Om) / scale
+        J = self.jacobian(V, Om) / scale
+        J = np.concatenate([J[:, :3] @ tangent_basis(V), J[:, 3:]], 1)  # a unit V's tangent moves it by E p
+        return (J * (1.0 / (1.0 + r * r))[:, None]).T @ J
+
     def sign(self, V, Om) -> float:
         """+1 when the depths, weighted by how well each pixel sees V, are positive on the whole; else -1."""
         return 1.0 if np.sum(self.w * (self.A @ V) * (self.n - self.B @ Om)) >= 0 else -1.0

@@ -10,7 +10,7 @@ Entry points: :func:`solve_window`, :func:`marginalize_frame`, :func:`align_fram
 from nfvo.pose.direct.depth_search import DepthSearch, SearchOptions, search_inverse_depths
 from nfvo.pose.direct.image import PATTERN, Pyramid, build_pyramid, select_points
 from nfvo.pose.direct.residuals import PhotometricOptions
-from nfvo.pose.direct.tracker import AlignOptions, AlignResult, align_frame
+from nfvo.pose.direct.tracker import AlignOptions, AlignResult, MotionPrior, align_frame
 from nfvo.pose.direct.window import (
     DirectOptions,
     DirectWindow,
@@ -26,6 +26,7 @@ __all__ = [
     "PATTERN",
     "AlignOptions",
     "AlignResult",
+    "MotionPrior",
     "DepthSearch",
     "DirectOptions",
     "DirectWindow",
