@@ -64,7 +64,8 @@ class AlignOptions(PhotometricOptions):
 @dataclass(frozen=True, kw_only=True)
 class AlignResult(Outcome):
     """The new frame's ``T_wc`` (4, 4, camera-to-world, metres) and ``affine`` (a, b), with how the solve ended
-    (:class:`Outcome`) and whether a motion prior was ``fused``. On failure the start pose comes back."""
+    (:class:`Outcome`; a fused prior's level-0 solve adds one more entry to ``iterations``) and whether a motion
+    prior was ``fused``. On failure the start pose comes back."""
 
     T_wc: np.ndarray
     affine: np.ndarray
@@ -143,7 +144,7 @@ def align_frame(keyframe: Pyramid, uv: np.ndarray, inv_depth: np.ndarray, T_wc_k
     """Pose and affine brightness of ``target`` from the keyframe's points, started at ``T_wc_start``.
 
     With a ``motion_prior`` the aligned pose is solved again on level 0 with the prior's energy added, where the
-    prior's direction agrees with the images' to ``prior_gate`` (:meth:`AlignOptions`): the images' covariance of
+    prior's direction agrees with the images' to ``prior_gate`` (:class:`AlignOptions`): the images' covariance of
     the direction is their residual variance times the inverse normal equations, inflated by
     ``photometric_inflation`` squared. The success tests see the images' residuals alone.
 
