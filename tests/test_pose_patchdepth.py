@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from nfvo.geometry.camera import Camera
 from nfvo.geometry.lie import rotation_angle, so3_exp
 from nfvo.geometry.motion import A_matrix, B_matrix, velocity_from_discrete
-from nfvo.pose.patchdepth import grid_patches, patch_depth_pose
+from nfvo.pose.patchdepth import grid_patches, patch_depth_pose, patch_information
 from nfvo.pose.sampling import to_calibrated
 
 CAM = Camera(300.0, 300.0, 159.5, 119.5, 320, 240)
@@ -173,6 +173,9 @@ def test_information_is_the_costs_curvature_at_the_exact_motion():
         Vp = V + E @ e[:2]
         rise = prob.cost(Vp / np.linalg.norm(Vp), Om + e[2:], 1.0) - prob.cost(V, Om, 1.0)
         assert rise == pytest.approx(e @ info @ e, rel=1e-3)
+    labels = grid_patches(uv, 8)
+    np.testing.assert_allclose(patch_information(n, g, xy, labels, V, Om, sigma=sigma), info)
+    assert patch_information(n[:5], g[:5], xy[:5], labels[:5], V, Om, sigma=sigma[:5]) is None
 
 
 @pytest.mark.parametrize("wrt", ["n", "sigma", "g"])

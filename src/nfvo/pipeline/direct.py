@@ -35,7 +35,6 @@ import numpy as np
 from nfvo.geometry.camera import working_camera
 from nfvo.geometry.lie import inverse
 from nfvo.geometry.motion import discrete_from_velocity
-from nfvo.pipeline.frontend import patch_information
 from nfvo.pipeline.pair import FramePose, PairResult
 from nfvo.pose.direct import (
     AlignOptions,
@@ -53,6 +52,7 @@ from nfvo.pose.direct import (
 )
 from nfvo.pose.direct.depth_search import search_inverse_depths
 from nfvo.pose.direct.residuals import host_rays
+from nfvo.pose.patchdepth import patch_information
 
 KEYFRAMES = 5  # keyframes solved together
 # the window's images fit in this box (DSO's size), at least the frontend's working size: P000's per-pair direction
@@ -235,7 +235,8 @@ class DirectBackend:
         FRONTEND_INFLATION squared (None where the pair was not refined or has no translation)."""
         if not (pair.refined and pair.policy == "solved" and evidence.fine is not None):
             return None
-        info = patch_information(evidence.fine, evidence.patches, pair.V, pair.Omega)
+        s = evidence.fine
+        info = patch_information(s.n, s.g, s.xy, evidence.patches, pair.V, pair.Omega, sigma=s.sigma)
         if info is None or not np.isfinite(info).all():
             return None
         try:

@@ -244,20 +244,6 @@ def patch_costs(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -
     return np.array([prob.cost(v / max(np.linalg.norm(v), 1e-12), o, 1.0) for v, o in zip(V, Omega, strict=True)])
 
 
-def patch_information(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -> np.ndarray | None:
-    """The refinement's (5, 5) information at unit V (3,) and Omega (3,) rad/frame, camera frame at i, in the
-    coordinates (tangent of V, Omega) of :meth:`nfvo.pose.patchdepth.PatchProblem.information`; None where the
-    sample is too small."""
-    from nfvo.pose.cheirality import MIN_PIXELS
-    from nfvo.pose.patchdepth import PatchProblem
-
-    if len(sample) < MIN_PIXELS:
-        return None
-    prob = PatchProblem(sample.n.astype(np.float64), sample.g.astype(np.float64), sample.xy.astype(np.float64),
-                        patches, 1.0 / sample.sigma.astype(np.float64))
-    return prob.information(np.asarray(V, np.float64), np.asarray(Omega, np.float64), 1.0)
-
-
 def only_turns(sample, patches: np.ndarray, V: np.ndarray, Omega: np.ndarray) -> bool:
     """Whether a pure rotation explains the refinement's pixels as well as a translation along V (unit, camera
     frame at i) does: :func:`nfvo.pose.steps.translation_evidence` below its threshold, Omega (3,) rad/frame.

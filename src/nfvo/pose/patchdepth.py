@@ -150,6 +150,21 @@ def _usable(n, g, xy, patch, sigma):
     return use, np.unique(patch[use], return_inverse=True)[1].reshape(-1), inv
 
 
+def patch_information(n, g, xy, patch, V, Omega, *, sigma=None, scale: float = 1.0) -> np.ndarray | None:
+    """The (5, 5) information of :func:`patch_depth_pose`'s cost at unit V (3,) and Omega (3,) rad/frame (camera
+    frame t), on the same pixels it uses (inputs as there), in the coordinates (tangent of V, Omega) of
+    :meth:`PatchProblem.information`; None with fewer than 6 usable pixels."""
+    n = np.asarray(n, np.float64).reshape(-1)
+    patch = np.asarray(patch).reshape(-1)
+    use, label, inv = _usable(n, np.asarray(g, np.float64).reshape(-1, 2), np.asarray(xy, np.float64).reshape(-1, 2),
+                              patch, sigma)
+    if use.sum() < 6:
+        return None
+    prob = PatchProblem(n[use], np.asarray(g, np.float64).reshape(-1, 2)[use],
+                        np.asarray(xy, np.float64).reshape(-1, 2)[use], label, inv[use])
+    return prob.information(np.asarray(V, np.float64), np.asarray(Omega, np.float64), scale)
+
+
 def patch_depth_pose(
     n: np.ndarray,
     g: np.ndarray,
