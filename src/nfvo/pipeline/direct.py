@@ -3,9 +3,9 @@
 Every frame is aligned photometrically to the latest keyframe with every window point in view of it (DSO's tracker;
 :func:`nfvo.pose.direct.align_frame`), started from the previous pose chained with the frontend's motion at the
 previous step length, with the frontend's translation direction as a prior where the images agree with it (the
-images alone confuse a short step's sideways part with a turn). A frame becomes a keyframe once the latest keyframe's points have moved
-:data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or a stop makes none), or once
-fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
+images alone confuse a short step's sideways part with a turn). A frame becomes a keyframe once the latest
+keyframe's points have moved :data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or
+a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
 (:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their epipolar lines in the
 window's keyframes where that is precise (DSO's immature-point search,
 :func:`nfvo.pose.direct.depth_search.search_inverse_depths`), else started from the window's points seen from
@@ -105,8 +105,8 @@ MAX_ROTATION_CORRECTION = 3.0
 # refinement's information (the rotation left free) divided by this squared: on the renders whose frontend is sound
 # (drone, stop-and-go) its direction errors are 3.2-3.8 times the information's standard deviation (P000 and the
 # hand-held render 13-16 times: there the alignment's gate leaves most of the priors out). Without it, pairs of
-# slow frames (stop-and-go at 0.1-0.2 m/frame) lost their direction to the alignment's translation-rotation
-# ambiguity: 0.37 deg against the frontend's 0.16 between keyframes.
+# slow frames lost their direction to the alignment's translation-rotation ambiguity: on stop-and-go the pairs
+# between two aligned frames had 0.37 deg against the frontend's 0.16.
 FRONTEND_INFLATION = 3.5
 ALIGN = AlignOptions(levels=LEVELS, max_rotation_correction=MAX_ROTATION_CORRECTION)
 

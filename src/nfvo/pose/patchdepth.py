@@ -155,13 +155,12 @@ def patch_information(n, g, xy, patch, V, Omega, *, sigma=None, scale: float = 1
     frame t), on the same pixels it uses (inputs as there), in the coordinates (tangent of V, Omega) of
     :meth:`PatchProblem.information`; None with fewer than 6 usable pixels."""
     n = np.asarray(n, np.float64).reshape(-1)
-    patch = np.asarray(patch).reshape(-1)
-    use, label, inv = _usable(n, np.asarray(g, np.float64).reshape(-1, 2), np.asarray(xy, np.float64).reshape(-1, 2),
-                              patch, sigma)
+    g = np.asarray(g, np.float64).reshape(-1, 2)
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    use, label, inv = _usable(n, g, xy, np.asarray(patch).reshape(-1), sigma)
     if use.sum() < 6:
         return None
-    prob = PatchProblem(n[use], np.asarray(g, np.float64).reshape(-1, 2)[use],
-                        np.asarray(xy, np.float64).reshape(-1, 2)[use], label, inv[use])
+    prob = PatchProblem(n[use], g[use], xy[use], label, inv[use])
     return prob.information(np.asarray(V, np.float64), np.asarray(Omega, np.float64), scale)
 
 

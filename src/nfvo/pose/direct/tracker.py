@@ -75,7 +75,8 @@ class AlignResult(Outcome):
 @dataclass(frozen=True)
 class MotionPrior:
     """A Gaussian prior on the direction of the new frame's translation from the frame before it (the frontend's
-    pair), its length left free.
+    pair), its length left free; it holds the frame to the line along V (the opposite direction costs the same,
+    and the alignment starts on the V side).
 
     Attributes:
         T_wc_prev: (4, 4) camera-to-world pose of the frame before.
