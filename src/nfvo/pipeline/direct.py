@@ -5,9 +5,9 @@ Every frame is aligned photometrically to the latest keyframe with every window 
 previous step length, with the frontend's translation direction as a prior where the images agree with it (the
 images alone confuse a short step's sideways part with a turn). A frame becomes a keyframe once the latest
 keyframe's points have moved :data:`KEYFRAME_PARALLAX` pixels in it by the translation alone (a turn on the spot or
-a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its strongest-gradient pixels
-(:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their epipolar lines in the
-window's keyframes where that is precise (DSO's immature-point search,
+a stop makes none), or once fewer than :data:`MIN_IN_VIEW` of them are in view. A new keyframe hosts points on its
+strongest-gradient pixels (:func:`nfvo.pose.direct.select_points`), their inverse depths measured along their
+epipolar lines in the window's keyframes where that is precise (DSO's immature-point search,
 :func:`nfvo.pose.direct.depth_search.search_inverse_depths`), else started from the window's points seen from
 there; then the window (at most :data:`KEYFRAMES` keyframes) is solved by photometric bundle adjustment
 (:func:`nfvo.pose.direct.solve_window`: every keyframe's 6-DoF pose and affine brightness, every point's inverse
